@@ -1,0 +1,88 @@
+//! The `emps` command: CAD to particles, and (later stages) the E-MPS solver.
+
+mod shape;
+mod voxelize;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "emps",
+    version,
+    about = "Explicit MPS particle simulation of free-surface water hitting rigid bodies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Turn an STL solid into particles on a cubic lattice, and report what was found and lost.
+    Voxelize(voxelize::VoxelizeArgs),
+    /// Generate a built-in shape as an STL file.
+    #[command(subcommand)]
+    Shape(shape::ShapeCommand),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Voxelize(args) => voxelize::run(args),
+        Command::Shape(cmd) => shape::run(cmd),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let mut msg = format!("{e}");
+            for cause in e.chain().skip(1) {
+                msg.push_str(&format!(": {cause}"));
+            }
+            eprintln!("emps: error: {msg}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Parses "X,Y,Z" into three finite numbers.
+pub(crate) fn parse_triple(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != 3 {
+        return Err(format!(
+            "expected three comma-separated numbers X,Y,Z, got '{s}'"
+        ));
+    }
+    let mut out = [0.0; 3];
+    for (o, p) in out.iter_mut().zip(&parts) {
+        let v: f64 = p
+            .parse()
+            .map_err(|_| format!("'{p}' is not a number (expected X,Y,Z)"))?;
+        if !v.is_finite() {
+            return Err(format!("'{p}' is not finite (expected X,Y,Z)"));
+        }
+        *o = v;
+    }
+    Ok(out)
+}
+
+/// Parses a positive finite length.
+pub(crate) fn parse_positive(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{s}' is not a number"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(format!("{s} is not a positive finite number"));
+    }
+    Ok(v)
+}
+
+/// Memory the machine can still give, from /proc/meminfo (None where unknown).
+pub(crate) fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}

@@ -1,0 +1,392 @@
+//! CAD to particles: one particle per lattice cell of edge `spacing` whose sample point (the cell
+//! centre, or the cell node) lies inside the solid. Cells are never filled because the surface
+//! touches them; the inside test alone decides.
+//!
+//! The lattice is global: sample points are `origin + spacing * (i + offset)` for integer `i`, with
+//! `offset = 1/2` (centre placement) or `0` (node placement), so that particles of different parts of
+//! a scene, voxelised separately, sit on one lattice with no gap or overlap.
+
+use glam::DVec3;
+use rayon::prelude::*;
+use thiserror::Error;
+
+use crate::bvh::Bvh;
+use crate::mesh::{Aabb, Mesh};
+
+/// Where in each cell the inside test is made, and so where the particle sits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Placement {
+    /// At the cell centre: `origin + spacing * (i + 1/2)`.
+    Centre,
+    /// At the cell node (corner): `origin + spacing * i`.
+    Node,
+}
+
+/// How inside is decided.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InsideMethod {
+    /// Scanline for watertight meshes, winding number otherwise.
+    Auto,
+    /// Generalised winding number |w| > 1/2, tree-accelerated. Robust to holes, overlapping
+    /// shells and open pieces.
+    Winding,
+    /// Signed crossing count along lattice rows: the exact winding number of a closed mesh, so
+    /// overlapping shells unite and cavities stay empty. Fast.
+    Scanline,
+    /// Crossing parity along lattice rows: orientation-free; overlapping shells cancel.
+    Parity,
+}
+
+/// A cubic lattice.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Lattice {
+    /// Cell edge l0 (same units as the mesh).
+    pub spacing: f64,
+    /// A cell node of the lattice.
+    pub origin: DVec3,
+    pub placement: Placement,
+}
+
+impl Lattice {
+    fn offset(&self) -> f64 {
+        match self.placement {
+            Placement::Centre => 0.5,
+            Placement::Node => 0.0,
+        }
+    }
+
+    /// Sample point (particle position) of lattice index `i`.
+    #[inline]
+    pub fn point(&self, i: [i64; 3]) -> DVec3 {
+        let o = self.offset();
+        self.origin + self.spacing * DVec3::new(i[0] as f64 + o, i[1] as f64 + o, i[2] as f64 + o)
+    }
+
+    /// The smallest index range whose sample points cover `bounds` (possibly empty along an axis).
+    pub fn index_range(&self, bounds: &Aabb) -> ([i64; 3], [i64; 3]) {
+        let o = self.offset();
+        let lo = ((bounds.min - self.origin) / self.spacing - DVec3::splat(o)).ceil();
+        let hi = ((bounds.max - self.origin) / self.spacing - DVec3::splat(o)).floor();
+        (
+            [lo.x as i64, lo.y as i64, lo.z as i64],
+            [hi.x as i64, hi.y as i64, hi.z as i64],
+        )
+    }
+}
+
+/// Options of [`voxelize`].
+#[derive(Clone, Copy, Debug)]
+pub struct VoxelizeOptions {
+    /// Cell edge l0 (mesh units).
+    pub spacing: f64,
+    /// A lattice node; `None` puts one at the mesh's bounding-box minimum.
+    pub origin: Option<DVec3>,
+    pub placement: Placement,
+    pub method: InsideMethod,
+    /// Refuse grids with more cells than this (memory guard, checked before allocating).
+    pub max_cells: u64,
+    /// Far-field acceptance ratio of the fast winding number.
+    pub beta: f64,
+}
+
+impl Default for VoxelizeOptions {
+    fn default() -> Self {
+        VoxelizeOptions {
+            spacing: 0.01,
+            origin: None,
+            placement: Placement::Centre,
+            method: InsideMethod::Auto,
+            max_cells: 2_000_000_000,
+            beta: 2.0,
+        }
+    }
+}
+
+/// Why a voxelisation cannot be made.
+#[non_exhaustive]
+#[derive(Debug, Error, PartialEq)]
+pub enum VoxelizeError {
+    #[error("spacing must be a positive finite length, got {0}")]
+    BadSpacing(f64),
+    #[error("origin must be finite, got {0}")]
+    BadOrigin(DVec3),
+    #[error("the mesh has no triangles")]
+    EmptyMesh,
+    #[error("the mesh has non-finite coordinates")]
+    NonFiniteMesh,
+    #[error("the grid would have {cells:.3e} cells ({nx:.0} x {ny:.0} x {nz:.0}), more than the {limit} this machine can hold; use a larger spacing")]
+    TooManyCells {
+        cells: f64,
+        nx: f64,
+        ny: f64,
+        nz: f64,
+        limit: u64,
+    },
+}
+
+/// The particles of a voxelised solid.
+#[derive(Clone, Debug)]
+pub struct Voxels {
+    pub lattice: Lattice,
+    /// The method actually used (never `Auto`).
+    pub method: InsideMethod,
+    /// Lowest lattice index of the grid searched, and its size in cells.
+    pub grid_min: [i64; 3],
+    pub grid_dims: [usize; 3],
+    /// Lattice indices of the inside cells, ordered by z, then y, then x.
+    pub indices: Vec<[i64; 3]>,
+}
+
+impl Voxels {
+    /// Particle positions (sample points of the inside cells).
+    pub fn positions(&self) -> Vec<DVec3> {
+        self.indices
+            .iter()
+            .map(|&i| self.lattice.point(i))
+            .collect()
+    }
+
+    /// Volume of the particles: count times spacing cubed.
+    pub fn particle_volume(&self) -> f64 {
+        self.indices.len() as f64 * self.lattice.spacing.powi(3)
+    }
+}
+
+/// Voxelises `mesh`. `watertight` (from the repair report) lets `Auto` take the scanline path.
+pub fn voxelize(
+    mesh: &Mesh,
+    watertight: bool,
+    options: &VoxelizeOptions,
+) -> Result<Voxels, VoxelizeError> {
+    let l0 = options.spacing;
+    if !(l0.is_finite() && l0 > 0.0) {
+        return Err(VoxelizeError::BadSpacing(l0));
+    }
+    if mesh.triangles.is_empty() {
+        return Err(VoxelizeError::EmptyMesh);
+    }
+    let bounds = mesh.bounds();
+    if !(bounds.min.is_finite() && bounds.max.is_finite()) {
+        return Err(VoxelizeError::NonFiniteMesh);
+    }
+    let origin = options.origin.unwrap_or(bounds.min);
+    if !origin.is_finite() {
+        return Err(VoxelizeError::BadOrigin(origin));
+    }
+    let lattice = Lattice {
+        spacing: l0,
+        origin,
+        placement: options.placement,
+    };
+    // Size check in floating point first, so absurd spacings cannot overflow an integer.
+    let o = lattice.offset();
+    let lo_f = ((bounds.min - origin) / l0 - DVec3::splat(o)).ceil();
+    let hi_f = ((bounds.max - origin) / l0 - DVec3::splat(o)).floor();
+    let dims_f = (hi_f - lo_f + DVec3::ONE).max(DVec3::ZERO);
+    let cells = dims_f.x * dims_f.y * dims_f.z;
+    if !cells.is_finite() || cells > options.max_cells as f64 || dims_f.max_element() > 1e9 {
+        return Err(VoxelizeError::TooManyCells {
+            cells,
+            nx: dims_f.x,
+            ny: dims_f.y,
+            nz: dims_f.z,
+            limit: options.max_cells,
+        });
+    }
+    let (grid_min, _) = lattice.index_range(&bounds);
+    let grid_dims = [dims_f.x as usize, dims_f.y as usize, dims_f.z as usize];
+    let method = match options.method {
+        InsideMethod::Auto if watertight => InsideMethod::Scanline,
+        InsideMethod::Auto => InsideMethod::Winding,
+        m => m,
+    };
+    let indices = if grid_dims.contains(&0) {
+        Vec::new()
+    } else {
+        match method {
+            InsideMethod::Winding => {
+                winding_cells(mesh, &lattice, grid_min, grid_dims, options.beta)
+            }
+            _ => scanline_cells(
+                mesh,
+                &lattice,
+                grid_min,
+                grid_dims,
+                method == InsideMethod::Parity,
+            ),
+        }
+    };
+    Ok(Voxels {
+        lattice,
+        method,
+        grid_min,
+        grid_dims,
+        indices,
+    })
+}
+
+fn winding_cells(
+    mesh: &Mesh,
+    lattice: &Lattice,
+    grid_min: [i64; 3],
+    dims: [usize; 3],
+    beta: f64,
+) -> Vec<[i64; 3]> {
+    let bvh = Bvh::new(mesh);
+    let rows = dims[1] * dims[2];
+    let per_row: Vec<Vec<[i64; 3]>> = (0..rows)
+        .into_par_iter()
+        .map(|r| {
+            let (j, k) = (
+                (r % dims[1]) as i64 + grid_min[1],
+                (r / dims[1]) as i64 + grid_min[2],
+            );
+            (0..dims[0] as i64)
+                .map(|i| [i + grid_min[0], j, k])
+                .filter(|&idx| bvh.winding_number(mesh, lattice.point(idx), beta).abs() > 0.5)
+                .collect()
+        })
+        .collect();
+    per_row.concat()
+}
+
+/// A ray along +x through a row of sample points meets a triangle.
+#[derive(Clone, Copy)]
+struct Crossing {
+    row: u64,
+    x: f64,
+    /// +1 entering the solid (outward normal towards -x), -1 leaving.
+    weight: i8,
+}
+
+/// Sign of the edge function of edge (p, q) at point s in the (y, z) plane, never zero: edges are
+/// evaluated in a canonical endpoint order, so two triangles sharing an edge get exactly opposite
+/// values, and a zero is broken by the symbolic shift s + (eps, eps^2), the same for every triangle.
+#[inline]
+fn edge_sign(p: (f64, f64), q: (f64, f64), s: (f64, f64)) -> i8 {
+    let forward = p < q;
+    let (lo, hi) = if forward { (p, q) } else { (q, p) };
+    let (dy, dz) = (hi.0 - lo.0, hi.1 - lo.1);
+    let e = dy * (s.1 - lo.1) - dz * (s.0 - lo.0);
+    let sign = if e > 0.0 {
+        1
+    } else if e < 0.0 {
+        -1
+    } else if dz != 0.0 {
+        if -dz > 0.0 {
+            1
+        } else {
+            -1
+        }
+    } else if dy > 0.0 {
+        1
+    } else {
+        -1
+    };
+    if forward {
+        sign
+    } else {
+        -sign
+    }
+}
+
+fn scanline_cells(
+    mesh: &Mesh,
+    lattice: &Lattice,
+    grid_min: [i64; 3],
+    dims: [usize; 3],
+    parity: bool,
+) -> Vec<[i64; 3]> {
+    let l0 = lattice.spacing;
+    let p0 = lattice.point(grid_min);
+    let (ny, nz) = (dims[1] as i64, dims[2] as i64);
+    let chunk = 4096;
+    let mut crossings: Vec<Crossing> = (0..mesh.triangles.len())
+        .into_par_iter()
+        .chunks(chunk)
+        .flat_map_iter(|tris| {
+            let mut out = Vec::new();
+            for t in tris {
+                let [a, b, c] = mesh.corners(t);
+                let (ya, yb, yc) = ((a.y, a.z), (b.y, b.z), (c.y, c.z));
+                let ymin = a.y.min(b.y).min(c.y);
+                let ymax = a.y.max(b.y).max(c.y);
+                let zmin = a.z.min(b.z).min(c.z);
+                let zmax = a.z.max(b.z).max(c.z);
+                let j0 = (((ymin - p0.y) / l0).ceil() as i64 - 1).max(0);
+                let j1 = (((ymax - p0.y) / l0).floor() as i64 + 1).min(ny - 1);
+                let k0 = (((zmin - p0.z) / l0).ceil() as i64 - 1).max(0);
+                let k1 = (((zmax - p0.z) / l0).floor() as i64 + 1).min(nz - 1);
+                if j0 > j1 || k0 > k1 {
+                    continue;
+                }
+                let n = (b - a).cross(c - a);
+                let (xmin, xmax) = (a.x.min(b.x).min(c.x), a.x.max(b.x).max(c.x));
+                for k in k0..=k1 {
+                    let z = lattice.point([0, 0, k + grid_min[2]]).z;
+                    for j in j0..=j1 {
+                        let y = lattice.point([0, j + grid_min[1], 0]).y;
+                        let s = (y, z);
+                        let e0 = edge_sign(ya, yb, s);
+                        let e1 = edge_sign(yb, yc, s);
+                        let e2 = edge_sign(yc, ya, s);
+                        if e0 != e1 || e1 != e2 {
+                            continue;
+                        }
+                        let x = if n.x != 0.0 {
+                            a.x - (n.y * (y - a.y) + n.z * (z - a.z)) / n.x
+                        } else {
+                            a.x
+                        };
+                        out.push(Crossing {
+                            row: (k * ny + j) as u64,
+                            x: x.clamp(xmin, xmax),
+                            weight: -e0,
+                        });
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    crossings.par_sort_unstable_by(|p, q| p.row.cmp(&q.row).then(p.x.total_cmp(&q.x)));
+
+    // Row groups, walked in parallel; the order of the result is fixed by the row order.
+    let mut starts = Vec::new();
+    for (i, c) in crossings.iter().enumerate() {
+        if i == 0 || crossings[i - 1].row != c.row {
+            starts.push(i);
+        }
+    }
+    starts.push(crossings.len());
+    let x_of = |i: i64| lattice.point([i + grid_min[0], 0, 0]).x;
+    let per_row: Vec<Vec<[i64; 3]>> = starts
+        .par_windows(2)
+        .map(|w| {
+            let group = &crossings[w[0]..w[1]];
+            let row = group[0].row as i64;
+            let (j, k) = (row % ny + grid_min[1], row / ny + grid_min[2]);
+            let mut out = Vec::new();
+            let (mut next, mut winding, mut count) = (0usize, 0i32, 0u32);
+            for i in 0..dims[0] as i64 {
+                let x = x_of(i);
+                while next < group.len() && group[next].x <= x {
+                    winding += group[next].weight as i32;
+                    count += 1;
+                    next += 1;
+                }
+                let inside = if parity { count % 2 == 1 } else { winding != 0 };
+                if inside {
+                    out.push([i + grid_min[0], j, k]);
+                }
+                if next == group.len() && !inside {
+                    break;
+                }
+            }
+            out
+        })
+        .collect();
+    per_row.concat()
+}

@@ -1,0 +1,361 @@
+//! # emps-io: writing results
+//!
+//! Point-cloud writers (VTU for ParaView, PLY, CSV) and atomic file writing: every file is written
+//! to a temporary name in the same folder and renamed into place once complete, so an interrupted
+//! run never leaves a partial file under the final name.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+#[non_exhaustive]
+#[derive(Debug, Error)]
+pub enum IoError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: unknown output extension (expected .vtu, .csv or .ply)")]
+    UnknownExtension { path: PathBuf },
+    #[error("{path}: field '{name}' has {len} values for {points} points")]
+    FieldLength {
+        path: PathBuf,
+        name: String,
+        len: usize,
+        points: usize,
+    },
+}
+
+/// Writes a file atomically: `write` fills a temporary file beside `path`, which is then synced
+/// and renamed to `path`. On error the temporary file is removed and `path` is untouched.
+pub fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
+) -> Result<(), IoError> {
+    let err = |source| IoError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path.file_name().ok_or_else(|| {
+        err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a file name",
+        ))
+    })?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    let result = (|| {
+        let file = File::create(&tmp)?;
+        let mut w = BufWriter::with_capacity(1 << 20, file);
+        write(&mut w)?;
+        let file = w.into_inner().map_err(|e| e.into_error())?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(err(e));
+    }
+    Ok(())
+}
+
+/// Data attached to each point.
+#[derive(Clone, Copy, Debug)]
+pub enum Field<'a> {
+    F64(&'a [f64]),
+    Vec3(&'a [[f64; 3]]),
+    I32(&'a [i32]),
+    U8(&'a [u8]),
+}
+
+impl Field<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Field::F64(v) => v.len(),
+            Field::Vec3(v) => v.len(),
+            Field::I32(v) => v.len(),
+            Field::U8(v) => v.len(),
+        }
+    }
+
+    fn vtk_type(&self) -> (&'static str, usize) {
+        match self {
+            Field::F64(_) => ("Float64", 1),
+            Field::Vec3(_) => ("Float64", 3),
+            Field::I32(_) => ("Int32", 1),
+            Field::U8(_) => ("UInt8", 1),
+        }
+    }
+
+    fn bytes(&self) -> Vec<u8> {
+        match self {
+            Field::F64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Field::Vec3(v) => v.iter().flatten().flat_map(|x| x.to_le_bytes()).collect(),
+            Field::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Field::U8(v) => v.to_vec(),
+        }
+    }
+}
+
+/// A point cloud with named per-point fields.
+#[derive(Clone, Copy, Debug)]
+pub struct PointCloud<'a> {
+    pub points: &'a [[f64; 3]],
+    pub fields: &'a [(&'a str, Field<'a>)],
+}
+
+impl PointCloud<'_> {
+    fn check(&self, path: &Path) -> Result<(), IoError> {
+        for (name, f) in self.fields {
+            if f.len() != self.points.len() {
+                return Err(IoError::FieldLength {
+                    path: path.into(),
+                    name: name.to_string(),
+                    len: f.len(),
+                    points: self.points.len(),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Writes `cloud` by the extension of `path`: `.vtu`, `.csv` or `.ply`.
+pub fn write_points(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
+    match path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+        .as_deref()
+    {
+        Some("vtu") => write_vtu(path, cloud),
+        Some("csv") => write_csv(path, cloud),
+        Some("ply") => write_ply(path, cloud),
+        _ => Err(IoError::UnknownExtension { path: path.into() }),
+    }
+}
+
+/// VTK XML unstructured grid, binary appended raw data with UInt64 headers, one vertex cell per
+/// point (so ParaView shows the points without a filter).
+pub fn write_vtu(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
+    cloud.check(path)?;
+    let n = cloud.points.len();
+    let mut blocks: Vec<Vec<u8>> = Vec::new();
+    let mut xml = String::new();
+    let mut offset = 0usize;
+    let mut array = |xml: &mut String, name: &str, ty: &str, comps: usize, data: Vec<u8>| {
+        xml.push_str(&format!(
+            "        <DataArray type=\"{ty}\" Name=\"{name}\" NumberOfComponents=\"{comps}\" format=\"appended\" offset=\"{offset}\"/>\n"
+        ));
+        offset += 8 + data.len();
+        blocks.push(data);
+    };
+    xml.push_str("<?xml version=\"1.0\"?>\n<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\">\n");
+    xml.push_str(&format!("  <UnstructuredGrid>\n    <Piece NumberOfPoints=\"{n}\" NumberOfCells=\"{n}\">\n      <PointData>\n"));
+    for (name, f) in cloud.fields {
+        let (ty, comps) = f.vtk_type();
+        array(&mut xml, name, ty, comps, f.bytes());
+    }
+    xml.push_str("      </PointData>\n      <Points>\n");
+    array(
+        &mut xml,
+        "Points",
+        "Float64",
+        3,
+        cloud
+            .points
+            .iter()
+            .flatten()
+            .flat_map(|x| x.to_le_bytes())
+            .collect(),
+    );
+    xml.push_str("      </Points>\n      <Cells>\n");
+    array(
+        &mut xml,
+        "connectivity",
+        "Int64",
+        1,
+        (0..n as i64).flat_map(|i| i.to_le_bytes()).collect(),
+    );
+    array(
+        &mut xml,
+        "offsets",
+        "Int64",
+        1,
+        (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect(),
+    );
+    array(&mut xml, "types", "UInt8", 1, vec![1u8; n]);
+    xml.push_str("      </Cells>\n    </Piece>\n  </UnstructuredGrid>\n  <AppendedData encoding=\"raw\">\n   _");
+    write_atomic(path, |w| {
+        w.write_all(xml.as_bytes())?;
+        for b in &blocks {
+            w.write_all(&(b.len() as u64).to_le_bytes())?;
+            w.write_all(b)?;
+        }
+        w.write_all(b"\n  </AppendedData>\n</VTKFile>\n")
+    })
+}
+
+/// CSV with a header line `x,y,z[,fields...]`; vectors as three columns `name_x,name_y,name_z`.
+pub fn write_csv(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
+    cloud.check(path)?;
+    write_atomic(path, |w| {
+        write!(w, "x,y,z")?;
+        for (name, f) in cloud.fields {
+            match f {
+                Field::Vec3(_) => write!(w, ",{name}_x,{name}_y,{name}_z")?,
+                _ => write!(w, ",{name}")?,
+            }
+        }
+        writeln!(w)?;
+        for (i, p) in cloud.points.iter().enumerate() {
+            write!(w, "{},{},{}", p[0], p[1], p[2])?;
+            for (_, f) in cloud.fields {
+                match f {
+                    Field::F64(v) => write!(w, ",{}", v[i])?,
+                    Field::Vec3(v) => write!(w, ",{},{},{}", v[i][0], v[i][1], v[i][2])?,
+                    Field::I32(v) => write!(w, ",{}", v[i])?,
+                    Field::U8(v) => write!(w, ",{}", v[i])?,
+                }
+            }
+            writeln!(w)?;
+        }
+        Ok(())
+    })
+}
+
+/// Binary little-endian PLY point cloud (x, y, z as doubles, then the scalar fields).
+pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
+    cloud.check(path)?;
+    write_atomic(path, |w| {
+        write!(
+            w,
+            "ply\nformat binary_little_endian 1.0\ncomment written by emps\nelement vertex {}\n",
+            cloud.points.len()
+        )?;
+        write!(
+            w,
+            "property double x\nproperty double y\nproperty double z\n"
+        )?;
+        for (name, f) in cloud.fields {
+            match f {
+                Field::F64(_) => writeln!(w, "property double {name}")?,
+                Field::Vec3(_) => write!(w, "property double {name}_x\nproperty double {name}_y\nproperty double {name}_z\n")?,
+                Field::I32(_) => writeln!(w, "property int {name}")?,
+                Field::U8(_) => writeln!(w, "property uchar {name}")?,
+            }
+        }
+        writeln!(w, "end_header")?;
+        for (i, p) in cloud.points.iter().enumerate() {
+            for c in p {
+                w.write_all(&c.to_le_bytes())?;
+            }
+            for (_, f) in cloud.fields {
+                match f {
+                    Field::F64(v) => w.write_all(&v[i].to_le_bytes())?,
+                    Field::Vec3(v) => {
+                        for c in v[i] {
+                            w.write_all(&c.to_le_bytes())?
+                        }
+                    }
+                    Field::I32(v) => w.write_all(&v[i].to_le_bytes())?,
+                    Field::U8(v) => w.write_all(&[v[i]])?,
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Writes bytes atomically.
+pub fn write_bytes(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
+    write_atomic(path, |w| w.write_all(bytes))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vtu_layout_is_consistent() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.vtu");
+        let pts = [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]];
+        let kind = [1i32, 2];
+        write_points(
+            &path,
+            &PointCloud {
+                points: &pts,
+                fields: &[("kind", Field::I32(&kind))],
+            },
+        )
+        .unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let text = String::from_utf8_lossy(&bytes);
+        assert!(text.contains("NumberOfPoints=\"2\""));
+        // The appended block starts after '_' and its first array (kind) is 8 + 8 bytes.
+        let marker = text.find("encoding=\"raw\">").unwrap();
+        let start = marker + bytes[marker..].iter().position(|&b| b == b'_').unwrap() + 1;
+        assert_eq!(
+            u64::from_le_bytes(bytes[start..start + 8].try_into().unwrap()),
+            8
+        );
+        assert_eq!(
+            i32::from_le_bytes(bytes[start + 8..start + 12].try_into().unwrap()),
+            1
+        );
+        let points_at = start + 16;
+        assert_eq!(
+            u64::from_le_bytes(bytes[points_at..points_at + 8].try_into().unwrap()),
+            48
+        );
+        assert_eq!(
+            f64::from_le_bytes(
+                bytes[points_at + 8 + 24..points_at + 8 + 32]
+                    .try_into()
+                    .unwrap()
+            ),
+            3.0
+        );
+        // No temporary file is left behind.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn mismatched_field_and_bad_extension_are_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let pts = [[0.0; 3]];
+        let bad = [1.0, 2.0];
+        let cloud = PointCloud {
+            points: &pts,
+            fields: &[("p", Field::F64(&bad))],
+        };
+        assert!(matches!(
+            write_points(&dir.path().join("a.csv"), &cloud),
+            Err(IoError::FieldLength { .. })
+        ));
+        let ok = PointCloud {
+            points: &pts,
+            fields: &[],
+        };
+        assert!(matches!(
+            write_points(&dir.path().join("a.txt"), &ok),
+            Err(IoError::UnknownExtension { .. })
+        ));
+        write_points(&dir.path().join("a.csv"), &ok).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(dir.path().join("a.csv")).unwrap(),
+            "x,y,z\n0,0,0\n"
+        );
+    }
+}
