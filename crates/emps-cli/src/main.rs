@@ -8,11 +8,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(
-    name = "emps",
-    version,
-    about = "Explicit MPS particle simulation of free-surface water hitting rigid bodies"
-)]
+#[command(name = "emps", version, about = "Explicit MPS particle simulation of free-surface water hitting rigid bodies")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -28,7 +24,27 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    // Behave like other command-line tools when the reader of stdout goes away (`emps ... | head`):
+    // end quietly instead of failing on the next print.
+    #[cfg(unix)]
+    // SAFETY: setting a signal disposition to its default before any thread is started.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) if e.use_stderr() => {
+            // One line, like every other error of emps (clap's usage hint is left out).
+            let text = e.to_string();
+            let first = text.lines().next().unwrap_or("").trim_start_matches("error: ");
+            eprintln!("emps: error: {first}");
+            return ExitCode::from(2);
+        }
+        Err(e) => {
+            let _ = e.print();
+            return ExitCode::SUCCESS;
+        }
+    };
     let result = match cli.command {
         Command::Voxelize(args) => voxelize::run(args),
         Command::Shape(cmd) => shape::run(cmd),
@@ -50,15 +66,11 @@ fn main() -> ExitCode {
 pub(crate) fn parse_triple(s: &str) -> Result<[f64; 3], String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     if parts.len() != 3 {
-        return Err(format!(
-            "expected three comma-separated numbers X,Y,Z, got '{s}'"
-        ));
+        return Err(format!("expected three comma-separated numbers X,Y,Z, got '{s}'"));
     }
     let mut out = [0.0; 3];
     for (o, p) in out.iter_mut().zip(&parts) {
-        let v: f64 = p
-            .parse()
-            .map_err(|_| format!("'{p}' is not a number (expected X,Y,Z)"))?;
+        let v: f64 = p.parse().map_err(|_| format!("'{p}' is not a number (expected X,Y,Z)"))?;
         if !v.is_finite() {
             return Err(format!("'{p}' is not finite (expected X,Y,Z)"));
         }
@@ -69,10 +81,7 @@ pub(crate) fn parse_triple(s: &str) -> Result<[f64; 3], String> {
 
 /// Parses a positive finite length.
 pub(crate) fn parse_positive(s: &str) -> Result<f64, String> {
-    let v: f64 = s
-        .trim()
-        .parse()
-        .map_err(|_| format!("'{s}' is not a number"))?;
+    let v: f64 = s.trim().parse().map_err(|_| format!("'{s}' is not a number"))?;
     if !(v.is_finite() && v > 0.0) {
         return Err(format!("{s} is not a positive finite number"));
     }

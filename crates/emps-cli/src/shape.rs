@@ -4,10 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use emps_geometry::{
-    mesh_mass_properties, repair, tetrapod_mesh, to_ascii_stl, to_binary_stl, RepairOptions,
-    TetrapodParameters,
-};
+use emps_geometry::{mesh_mass_properties, repair, tetrapod_mesh, to_ascii_stl, to_binary_stl, RepairOptions, TetrapodParameters};
 
 #[derive(Subcommand)]
 pub enum ShapeCommand {
@@ -43,11 +40,7 @@ pub struct TetrapodArgs {
 pub fn run(cmd: ShapeCommand) -> Result<()> {
     match cmd {
         ShapeCommand::Tetrapod(a) => {
-            let ext = a
-                .output
-                .extension()
-                .and_then(|e| e.to_str())
-                .map(|e| e.to_ascii_lowercase());
+            let ext = a.output.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
             if ext.as_deref() != Some("stl") {
                 bail!("{}: the output must be an .stl file", a.output.display());
             }
@@ -58,15 +51,16 @@ pub fn run(cmd: ShapeCommand) -> Result<()> {
                 rounding: a.rounding,
                 resolution: a.resolution,
             };
-            let mesh = tetrapod_mesh(&params).context("tetrapod")?;
+            let raw = tetrapod_mesh(&params).context("tetrapod")?;
+            // Weld and drop the slivers marching tetrahedra leaves where the surface grazes a node.
+            let (mesh, report) = repair(&raw.triangle_soup(), RepairOptions::default());
+            if !report.watertight {
+                bail!("internal error: the generated tetrapod is not watertight ({report:?})");
+            }
             let soup = mesh.triangle_soup();
-            let bytes = if a.ascii {
-                to_ascii_stl(&soup, "emps_tetrapod").into_bytes()
-            } else {
-                to_binary_stl(&soup, "emps tetrapod (metres)")
-            };
+            let bytes = if a.ascii { to_ascii_stl(&soup, "emps_tetrapod").into_bytes() } else { to_binary_stl(&soup, "emps tetrapod (metres)") };
             emps_io::write_bytes(&a.output, &bytes)?;
-            let (checked, report) = repair(&soup, RepairOptions::default());
+            let checked = mesh;
             let m = mesh_mass_properties(&checked);
             let b = checked.bounds();
             println!(

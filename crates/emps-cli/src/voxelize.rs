@@ -6,8 +6,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use emps_geometry::{
-    mesh_mass_properties, parse_stl, particle_mass_properties, repair, voxelize, DVec3,
-    InsideMethod, Mesh, MeshReport, Placement, RepairOptions, Stl, VoxelizeOptions,
+    mesh_mass_properties, parse_stl, particle_mass_properties, repair, voxelize, DVec3, InsideMethod, Mesh, MeshReport, Placement,
+    RepairOptions, Stl, VoxelizeOptions,
 };
 use glam::{DMat3, DQuat};
 use serde_json::json;
@@ -50,7 +50,7 @@ pub struct VoxelizeArgs {
     /// STL file (binary or ASCII).
     pub file: PathBuf,
     /// Lattice spacing l0 in metres (after --unit and --scale).
-    #[arg(long, value_parser = crate::parse_positive)]
+    #[arg(long, value_parser = crate::parse_positive, allow_hyphen_values = true)]
     pub spacing: f64,
     /// Unit of the file's coordinates; they are converted to metres.
     #[arg(long, value_enum, default_value = "m")]
@@ -59,13 +59,13 @@ pub struct VoxelizeArgs {
     #[arg(long, default_value_t = 1.0, value_parser = crate::parse_positive)]
     pub scale: f64,
     /// Rotation in degrees about x, then y, then z (fixed axes, about the file origin).
-    #[arg(long, value_parser = crate::parse_triple, value_name = "X,Y,Z")]
+    #[arg(long, value_parser = crate::parse_triple, value_name = "X,Y,Z", allow_hyphen_values = true)]
     pub rotate: Option<[f64; 3]>,
     /// Translation in metres, applied last.
-    #[arg(long, value_parser = crate::parse_triple, value_name = "X,Y,Z")]
+    #[arg(long, value_parser = crate::parse_triple, value_name = "X,Y,Z", allow_hyphen_values = true)]
     pub translate: Option<[f64; 3]>,
     /// A node of the global lattice (metres); default: the model's bounding-box minimum.
-    #[arg(long, value_parser = crate::parse_triple, value_name = "X,Y,Z")]
+    #[arg(long, value_parser = crate::parse_triple, value_name = "X,Y,Z", allow_hyphen_values = true)]
     pub origin: Option<[f64; 3]>,
     /// Test and place particles at cell centres or at cell nodes.
     #[arg(long, value_enum, default_value = "centre")]
@@ -86,8 +86,7 @@ pub struct VoxelizeArgs {
 
 /// Reads an STL file with errors that name it.
 pub fn read_stl_file(path: &Path) -> Result<Stl> {
-    let meta =
-        std::fs::metadata(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let meta = std::fs::metadata(path).with_context(|| format!("{}: cannot open", path.display()))?;
     if meta.is_dir() {
         bail!("{}: is a directory (expected an STL file)", path.display());
     }
@@ -98,18 +97,13 @@ pub fn read_stl_file(path: &Path) -> Result<Stl> {
 /// Rotation matrix for degrees about x, then y, then z.
 fn rotation(deg: [f64; 3]) -> DMat3 {
     let [x, y, z] = deg.map(f64::to_radians);
-    DMat3::from_quat(
-        DQuat::from_rotation_z(z) * DQuat::from_rotation_y(y) * DQuat::from_rotation_x(x),
-    )
+    DMat3::from_quat(DQuat::from_rotation_z(z) * DQuat::from_rotation_y(y) * DQuat::from_rotation_x(x))
 }
 
 pub fn run(a: VoxelizeArgs) -> Result<()> {
     let file = a.file.display().to_string();
     if !(a.weld_tolerance.is_finite() && a.weld_tolerance >= 0.0) {
-        bail!(
-            "--weld-tolerance must be zero or a positive number, got {}",
-            a.weld_tolerance
-        );
+        bail!("--weld-tolerance must be zero or a positive number, got {}", a.weld_tolerance);
     }
     let t0 = Instant::now();
     let stl = read_stl_file(&a.file)?;
@@ -118,30 +112,16 @@ pub fn run(a: VoxelizeArgs) -> Result<()> {
     let s = a.unit.metres() * a.scale;
     let r = rotation(a.rotate.unwrap_or([0.0; 3]));
     let tr = DVec3::from_array(a.translate.unwrap_or([0.0; 3]));
-    let soup: Vec<_> = stl
-        .triangles
-        .iter()
-        .map(|t| t.map(|p| r * (p * s) + tr))
-        .collect();
+    let soup: Vec<_> = stl.triangles.iter().map(|t| t.map(|p| r * (p * s) + tr)).collect();
 
     let t1 = Instant::now();
-    let (mesh, report) = repair(
-        &soup,
-        RepairOptions {
-            weld_tolerance: a.weld_tolerance,
-        },
-    );
+    let (mesh, report) = repair(&soup, RepairOptions { weld_tolerance: a.weld_tolerance });
     let t_repair = t1.elapsed().as_secs_f64();
     if mesh.triangles.is_empty() {
-        bail!(
-            "{file}: no triangle is left after welding (all {} are degenerate)",
-            report.input_triangles
-        );
+        bail!("{file}: no triangle is left after welding (all {} are degenerate)", report.input_triangles);
     }
 
-    let max_cells = crate::available_memory()
-        .map(|m| m / 128)
-        .unwrap_or(2_000_000_000);
+    let max_cells = crate::available_memory().map(|m| m / 128).unwrap_or(2_000_000_000);
     let options = VoxelizeOptions {
         spacing: a.spacing,
         origin: a.origin.map(DVec3::from_array),
@@ -159,29 +139,18 @@ pub fn run(a: VoxelizeArgs) -> Result<()> {
         ..Default::default()
     };
     let t2 = Instant::now();
-    let voxels = voxelize(&mesh, report.watertight, &options)
-        .with_context(|| format!("{file}: cannot voxelise"))?;
+    let voxels = voxelize(&mesh, report.watertight, &options).with_context(|| format!("{file}: cannot voxelise"))?;
     let t_inside = t2.elapsed().as_secs_f64();
     let positions = voxels.positions();
 
     if let Some(out) = &a.output {
         let points: Vec<[f64; 3]> = positions.iter().map(|p| p.to_array()).collect();
-        emps_io::write_points(
-            out,
-            &emps_io::PointCloud {
-                points: &points,
-                fields: &[],
-            },
-        )?;
+        emps_io::write_points(out, &emps_io::PointCloud { points: &points, fields: &[] })?;
     }
 
     let mesh_props = mesh_mass_properties(&mesh);
     let particle_props = particle_mass_properties(&positions, a.spacing);
-    let volume_error = if mesh_props.volume != 0.0 {
-        (voxels.particle_volume() - mesh_props.volume) / mesh_props.volume
-    } else {
-        f64::NAN
-    };
+    let volume_error = if mesh_props.volume != 0.0 { (voxels.particle_volume() - mesh_props.volume) / mesh_props.volume } else { f64::NAN };
     let bounds = mesh.bounds();
     let summary = json!({
         "file": file,
@@ -231,12 +200,7 @@ pub fn run(a: VoxelizeArgs) -> Result<()> {
 
 fn print_human(file: &str, stl: &Stl, r: &MeshReport, mesh: &Mesh, s: &serde_json::Value) {
     let b = mesh.bounds();
-    println!(
-        "{file}: {:?} STL, {} solid(s), {} triangles",
-        stl.format,
-        stl.solid_names.len(),
-        r.input_triangles
-    );
+    println!("{file}: {:?} STL, {} solid(s), {} triangles", stl.format, stl.solid_names.len(), r.input_triangles);
     for w in &stl.warnings {
         println!("  warning: {w}");
     }
@@ -248,23 +212,13 @@ fn print_human(file: &str, stl: &Stl, r: &MeshReport, mesh: &Mesh, s: &serde_jso
         "  repairs: {} degenerate and {} duplicate triangles removed, {} triangles and {} bodies flipped, {} cavities",
         r.degenerate_triangles, r.duplicate_triangles, r.flipped_triangles, r.flipped_bodies, r.cavities
     );
-    println!(
-        "  bounds: [{:.6}, {:.6}, {:.6}] to [{:.6}, {:.6}, {:.6}] m",
-        b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z
-    );
+    println!("  bounds: [{:.6}, {:.6}, {:.6}] to [{:.6}, {:.6}, {:.6}] m", b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z);
     println!(
         "  lattice: spacing {} m, {} placement, method {}, grid {} = {} cells",
         s["spacing"],
         s["placement"].as_str().unwrap_or(""),
         s["method"].as_str().unwrap_or(""),
-        s["grid_dims"]
-            .as_array()
-            .map(|d| d
-                .iter()
-                .map(|v| v.to_string())
-                .collect::<Vec<_>>()
-                .join(" x "))
-            .unwrap_or_default(),
+        s["grid_dims"].as_array().map(|d| d.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(" x ")).unwrap_or_default(),
         s["cells_tested"]
     );
     println!(
@@ -275,23 +229,12 @@ fn print_human(file: &str, stl: &Stl, r: &MeshReport, mesh: &Mesh, s: &serde_jso
         100.0 * s["volume_error"].as_f64().unwrap_or(f64::NAN)
     );
     let cm = |k: &str| {
-        s[k]["centre_of_mass"].as_array().map(|a| {
-            a.iter()
-                .map(|v| format!("{:.5}", v.as_f64().unwrap_or(0.0)))
-                .collect::<Vec<_>>()
-                .join(", ")
-        })
+        s[k]["centre_of_mass"]
+            .as_array()
+            .map(|a| a.iter().map(|v| format!("{:.5}", v.as_f64().unwrap_or(0.0))).collect::<Vec<_>>().join(", "))
     };
-    println!(
-        "  centre of mass: mesh [{}], particles [{}] m",
-        cm("mesh").unwrap_or_default(),
-        cm("particle_set").unwrap_or_default()
-    );
-    println!(
-        "  time: inside test {:.3} s on {} threads",
-        s["seconds"]["inside"].as_f64().unwrap_or(0.0),
-        s["threads"]
-    );
+    println!("  centre of mass: mesh [{}], particles [{}] m", cm("mesh").unwrap_or_default(), cm("particle_set").unwrap_or_default());
+    println!("  time: inside test {:.3} s on {} threads", s["seconds"]["inside"].as_f64().unwrap_or(0.0), s["threads"]);
     if let Some(o) = s["output"].as_str() {
         println!("  wrote {o}");
     }

@@ -8,11 +8,17 @@
 //! Omega_t(q) = 2 atan2( a . (b x c),  |a||b||c| + (a.b)|c| + (a.c)|b| + (b.c)|a| )   (a, b, c = corners - q)
 //! ```
 //!
-//! A cluster of triangles far from q (distance > beta * cluster radius) is replaced by its dipole:
-//! `Omega ~= N . (p - q) / |p - q|^3`, with `N` the sum of the area vectors and `p` their
-//! area-weighted centre.
+//! A cluster of triangles far from q (distance > beta * cluster radius) is replaced by the first
+//! two terms of its Taylor expansion about `p`, the area-weighted centre of the cluster
+//! (r = p - q, N = sum of area vectors a_t n_t, M = sum a_t n_t (c_t - p)^T with c_t the centroids):
+//!
+//! ```text
+//! Omega ~= N . r / |r|^3  +  tr(M) / |r|^3 - 3 r^T M r / |r|^5
+//! ```
+//!
+//! (M is exact for flat triangles: the first moment of a triangle is its area times its centroid.)
 
-use glam::DVec3;
+use glam::{DMat3, DVec3};
 
 use crate::mesh::{Aabb, Mesh};
 
@@ -33,6 +39,8 @@ struct Node {
     area_vector: DVec3,
     /// Sum of the triangles' areas.
     area: f64,
+    /// Sum of area vector times centroid offset from `centre`, transposed: `a_t n_t (c_t - p)^T`.
+    moment: DMat3,
 }
 
 /// The tree. Triangle indices refer to the mesh it was built from.
@@ -62,6 +70,7 @@ impl Bvh {
             radius: 0.0,
             area_vector: DVec3::ZERO,
             area: 0.0,
+            moment: DMat3::ZERO,
         });
         // Explicit stack of (node, range) to build.
         let mut stack = vec![(0usize, 0usize, n)];
@@ -101,10 +110,7 @@ impl Bvh {
 
     /// Computes bounds and far-field data bottom-up.
     fn fill(&mut self, mesh: &Mesh, node: usize) {
-        let (start, count) = (
-            self.nodes[node].start as usize,
-            self.nodes[node].count as usize,
-        );
+        let (start, count) = (self.nodes[node].start as usize, self.nodes[node].count as usize);
         let tris: Vec<u32> = if count > 0 {
             self.order[start..start + count].to_vec()
         } else {
@@ -129,17 +135,20 @@ impl Bvh {
             (b, av, wc, area)
         } else {
             let (l, r) = (&self.nodes[start], &self.nodes[start + 1]);
-            (
-                l.bounds.union(&r.bounds),
-                l.area_vector + r.area_vector,
-                l.centre * l.area + r.centre * r.area,
-                l.area + r.area,
-            )
+            (l.bounds.union(&r.bounds), l.area_vector + r.area_vector, l.centre * l.area + r.centre * r.area, l.area + r.area)
         };
-        let centre = if area > 0.0 {
-            weighted / area
+        let centre = if area > 0.0 { weighted / area } else { 0.5 * (bounds.min + bounds.max) };
+        let outer = |a: DVec3, d: DVec3| DMat3::from_cols(a * d.x, a * d.y, a * d.z);
+        let moment = if count > 0 {
+            tris.iter()
+                .map(|&t| {
+                    let c = mesh.corners(t as usize);
+                    outer(0.5 * (c[1] - c[0]).cross(c[2] - c[0]), (c[0] + c[1] + c[2]) / 3.0 - centre)
+                })
+                .fold(DMat3::ZERO, |x, y| x + y)
         } else {
-            0.5 * (bounds.min + bounds.max)
+            let (l, r) = (&self.nodes[start], &self.nodes[start + 1]);
+            l.moment + outer(l.area_vector, l.centre - centre) + r.moment + outer(r.area_vector, r.centre - centre)
         };
         // The radius bounds every corner: the box corner farthest from the centre.
         let far = (bounds.max - centre).abs().max((centre - bounds.min).abs());
@@ -147,6 +156,7 @@ impl Bvh {
         n.bounds = bounds;
         n.area_vector = area_vector;
         n.area = area;
+        n.moment = moment;
         n.centre = centre;
         n.radius = far.length();
     }
@@ -164,10 +174,13 @@ impl Bvh {
         while top > 0 {
             top -= 1;
             let node = &self.nodes[stack[top] as usize];
-            let d = node.centre - q;
-            let dist2 = d.length_squared();
+            let r = node.centre - q;
+            let dist2 = r.length_squared();
             if dist2 > beta * beta * node.radius * node.radius {
-                total += node.area_vector.dot(d) / (dist2 * dist2.sqrt());
+                let inv3 = 1.0 / (dist2 * dist2.sqrt());
+                let m = &node.moment;
+                let trace = m.x_axis.x + m.y_axis.y + m.z_axis.z;
+                total += node.area_vector.dot(r) * inv3 + (trace - 3.0 * r.dot(*m * r) / dist2) * inv3;
                 continue;
             }
             if node.count > 0 {
@@ -196,8 +209,5 @@ pub fn solid_angle(t: [DVec3; 3], q: DVec3) -> f64 {
 
 /// Exact generalised winding number by summing over every triangle (the oracle for tests).
 pub fn winding_number_brute_force(mesh: &Mesh, q: DVec3) -> f64 {
-    (0..mesh.triangles.len())
-        .map(|t| solid_angle(mesh.corners(t), q))
-        .sum::<f64>()
-        / (4.0 * std::f64::consts::PI)
+    (0..mesh.triangles.len()).map(|t| solid_angle(mesh.corners(t), q)).sum::<f64>() / (4.0 * std::f64::consts::PI)
 }

@@ -26,8 +26,6 @@ pub use mass::{mesh_mass_properties, particle_mass_properties, MassProperties};
 pub use mesh::{repair, Aabb, Mesh, MeshReport, RepairOptions};
 pub use stl::{parse_stl, to_ascii_stl, to_binary_stl, Stl, StlFormat, StlParseError, Triangle};
 pub use tetrapod::{tetrapod_mesh, TetrapodError, TetrapodParameters};
-pub use voxelize::{
-    voxelize, InsideMethod, Lattice, Placement, VoxelizeError, VoxelizeOptions, Voxels,
-};
+pub use voxelize::{voxelize, InsideMethod, Lattice, Placement, VoxelizeError, VoxelizeOptions, Voxels};
 
 pub use glam::DVec3;

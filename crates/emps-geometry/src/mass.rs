@@ -27,19 +27,11 @@ pub struct MassProperties {
 
 impl MassProperties {
     fn from_moments(volume: f64, first: DVec3, second: DMat3) -> MassProperties {
-        let g = if volume != 0.0 {
-            first / volume
-        } else {
-            DVec3::ZERO
-        };
+        let g = if volume != 0.0 { first / volume } else { DVec3::ZERO };
         let c = second - volume * outer(g, g);
         let trace = c.x_axis.x + c.y_axis.y + c.z_axis.z;
         let i = DMat3::from_diagonal(DVec3::splat(trace)) - c;
-        MassProperties {
-            volume,
-            centre_of_mass: g,
-            inertia: to_rows(i),
-        }
+        MassProperties { volume, centre_of_mass: g, inertia: to_rows(i) }
     }
 
     pub fn inertia_matrix(&self) -> DMat3 {
@@ -53,22 +45,14 @@ fn outer(a: DVec3, b: DVec3) -> DMat3 {
 
 fn to_rows(m: DMat3) -> [[f64; 3]; 3] {
     let t = m.transpose();
-    [
-        t.x_axis.to_array(),
-        t.y_axis.to_array(),
-        t.z_axis.to_array(),
-    ]
+    [t.x_axis.to_array(), t.y_axis.to_array(), t.z_axis.to_array()]
 }
 
 /// Exact mass properties of the solid a closed, outward mesh bounds (cavities subtract).
 /// On an open mesh the figures depend on where the holes are and are only indicative.
 pub fn mesh_mass_properties(mesh: &Mesh) -> MassProperties {
     let origin = 0.5 * (mesh.bounds().min + mesh.bounds().max);
-    let origin = if origin.is_finite() {
-        origin
-    } else {
-        DVec3::ZERO
-    };
+    let origin = if origin.is_finite() { origin } else { DVec3::ZERO };
     let (mut v, mut first, mut second) = (0.0, DVec3::ZERO, DMat3::ZERO);
     for t in 0..mesh.triangles.len() {
         let [a, b, c] = mesh.corners(t).map(|p| p - origin);
@@ -121,11 +105,7 @@ mod tests {
         assert!((m.centre_of_mass - DVec3::new(5.5, 0.0, 3.5)).length() < 1e-12);
         let expect = [6.0 * 13.0 / 12.0, 6.0 * 10.0 / 12.0, 6.0 * 5.0 / 12.0];
         for k in 0..3 {
-            assert!(
-                (m.inertia[k][k] - expect[k]).abs() < 1e-10,
-                "{:?}",
-                m.inertia
-            );
+            assert!((m.inertia[k][k] - expect[k]).abs() < 1e-10, "{:?}", m.inertia);
         }
         assert!(m.inertia[0][1].abs() < 1e-12 && m.inertia[1][2].abs() < 1e-12);
     }
@@ -137,11 +117,7 @@ mod tests {
         for k in 0..6 {
             for j in 0..4 {
                 for i in 0..2 {
-                    pts.push(DVec3::new(
-                        0.25 + 0.5 * i as f64,
-                        0.25 + 0.5 * j as f64,
-                        0.25 + 0.5 * k as f64,
-                    ));
+                    pts.push(DVec3::new(0.25 + 0.5 * i as f64, 0.25 + 0.5 * j as f64, 0.25 + 0.5 * k as f64));
                 }
             }
         }
@@ -149,11 +125,7 @@ mod tests {
         assert!((m.volume - 6.0).abs() < 1e-12);
         let expect = [6.0 * 13.0 / 12.0, 6.0 * 10.0 / 12.0, 6.0 * 5.0 / 12.0];
         for k in 0..3 {
-            assert!(
-                (m.inertia[k][k] - expect[k]).abs() < 1e-10,
-                "{:?}",
-                m.inertia
-            );
+            assert!((m.inertia[k][k] - expect[k]).abs() < 1e-10, "{:?}", m.inertia);
         }
     }
 }

@@ -24,10 +24,7 @@ pub struct Aabb {
 }
 
 impl Aabb {
-    pub const EMPTY: Aabb = Aabb {
-        min: DVec3::splat(f64::INFINITY),
-        max: DVec3::splat(f64::NEG_INFINITY),
-    };
+    pub const EMPTY: Aabb = Aabb { min: DVec3::splat(f64::INFINITY), max: DVec3::splat(f64::NEG_INFINITY) };
 
     pub fn of_points<'a>(points: impl IntoIterator<Item = &'a DVec3>) -> Aabb {
         let mut b = Aabb::EMPTY;
@@ -43,10 +40,7 @@ impl Aabb {
     }
 
     pub fn union(&self, o: &Aabb) -> Aabb {
-        Aabb {
-            min: self.min.min(o.min),
-            max: self.max.max(o.max),
-        }
+        Aabb { min: self.min.min(o.min), max: self.max.max(o.max) }
     }
 
     pub fn diagonal(&self) -> f64 {
@@ -63,11 +57,7 @@ impl Mesh {
     #[inline]
     pub fn corners(&self, t: usize) -> Triangle {
         let [a, b, c] = self.triangles[t];
-        [
-            self.vertices[a as usize],
-            self.vertices[b as usize],
-            self.vertices[c as usize],
-        ]
+        [self.vertices[a as usize], self.vertices[b as usize], self.vertices[c as usize]]
     }
 
     pub fn bounds(&self) -> Aabb {
@@ -102,9 +92,7 @@ pub struct RepairOptions {
 
 impl Default for RepairOptions {
     fn default() -> Self {
-        RepairOptions {
-            weld_tolerance: 1e-6,
-        }
+        RepairOptions { weld_tolerance: 1e-6 }
     }
 }
 
@@ -146,16 +134,8 @@ pub struct MeshReport {
 /// body consistently and outward (closed bodies nested in an odd number of others inward).
 pub fn repair(soup: &[Triangle], options: RepairOptions) -> (Mesh, MeshReport) {
     let bounds = Aabb::of_points(soup.iter().flatten());
-    let weld_distance = if soup.is_empty() {
-        0.0
-    } else {
-        options.weld_tolerance.max(0.0) * bounds.diagonal()
-    };
-    let mut report = MeshReport {
-        input_triangles: soup.len(),
-        weld_distance,
-        ..Default::default()
-    };
+    let weld_distance = if soup.is_empty() { 0.0 } else { options.weld_tolerance.max(0.0) * bounds.diagonal() };
+    let mut report = MeshReport { input_triangles: soup.len(), weld_distance, ..Default::default() };
 
     let (vertices, corner_ids) = weld(soup, weld_distance);
     let mut triangles = Vec::with_capacity(soup.len());
@@ -168,10 +148,7 @@ pub fn repair(soup: &[Triangle], options: RepairOptions) -> (Mesh, MeshReport) {
         triangles.push(ids);
     }
     let triangles = remove_duplicates(triangles, &mut report);
-    let mut mesh = Mesh {
-        vertices,
-        triangles,
-    };
+    let mut mesh = Mesh { vertices, triangles };
     report.zero_area_triangles = (0..mesh.triangles.len())
         .filter(|&t| {
             let [a, b, c] = mesh.corners(t);
@@ -202,13 +179,7 @@ fn weld(soup: &[Triangle], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
         return (vertices, ids);
     }
     let inv = 1.0 / distance;
-    let cell = |p: DVec3| -> [i64; 3] {
-        [
-            (p.x * inv).floor() as i64,
-            (p.y * inv).floor() as i64,
-            (p.z * inv).floor() as i64,
-        ]
-    };
+    let cell = |p: DVec3| -> [i64; 3] { [(p.x * inv).floor() as i64, (p.y * inv).floor() as i64, (p.z * inv).floor() as i64] };
     let mut grid: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
     let d2 = distance * distance;
     for p in soup.iter().flatten() {
@@ -222,9 +193,7 @@ fn weld(soup: &[Triangle], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
                         continue;
                     };
                     for &v in list {
-                        if vertices[v as usize].distance_squared(*p) <= d2
-                            && found.map_or(true, |f| v < f)
-                        {
+                        if vertices[v as usize].distance_squared(*p) <= d2 && found.map_or(true, |f| v < f) {
                             found = Some(v);
                         }
                     }
@@ -287,11 +256,7 @@ fn remove_duplicates(triangles: Vec<[u32; 3]>, report: &mut MeshReport) -> Vec<[
         }
         i = j;
     }
-    triangles
-        .into_iter()
-        .zip(keep)
-        .filter_map(|(t, k)| k.then_some(t))
-        .collect()
+    triangles.into_iter().zip(keep).filter_map(|(t, k)| k.then_some(t)).collect()
 }
 
 /// Edge table: for each undirected edge, the triangles that use it and in which direction.
@@ -415,17 +380,8 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
     }
 
     // Closed bodies nested inside an odd number of other closed bodies are cavities.
-    let boxes: Vec<Aabb> = bodies
-        .iter()
-        .map(|m| {
-            Aabb::of_points(
-                m.iter()
-                    .flat_map(|&t| mesh.corners(t as usize))
-                    .collect::<Vec<_>>()
-                    .iter(),
-            )
-        })
-        .collect();
+    let boxes: Vec<Aabb> =
+        bodies.iter().map(|m| Aabb::of_points(m.iter().flat_map(|&t| mesh.corners(t as usize)).collect::<Vec<_>>().iter())).collect();
     let closed_ids: Vec<usize> = (0..bodies.len()).filter(|&b| closed[b]).collect();
     if closed_ids.len() > 1 {
         let mut sub_meshes: HashMap<usize, (Mesh, Bvh)> = HashMap::new();
@@ -438,10 +394,7 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
                 let (sub, bvh) = sub_meshes.entry(b).or_insert_with(|| {
                     let sub = Mesh {
                         vertices: mesh.vertices.clone(),
-                        triangles: bodies[b]
-                            .iter()
-                            .map(|&t| mesh.triangles[t as usize])
-                            .collect(),
+                        triangles: bodies[b].iter().map(|&t| mesh.triangles[t as usize]).collect(),
                     };
                     let bvh = Bvh::new(&sub);
                     (sub, bvh)
@@ -468,10 +421,7 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
             }
         }
     }
-    report.watertight = report.open_edges == 0
-        && report.non_manifold_edges == 0
-        && report.non_orientable_bodies == 0
-        && n > 0;
+    report.watertight = report.open_edges == 0 && report.non_manifold_edges == 0 && report.non_orientable_bodies == 0 && n > 0;
 }
 
 /// Signed volume of a set of triangles (about the centre of their corners, for precision).
@@ -496,37 +446,16 @@ mod tests {
     use super::*;
 
     pub(crate) fn cube_soup(min: DVec3, size: f64) -> Vec<Triangle> {
-        let p = |i: u32| {
-            min + size * DVec3::new((i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64)
-        };
-        let quads = [
-            [0, 2, 3, 1],
-            [4, 5, 7, 6],
-            [0, 1, 5, 4],
-            [2, 6, 7, 3],
-            [0, 4, 6, 2],
-            [1, 3, 7, 5],
-        ];
-        quads
-            .iter()
-            .flat_map(|q| [[p(q[0]), p(q[1]), p(q[2])], [p(q[0]), p(q[2]), p(q[3])]])
-            .collect()
+        let p = |i: u32| min + size * DVec3::new((i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64);
+        let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+        quads.iter().flat_map(|q| [[p(q[0]), p(q[1]), p(q[2])], [p(q[0]), p(q[2]), p(q[3])]]).collect()
     }
 
     #[test]
     fn cube_is_watertight_and_outward() {
         let (m, r) = repair(&cube_soup(DVec3::ZERO, 1.0), RepairOptions::default());
         assert!(r.watertight);
-        assert_eq!(
-            (
-                r.bodies,
-                r.open_edges,
-                r.vertices,
-                r.flipped_triangles,
-                r.flipped_bodies
-            ),
-            (1, 0, 8, 0, 0)
-        );
+        assert_eq!((r.bodies, r.open_edges, r.vertices, r.flipped_triangles, r.flipped_bodies), (1, 0, 8, 0, 0));
         assert!((signed_volume(&m, &(0..12).collect::<Vec<_>>()) - 1.0).abs() < 1e-12);
     }
 

@@ -42,19 +42,11 @@ pub enum StlParseError {
     #[error("binary STL is {actual} bytes, too short for the 84-byte header, and not ASCII STL (it does not start with 'solid')")]
     TooShort { actual: usize },
     #[error("binary STL header promises {promised} triangles ({needed} bytes) but the file has only {actual} bytes")]
-    Truncated {
-        promised: u64,
-        needed: u64,
-        actual: usize,
-    },
+    Truncated { promised: u64, needed: u64, actual: usize },
     #[error("binary STL triangle {index}: coordinate is {value} (expected a finite number)")]
     NonFiniteBinary { index: usize, value: f32 },
     #[error("line {line}: expected {expected}, found '{found}'")]
-    Syntax {
-        line: usize,
-        expected: &'static str,
-        found: String,
-    },
+    Syntax { line: usize, expected: &'static str, found: String },
     #[error("line {line}: '{text}' is not a number (expected a vertex coordinate)")]
     BadNumber { line: usize, text: String },
     #[error("line {line}: coordinate '{text}' is not finite (expected a finite number)")]
@@ -82,9 +74,7 @@ pub fn parse_stl(bytes: &[u8]) -> Result<Stl, StlParseError> {
         return parse_ascii(bytes);
     }
     if bytes.len() < 84 {
-        return Err(StlParseError::TooShort {
-            actual: bytes.len(),
-        });
+        return Err(StlParseError::TooShort { actual: bytes.len() });
     }
     parse_binary(bytes)
 }
@@ -92,41 +82,27 @@ pub fn parse_stl(bytes: &[u8]) -> Result<Stl, StlParseError> {
 /// An ASCII STL starts with `solid` (after optional white space) and has no NUL or other control
 /// bytes in its first kilobyte.
 fn looks_like_ascii(bytes: &[u8]) -> bool {
-    let start = bytes
-        .iter()
-        .position(|b| !b.is_ascii_whitespace())
-        .unwrap_or(bytes.len());
+    let start = bytes.iter().position(|b| !b.is_ascii_whitespace()).unwrap_or(bytes.len());
     let rest = &bytes[start..];
     if rest.len() < 5 || !rest[..5].eq_ignore_ascii_case(b"solid") {
         return false;
     }
     let head = &bytes[..bytes.len().min(1024)];
-    head.iter()
-        .all(|&b| b == b'\t' || b == b'\n' || b == b'\r' || b == 0x0c || (0x20..0x7f).contains(&b))
+    head.iter().all(|&b| b == b'\t' || b == b'\n' || b == b'\r' || b == 0x0c || (0x20..0x7f).contains(&b))
 }
 
 fn parse_binary(bytes: &[u8]) -> Result<Stl, StlParseError> {
     let promised = u32::from_le_bytes([bytes[80], bytes[81], bytes[82], bytes[83]]) as u64;
     let needed = 84 + 50 * promised;
     if needed > bytes.len() as u64 {
-        return Err(StlParseError::Truncated {
-            promised,
-            needed,
-            actual: bytes.len(),
-        });
+        return Err(StlParseError::Truncated { promised, needed, actual: bytes.len() });
     }
     let mut warnings = Vec::new();
     if needed < bytes.len() as u64 {
-        warnings.push(format!(
-            "{} bytes after the {} triangles the header promises were ignored",
-            bytes.len() as u64 - needed,
-            promised
-        ));
+        warnings.push(format!("{} bytes after the {} triangles the header promises were ignored", bytes.len() as u64 - needed, promised));
     }
     let header_end = bytes[..80].iter().position(|&b| b == 0).unwrap_or(80);
-    let name = String::from_utf8_lossy(&bytes[..header_end])
-        .trim()
-        .to_string();
+    let name = String::from_utf8_lossy(&bytes[..header_end]).trim().to_string();
     // `promised` is bounded by the file size here, so this allocation is what the file holds.
     let mut triangles = Vec::with_capacity(promised as usize);
     for index in 0..promised as usize {
@@ -149,12 +125,7 @@ fn parse_binary(bytes: &[u8]) -> Result<Stl, StlParseError> {
     if triangles.is_empty() {
         return Err(StlParseError::NoTriangles);
     }
-    Ok(Stl {
-        format: StlFormat::Binary,
-        triangles,
-        solid_names: vec![name],
-        warnings,
-    })
+    Ok(Stl { format: StlFormat::Binary, triangles, solid_names: vec![name], warnings })
 }
 
 /// Whitespace-separated words with their line numbers, and the rest of a line on demand
@@ -227,11 +198,7 @@ fn expect_word(
 ) -> Result<usize, StlParseError> {
     match words.next_word() {
         Some((w, line)) if w.eq_ignore_ascii_case(keyword.as_bytes()) => Ok(line),
-        Some((w, line)) => Err(StlParseError::Syntax {
-            line,
-            expected,
-            found: shown(w),
-        }),
+        Some((w, line)) => Err(StlParseError::Syntax { line, expected, found: shown(w) }),
         None => Err(eof(words, facet_line, expected)),
     }
 }
@@ -239,38 +206,22 @@ fn expect_word(
 fn eof(words: &Words, facet_line: Option<usize>, expected: &'static str) -> StlParseError {
     match facet_line {
         Some(line) => StlParseError::UnexpectedEof { line },
-        None => StlParseError::Syntax {
-            line: words.line,
-            expected,
-            found: "end of file".into(),
-        },
+        None => StlParseError::Syntax { line: words.line, expected, found: "end of file".into() },
     }
 }
 
 fn parse_number(words: &mut Words, facet_line: usize) -> Result<f64, StlParseError> {
-    let (w, line) = words
-        .next_word()
-        .ok_or(StlParseError::UnexpectedEof { line: facet_line })?;
+    let (w, line) = words.next_word().ok_or(StlParseError::UnexpectedEof { line: facet_line })?;
     let text = std::str::from_utf8(w).map_err(|_| StlParseError::NotText { line })?;
-    let value: f64 = text.parse().map_err(|_| StlParseError::BadNumber {
-        line,
-        text: shown(w),
-    })?;
+    let value: f64 = text.parse().map_err(|_| StlParseError::BadNumber { line, text: shown(w) })?;
     if !value.is_finite() {
-        return Err(StlParseError::NonFiniteAscii {
-            line,
-            text: shown(w),
-        });
+        return Err(StlParseError::NonFiniteAscii { line, text: shown(w) });
     }
     Ok(value)
 }
 
 fn parse_ascii(bytes: &[u8]) -> Result<Stl, StlParseError> {
-    let mut words = Words {
-        text: bytes,
-        pos: 0,
-        line: 1,
-    };
+    let mut words = Words { text: bytes, pos: 0, line: 1 };
     let mut triangles = Vec::new();
     let mut solid_names = Vec::new();
     let mut warnings = Vec::new();
@@ -281,21 +232,14 @@ fn parse_ascii(bytes: &[u8]) -> Result<Stl, StlParseError> {
             break;
         };
         if !w.eq_ignore_ascii_case(b"solid") {
-            return Err(StlParseError::Syntax {
-                line,
-                expected: "'solid'",
-                found: shown(w),
-            });
+            return Err(StlParseError::Syntax { line, expected: "'solid'", found: shown(w) });
         }
         let name = words.rest_of_line();
         solid_names.push(String::from_utf8_lossy(name).into_owned());
         // Inside a solid: facets until `endsolid`.
         loop {
             let Some((w, line)) = words.next_word() else {
-                warnings.push(format!(
-                    "solid '{}' has no 'endsolid' before the end of the file",
-                    solid_names.last().unwrap()
-                ));
+                warnings.push(format!("solid '{}' has no 'endsolid' before the end of the file", solid_names.last().unwrap()));
                 break;
             };
             if w.eq_ignore_ascii_case(b"endsolid") {
@@ -305,43 +249,24 @@ fn parse_ascii(bytes: &[u8]) -> Result<Stl, StlParseError> {
                 break;
             }
             if !w.eq_ignore_ascii_case(b"facet") {
-                return Err(StlParseError::Syntax {
-                    line,
-                    expected: "'facet' or 'endsolid'",
-                    found: shown(w),
-                });
+                return Err(StlParseError::Syntax { line, expected: "'facet' or 'endsolid'", found: shown(w) });
             }
             let facet_line = line;
             // `normal nx ny nz`: the stored normal is not trusted (orientation is rebuilt), but it
             // must be there and be numbers.
-            expect_word(
-                &mut words,
-                "normal",
-                "'normal' after 'facet'",
-                Some(facet_line),
-            )?;
+            expect_word(&mut words, "normal", "'normal' after 'facet'", Some(facet_line))?;
             for _ in 0..3 {
-                let (w, line) = words
-                    .next_word()
-                    .ok_or(StlParseError::UnexpectedEof { line: facet_line })?;
-                let ok = std::str::from_utf8(w)
-                    .ok()
-                    .and_then(|t| t.parse::<f64>().ok())
-                    .is_some();
+                let (w, line) = words.next_word().ok_or(StlParseError::UnexpectedEof { line: facet_line })?;
+                let ok = std::str::from_utf8(w).ok().and_then(|t| t.parse::<f64>().ok()).is_some();
                 if !ok {
-                    return Err(StlParseError::BadNumber {
-                        line,
-                        text: shown(w),
-                    });
+                    return Err(StlParseError::BadNumber { line, text: shown(w) });
                 }
             }
             expect_word(&mut words, "outer", "'outer loop'", Some(facet_line))?;
             expect_word(&mut words, "loop", "'loop' after 'outer'", Some(facet_line))?;
             polygon.clear();
             loop {
-                let (w, line) = words
-                    .next_word()
-                    .ok_or(StlParseError::UnexpectedEof { line: facet_line })?;
+                let (w, line) = words.next_word().ok_or(StlParseError::UnexpectedEof { line: facet_line })?;
                 if w.eq_ignore_ascii_case(b"vertex") {
                     let x = parse_number(&mut words, facet_line)?;
                     let y = parse_number(&mut words, facet_line)?;
@@ -349,18 +274,11 @@ fn parse_ascii(bytes: &[u8]) -> Result<Stl, StlParseError> {
                     polygon.push(DVec3::new(x, y, z));
                 } else if w.eq_ignore_ascii_case(b"endloop") {
                     if polygon.len() < 3 {
-                        return Err(StlParseError::TooFewVertices {
-                            line,
-                            count: polygon.len(),
-                        });
+                        return Err(StlParseError::TooFewVertices { line, count: polygon.len() });
                     }
                     break;
                 } else {
-                    return Err(StlParseError::Syntax {
-                        line,
-                        expected: "'vertex' or 'endloop'",
-                        found: shown(w),
-                    });
+                    return Err(StlParseError::Syntax { line, expected: "'vertex' or 'endloop'", found: shown(w) });
                 }
             }
             expect_word(&mut words, "endfacet", "'endfacet'", Some(facet_line))?;
@@ -373,12 +291,7 @@ fn parse_ascii(bytes: &[u8]) -> Result<Stl, StlParseError> {
     if triangles.is_empty() {
         return Err(StlParseError::NoTriangles);
     }
-    Ok(Stl {
-        format: StlFormat::Ascii,
-        triangles,
-        solid_names,
-        warnings,
-    })
+    Ok(Stl { format: StlFormat::Ascii, triangles, solid_names, warnings })
 }
 
 /// Encodes triangles as binary STL (normals from the corner order).
@@ -410,11 +323,7 @@ pub fn to_ascii_stl(triangles: &[Triangle], name: &str) -> String {
     let _ = writeln!(s, "solid {name}");
     for t in triangles {
         let n = unit_normal(t);
-        let _ = writeln!(
-            s,
-            "  facet normal {:e} {:e} {:e}\n    outer loop",
-            n.x, n.y, n.z
-        );
+        let _ = writeln!(s, "  facet normal {:e} {:e} {:e}\n    outer loop", n.x, n.y, n.z);
         for v in t {
             let _ = writeln!(s, "      vertex {:e} {:e} {:e}", v.x, v.y, v.z);
         }
@@ -433,10 +342,7 @@ mod tests {
     use super::*;
 
     fn tri() -> Vec<Triangle> {
-        vec![
-            [DVec3::ZERO, DVec3::X, DVec3::Y],
-            [DVec3::ZERO, DVec3::Z, DVec3::X],
-        ]
+        vec![[DVec3::ZERO, DVec3::X, DVec3::Y], [DVec3::ZERO, DVec3::Z, DVec3::X]]
     }
 
     #[test]
@@ -482,45 +388,17 @@ mod tests {
         assert_eq!(parse_stl(b""), Err(StlParseError::Empty));
         let mut b = vec![0u8; 84];
         b[80..84].copy_from_slice(&u32::MAX.to_le_bytes());
-        assert!(matches!(
-            parse_stl(&b),
-            Err(StlParseError::Truncated {
-                promised: 4294967295,
-                ..
-            })
-        ));
+        assert!(matches!(parse_stl(&b), Err(StlParseError::Truncated { promised: 4294967295, .. })));
         assert_eq!(parse_stl(&[0u8; 84]), Err(StlParseError::NoTriangles));
         let nan = to_ascii_stl(&tri(), "n").replacen("vertex 0e0", "vertex nan", 1);
-        assert!(
-            matches!(
-                parse_stl(nan.as_bytes()),
-                Err(StlParseError::NonFiniteAscii { line: 4, .. })
-            ),
-            "{:?}",
-            parse_stl(nan.as_bytes())
-        );
+        assert!(matches!(parse_stl(nan.as_bytes()), Err(StlParseError::NonFiniteAscii { line: 4, .. })), "{:?}", parse_stl(nan.as_bytes()));
         let bad = "solid x\nfacet normal 0 0 1\nouter loop\nvertex 1 2 banana\n";
-        assert_eq!(
-            parse_stl(bad.as_bytes()),
-            Err(StlParseError::BadNumber {
-                line: 4,
-                text: "banana".into()
-            })
-        );
+        assert_eq!(parse_stl(bad.as_bytes()), Err(StlParseError::BadNumber { line: 4, text: "banana".into() }));
         let cut = "solid x\nfacet normal 0 0 1\nouter loop\nvertex 1 2 3\n";
-        assert_eq!(
-            parse_stl(cut.as_bytes()),
-            Err(StlParseError::UnexpectedEof { line: 2 })
-        );
-        assert!(matches!(
-            parse_stl(b"hello world"),
-            Err(StlParseError::TooShort { .. })
-        ));
+        assert_eq!(parse_stl(cut.as_bytes()), Err(StlParseError::UnexpectedEof { line: 2 }));
+        assert!(matches!(parse_stl(b"hello world"), Err(StlParseError::TooShort { .. })));
         let mut bin = to_binary_stl(&tri(), "x");
         bin[84 + 12..84 + 16].copy_from_slice(&f32::INFINITY.to_le_bytes());
-        assert!(matches!(
-            parse_stl(&bin),
-            Err(StlParseError::NonFiniteBinary { index: 0, .. })
-        ));
+        assert!(matches!(parse_stl(&bin), Err(StlParseError::NonFiniteBinary { index: 0, .. })));
     }
 }

@@ -32,13 +32,7 @@ pub struct TetrapodParameters {
 
 impl Default for TetrapodParameters {
     fn default() -> Self {
-        TetrapodParameters {
-            leg_length: 0.060,
-            base_radius: 0.020,
-            tip_radius: 0.012,
-            rounding: 0.004,
-            resolution: 0.001,
-        }
+        TetrapodParameters { leg_length: 0.060, base_radius: 0.020, tip_radius: 0.012, rounding: 0.004, resolution: 0.001 }
     }
 }
 
@@ -75,24 +69,15 @@ impl TetrapodParameters {
                 return Err(TetrapodError::NotPositive { field, value });
             }
         }
-        if self.rounding >= self.tip_radius
-            || self.rounding >= self.base_radius
-            || self.rounding >= 0.5 * self.leg_length
-        {
-            return Err(TetrapodError::RoundingTooLarge {
-                rounding: self.rounding,
-                tip_radius: self.tip_radius,
-            });
+        if self.rounding >= self.tip_radius || self.rounding >= self.base_radius || self.rounding >= 0.5 * self.leg_length {
+            return Err(TetrapodError::RoundingTooLarge { rounding: self.rounding, tip_radius: self.tip_radius });
         }
         Ok(())
     }
 
     /// Signed distance-like function: negative inside the block, zero on its surface.
     pub fn implicit(&self, p: DVec3) -> f64 {
-        leg_axes()
-            .iter()
-            .map(|&axis| self.leg(p, axis))
-            .fold(f64::INFINITY, f64::min)
+        leg_axes().iter().map(|&axis| self.leg(p, axis)).fold(f64::INFINITY, f64::min)
     }
 
     /// Signed distance to one leg: a frustum shrunk by `rounding` (shortened at the tip, radii
@@ -116,9 +101,7 @@ fn frustum_section_distance(a: f64, r: f64, h: f64, r0: f64, r1: f64) -> f64 {
         let t = (((a - p.0) * dx + (r - p.1) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
         ((a - p.0 - t * dx).powi(2) + (r - p.1 - t * dy).powi(2)).sqrt()
     };
-    let d = seg((0.0, 0.0), (0.0, r0))
-        .min(seg((0.0, r0), (h, r1)))
-        .min(seg((h, 0.0), (h, r1)));
+    let d = seg((0.0, 0.0), (0.0, r0)).min(seg((0.0, r0), (h, r1))).min(seg((h, 0.0), (h, r1)));
     let inside = a >= 0.0 && a <= h && r <= r0 + (r1 - r0) * a / h;
     if inside {
         -d
@@ -137,36 +120,17 @@ pub fn tetrapod_mesh(params: &TetrapodParameters) -> Result<Mesh, TetrapodError>
     let n = ((hi - lo) / h).ceil() + DVec3::ONE;
     let cells = n.x * n.y * n.z;
     if cells > 1e8 {
-        return Err(TetrapodError::TooFine {
-            resolution: h,
-            cells,
-        });
+        return Err(TetrapodError::TooFine { resolution: h, cells });
     }
-    Ok(marching_tetrahedra(
-        |p| params.implicit(p),
-        lo,
-        h,
-        [n.x as usize, n.y as usize, n.z as usize],
-    ))
+    Ok(marching_tetrahedra(|p| params.implicit(p), lo, h, [n.x as usize, n.y as usize, n.z as usize]))
 }
 
 /// Extracts the zero set of `f` (negative inside) on the grid of `dims` cells of edge `h` from
 /// `lo`, by marching tetrahedra on the six-tetrahedron Kuhn split of each cube.
-pub fn marching_tetrahedra(
-    f: impl Fn(DVec3) -> f64 + Sync,
-    lo: DVec3,
-    h: f64,
-    dims: [usize; 3],
-) -> Mesh {
+pub fn marching_tetrahedra(f: impl Fn(DVec3) -> f64 + Sync, lo: DVec3, h: f64, dims: [usize; 3]) -> Mesh {
     let (nx, ny, nz) = (dims[0] + 1, dims[1] + 1, dims[2] + 1);
     let id = |i: usize, j: usize, k: usize| (k * ny + j) * nx + i;
-    let pos = |v: usize| {
-        lo + h * DVec3::new(
-            (v % nx) as f64,
-            ((v / nx) % ny) as f64,
-            (v / (nx * ny)) as f64,
-        )
-    };
+    let pos = |v: usize| lo + h * DVec3::new((v % nx) as f64, ((v / nx) % ny) as f64, (v / (nx * ny)) as f64);
     // Values at grid nodes; an exact zero counts as outside so every crossing is strict.
     let values: Vec<f64> = (0..nx * ny * nz)
         .into_par_iter()
@@ -182,23 +146,10 @@ pub fn marching_tetrahedra(
     // Kuhn tetrahedra: corner bits (x = 1, y = 2, z = 4), paths 0 -> 7 along each axis order,
     // listed with positive orientation.
     let mut tets = Vec::new();
-    for perm in [
-        [0, 1, 2],
-        [0, 2, 1],
-        [1, 0, 2],
-        [1, 2, 0],
-        [2, 0, 1],
-        [2, 1, 0],
-    ] {
+    for perm in [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]] {
         let b = perm.map(|a| 1usize << a);
         let mut t = [0usize, b[0], b[0] | b[1], 7];
-        let c = |bits: usize| {
-            DVec3::new(
-                (bits & 1) as f64,
-                ((bits >> 1) & 1) as f64,
-                ((bits >> 2) & 1) as f64,
-            )
-        };
+        let c = |bits: usize| DVec3::new((bits & 1) as f64, ((bits >> 1) & 1) as f64, ((bits >> 2) & 1) as f64);
         let det = (c(t[1]) - c(t[0])).dot((c(t[2]) - c(t[0])).cross(c(t[3]) - c(t[0])));
         if det < 0.0 {
             t.swap(1, 2);
@@ -212,9 +163,7 @@ pub fn marching_tetrahedra(
             let mut out = Vec::new();
             for j in 0..dims[1] {
                 for i in 0..dims[0] {
-                    let corner = |bits: usize| {
-                        id(i + (bits & 1), j + ((bits >> 1) & 1), k + ((bits >> 2) & 1))
-                    };
+                    let corner = |bits: usize| id(i + (bits & 1), j + ((bits >> 1) & 1), k + ((bits >> 2) & 1));
                     for t in &tets {
                         let v = t.map(corner);
                         let inside: Vec<usize> = (0..4).filter(|&q| values[v[q]] < 0.0).collect();
@@ -242,10 +191,7 @@ pub fn marching_tetrahedra(
         }
         triangles.push(ids);
     }
-    Mesh {
-        vertices,
-        triangles,
-    }
+    Mesh { vertices, triangles }
 }
 
 /// Triangles of one positively oriented tetrahedron `v` whose corners `inside` are inside,
@@ -314,18 +260,9 @@ mod tests {
     fn marching_tetrahedra_sphere_is_watertight_outward_and_accurate() {
         let r = 0.7;
         let mesh = marching_tetrahedra(|p| p.length() - r, DVec3::splat(-1.0), 0.05, [40, 40, 40]);
-        let (mesh, report) = repair(
-            &mesh.triangle_soup(),
-            RepairOptions {
-                weld_tolerance: 0.0,
-            },
-        );
+        let (mesh, report) = repair(&mesh.triangle_soup(), RepairOptions { weld_tolerance: 0.0 });
         assert!(report.watertight, "{report:?}");
-        assert_eq!(
-            report.flipped_triangles + report.flipped_bodies,
-            0,
-            "{report:?}"
-        );
+        assert_eq!(report.flipped_triangles + report.flipped_bodies, 0, "{report:?}");
         let v = mesh_mass_properties(&mesh).volume;
         let exact = 4.0 / 3.0 * std::f64::consts::PI * r * r * r;
         assert!((v - exact).abs() / exact < 0.01, "{v} vs {exact}");
@@ -333,17 +270,9 @@ mod tests {
 
     #[test]
     fn tetrapod_volume_is_between_the_studys_voxel_volumes() {
-        let p = TetrapodParameters {
-            resolution: 0.002,
-            ..Default::default()
-        };
+        let p = TetrapodParameters { resolution: 0.002, ..Default::default() };
         let mesh = tetrapod_mesh(&p).unwrap();
-        let (mesh, report) = repair(
-            &mesh.triangle_soup(),
-            RepairOptions {
-                weld_tolerance: 0.0,
-            },
-        );
+        let (mesh, report) = repair(&mesh.triangle_soup(), RepairOptions { weld_tolerance: 0.0 });
         assert!(report.watertight && report.bodies == 1, "{report:?}");
         let v = mesh_mass_properties(&mesh).volume;
         assert!(v > 1.2e-4 && v < 1.9e-4, "{v}");

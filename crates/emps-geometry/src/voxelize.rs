@@ -69,10 +69,7 @@ impl Lattice {
         let o = self.offset();
         let lo = ((bounds.min - self.origin) / self.spacing - DVec3::splat(o)).ceil();
         let hi = ((bounds.max - self.origin) / self.spacing - DVec3::splat(o)).floor();
-        (
-            [lo.x as i64, lo.y as i64, lo.z as i64],
-            [hi.x as i64, hi.y as i64, hi.z as i64],
-        )
+        ([lo.x as i64, lo.y as i64, lo.z as i64], [hi.x as i64, hi.y as i64, hi.z as i64])
     }
 }
 
@@ -117,13 +114,7 @@ pub enum VoxelizeError {
     #[error("the mesh has non-finite coordinates")]
     NonFiniteMesh,
     #[error("the grid would have {cells:.3e} cells ({nx:.0} x {ny:.0} x {nz:.0}), more than the {limit} this machine can hold; use a larger spacing")]
-    TooManyCells {
-        cells: f64,
-        nx: f64,
-        ny: f64,
-        nz: f64,
-        limit: u64,
-    },
+    TooManyCells { cells: f64, nx: f64, ny: f64, nz: f64, limit: u64 },
 }
 
 /// The particles of a voxelised solid.
@@ -142,10 +133,7 @@ pub struct Voxels {
 impl Voxels {
     /// Particle positions (sample points of the inside cells).
     pub fn positions(&self) -> Vec<DVec3> {
-        self.indices
-            .iter()
-            .map(|&i| self.lattice.point(i))
-            .collect()
+        self.indices.iter().map(|&i| self.lattice.point(i)).collect()
     }
 
     /// Volume of the particles: count times spacing cubed.
@@ -155,11 +143,7 @@ impl Voxels {
 }
 
 /// Voxelises `mesh`. `watertight` (from the repair report) lets `Auto` take the scanline path.
-pub fn voxelize(
-    mesh: &Mesh,
-    watertight: bool,
-    options: &VoxelizeOptions,
-) -> Result<Voxels, VoxelizeError> {
+pub fn voxelize(mesh: &Mesh, watertight: bool, options: &VoxelizeOptions) -> Result<Voxels, VoxelizeError> {
     let l0 = options.spacing;
     if !(l0.is_finite() && l0 > 0.0) {
         return Err(VoxelizeError::BadSpacing(l0));
@@ -175,11 +159,7 @@ pub fn voxelize(
     if !origin.is_finite() {
         return Err(VoxelizeError::BadOrigin(origin));
     }
-    let lattice = Lattice {
-        spacing: l0,
-        origin,
-        placement: options.placement,
-    };
+    let lattice = Lattice { spacing: l0, origin, placement: options.placement };
     // Size check in floating point first, so absurd spacings cannot overflow an integer.
     let o = lattice.offset();
     let lo_f = ((bounds.min - origin) / l0 - DVec3::splat(o)).ceil();
@@ -187,13 +167,7 @@ pub fn voxelize(
     let dims_f = (hi_f - lo_f + DVec3::ONE).max(DVec3::ZERO);
     let cells = dims_f.x * dims_f.y * dims_f.z;
     if !cells.is_finite() || cells > options.max_cells as f64 || dims_f.max_element() > 1e9 {
-        return Err(VoxelizeError::TooManyCells {
-            cells,
-            nx: dims_f.x,
-            ny: dims_f.y,
-            nz: dims_f.z,
-            limit: options.max_cells,
-        });
+        return Err(VoxelizeError::TooManyCells { cells, nx: dims_f.x, ny: dims_f.y, nz: dims_f.z, limit: options.max_cells });
     }
     let (grid_min, _) = lattice.index_range(&bounds);
     let grid_dims = [dims_f.x as usize, dims_f.y as usize, dims_f.z as usize];
@@ -206,43 +180,20 @@ pub fn voxelize(
         Vec::new()
     } else {
         match method {
-            InsideMethod::Winding => {
-                winding_cells(mesh, &lattice, grid_min, grid_dims, options.beta)
-            }
-            _ => scanline_cells(
-                mesh,
-                &lattice,
-                grid_min,
-                grid_dims,
-                method == InsideMethod::Parity,
-            ),
+            InsideMethod::Winding => winding_cells(mesh, &lattice, grid_min, grid_dims, options.beta),
+            _ => scanline_cells(mesh, &lattice, grid_min, grid_dims, method == InsideMethod::Parity),
         }
     };
-    Ok(Voxels {
-        lattice,
-        method,
-        grid_min,
-        grid_dims,
-        indices,
-    })
+    Ok(Voxels { lattice, method, grid_min, grid_dims, indices })
 }
 
-fn winding_cells(
-    mesh: &Mesh,
-    lattice: &Lattice,
-    grid_min: [i64; 3],
-    dims: [usize; 3],
-    beta: f64,
-) -> Vec<[i64; 3]> {
+fn winding_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usize; 3], beta: f64) -> Vec<[i64; 3]> {
     let bvh = Bvh::new(mesh);
     let rows = dims[1] * dims[2];
     let per_row: Vec<Vec<[i64; 3]>> = (0..rows)
         .into_par_iter()
         .map(|r| {
-            let (j, k) = (
-                (r % dims[1]) as i64 + grid_min[1],
-                (r / dims[1]) as i64 + grid_min[2],
-            );
+            let (j, k) = ((r % dims[1]) as i64 + grid_min[1], (r / dims[1]) as i64 + grid_min[2]);
             (0..dims[0] as i64)
                 .map(|i| [i + grid_min[0], j, k])
                 .filter(|&idx| bvh.winding_number(mesh, lattice.point(idx), beta).abs() > 0.5)
@@ -292,13 +243,7 @@ fn edge_sign(p: (f64, f64), q: (f64, f64), s: (f64, f64)) -> i8 {
     }
 }
 
-fn scanline_cells(
-    mesh: &Mesh,
-    lattice: &Lattice,
-    grid_min: [i64; 3],
-    dims: [usize; 3],
-    parity: bool,
-) -> Vec<[i64; 3]> {
+fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usize; 3], parity: bool) -> Vec<[i64; 3]> {
     let l0 = lattice.spacing;
     let p0 = lattice.point(grid_min);
     let (ny, nz) = (dims[1] as i64, dims[2] as i64);
@@ -335,16 +280,8 @@ fn scanline_cells(
                         if e0 != e1 || e1 != e2 {
                             continue;
                         }
-                        let x = if n.x != 0.0 {
-                            a.x - (n.y * (y - a.y) + n.z * (z - a.z)) / n.x
-                        } else {
-                            a.x
-                        };
-                        out.push(Crossing {
-                            row: (k * ny + j) as u64,
-                            x: x.clamp(xmin, xmax),
-                            weight: -e0,
-                        });
+                        let x = if n.x != 0.0 { a.x - (n.y * (y - a.y) + n.z * (z - a.z)) / n.x } else { a.x };
+                        out.push(Crossing { row: (k * ny + j) as u64, x: x.clamp(xmin, xmax), weight: -e0 });
                     }
                 }
             }

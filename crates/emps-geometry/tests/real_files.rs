@@ -15,12 +15,7 @@ fn table(dir: &std::path::Path) -> Vec<(String, usize, bool, f64)> {
             if cols.len() < 11 || !(cols[1].ends_with(".stl") || cols[1].ends_with(".STL")) {
                 return None;
             }
-            Some((
-                cols[1].to_string(),
-                cols[4].parse().ok()?,
-                cols[8] == "True" && cols[9] == "True",
-                cols[10].parse().ok()?,
-            ))
+            Some((cols[1].to_string(), cols[4].parse().ok()?, cols[8] == "True" && cols[9] == "True", cols[10].parse().ok()?))
         })
         .collect()
 }
@@ -29,11 +24,7 @@ fn table(dir: &std::path::Path) -> Vec<(String, usize, bool, f64)> {
 fn every_file_reads_and_watertight_volumes_match_the_reference() {
     let Some(dir) = shared_stl() else { return };
     let rows = table(&dir);
-    assert!(
-        rows.len() > 30,
-        "SOURCES.md table not found ({} rows)",
-        rows.len()
-    );
+    assert!(rows.len() > 30, "SOURCES.md table not found ({} rows)", rows.len());
     let mut checked = 0;
     for (name, triangles, watertight, volume) in rows {
         let bytes = std::fs::read(dir.join(&name)).unwrap();
@@ -46,8 +37,7 @@ fn every_file_reads_and_watertight_volumes_match_the_reference() {
         assert!(report.watertight, "{name}: {report:?}");
         let v = mesh_mass_properties(&mesh).volume;
         assert!(
-            (v - volume).abs()
-                <= 1e-5 * volume.abs() + 1e-3 * 10f64.powf(volume.abs().log10().floor() - 2.0),
+            (v - volume).abs() <= 1e-5 * volume.abs() + 1e-3 * 10f64.powf(volume.abs().log10().floor() - 2.0),
             "{name}: volume {v} vs {volume}"
         );
         checked += 1;
@@ -65,17 +55,10 @@ fn stated_counts(dir: &std::path::Path) -> Vec<(String, f64, usize)> {
     // Digit groups are separated by spaces ("8 963"): join them first.
     let mut words: Vec<String> = Vec::new();
     for w in para.split_whitespace() {
-        let group = w.len() >= 3
-            && w[..3].chars().all(|c| c.is_ascii_digit())
-            && !w[3..].starts_with(|c: char| c.is_ascii_digit() || c == '.');
+        let group =
+            w.len() >= 3 && w[..3].chars().all(|c| c.is_ascii_digit()) && !w[3..].starts_with(|c: char| c.is_ascii_digit() || c == '.');
         match words.last_mut() {
-            Some(prev)
-                if group
-                    && (1..=3).contains(&prev.len())
-                    && prev.chars().all(|c| c.is_ascii_digit()) =>
-            {
-                prev.push_str(w)
-            }
+            Some(prev) if group && (1..=3).contains(&prev.len()) && prev.chars().all(|c| c.is_ascii_digit()) => prev.push_str(w),
             _ => words.push(w.to_string()),
         }
     }
@@ -89,11 +72,7 @@ fn stated_counts(dir: &std::path::Path) -> Vec<(String, f64, usize)> {
         }
         if file.contains("tetrapod") && i + 3 < words.len() && words[i + 1] == "at" {
             let count: String = words[i].chars().filter(|c| c.is_ascii_digit()).collect();
-            let (value, unit_at) = if words[i + 2] == "l0" {
-                (&words[i + 4], i + 5)
-            } else {
-                (&words[i + 2], i + 3)
-            };
+            let (value, unit_at) = if words[i + 2] == "l0" { (&words[i + 4], i + 5) } else { (&words[i + 2], i + 3) };
             if let (Ok(c), Ok(mm)) = (count.parse::<usize>(), value.parse::<f64>()) {
                 if words.get(unit_at).is_some_and(|u| u.starts_with("mm")) {
                     out.push((file.clone(), mm * 1e-3, c));
@@ -101,10 +80,7 @@ fn stated_counts(dir: &std::path::Path) -> Vec<(String, f64, usize)> {
             }
         }
         if file.contains("bunny") && words[i] == "units):" {
-            let count: String = words[i + 1]
-                .chars()
-                .filter(|c| c.is_ascii_digit())
-                .collect();
+            let count: String = words[i + 1].chars().filter(|c| c.is_ascii_digit()).collect();
             out.push((file.clone(), 0.005, count.parse().unwrap()));
         }
         i += 1;
@@ -124,15 +100,8 @@ fn cell_centre_counts_match_the_stated_counts() {
             let n = vox(&mesh, report.watertight, spacing, method).indices.len();
             // The reference decides by exact winding number; the fast far field may flip a cell
             // whose winding number is within a hair of 1/2 (bunny: one cell of 5 561).
-            let tolerance = if report.watertight {
-                0
-            } else {
-                1 + expected / 1000
-            };
-            assert!(
-                n.abs_diff(expected) <= tolerance,
-                "{file} at {spacing} ({method:?}): {n} vs {expected}"
-            );
+            let tolerance = if report.watertight { 0 } else { 1 + expected / 1000 };
+            assert!(n.abs_diff(expected) <= tolerance, "{file} at {spacing} ({method:?}): {n} vs {expected}");
         }
     }
 }
@@ -144,12 +113,7 @@ fn open_bunny_with_exact_winding_matches_exactly() {
     let v = voxelize(
         &mesh,
         false,
-        &VoxelizeOptions {
-            spacing: 0.005,
-            method: InsideMethod::Winding,
-            beta: f64::INFINITY,
-            ..Default::default()
-        },
+        &VoxelizeOptions { spacing: 0.005, method: InsideMethod::Winding, beta: f64::INFINITY, ..Default::default() },
     )
     .unwrap();
     assert_eq!(v.indices.len(), 5561);
@@ -168,24 +132,10 @@ fn scanline_and_winding_agree_on_watertight_files() {
         assert!(report.watertight);
         let s = vox(&mesh, true, spacing, InsideMethod::Scanline).indices;
         let w = vox(&mesh, true, spacing, InsideMethod::Winding).indices;
-        let diff = s
-            .iter()
-            .filter(|i| {
-                w.binary_search_by(|x| [x[2], x[1], x[0]].cmp(&[i[2], i[1], i[0]]))
-                    .is_err()
-            })
-            .count();
-        assert!(
-            diff <= s.len() / 1000,
-            "{file}: {} scanline vs {} winding, {diff} differ",
-            s.len(),
-            w.len()
-        );
+        let diff = s.iter().filter(|i| w.binary_search_by(|x| [x[2], x[1], x[0]].cmp(&[i[2], i[1], i[0]])).is_err()).count();
+        assert!(diff <= s.len() / 1000, "{file}: {} scanline vs {} winding, {diff} differ", s.len(), w.len());
         let mv = mesh_mass_properties(&mesh).volume;
         let pv = s.len() as f64 * spacing.powi(3);
-        assert!(
-            (pv - mv).abs() < 0.5 * surface_area(&mesh) * spacing,
-            "{file}: {pv} vs {mv}"
-        );
+        assert!((pv - mv).abs() < 0.5 * surface_area(&mesh) * spacing, "{file}: {pv} vs {mv}");
     }
 }

@@ -14,46 +14,20 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum IoError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: unknown output extension (expected .vtu, .csv or .ply)")]
     UnknownExtension { path: PathBuf },
     #[error("{path}: field '{name}' has {len} values for {points} points")]
-    FieldLength {
-        path: PathBuf,
-        name: String,
-        len: usize,
-        points: usize,
-    },
+    FieldLength { path: PathBuf, name: String, len: usize, points: usize },
 }
 
 /// Writes a file atomically: `write` fills a temporary file beside `path`, which is then synced
 /// and renamed to `path`. On error the temporary file is removed and `path` is untouched.
-pub fn write_atomic(
-    path: &Path,
-    write: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
-) -> Result<(), IoError> {
-    let err = |source| IoError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path.file_name().ok_or_else(|| {
-        err(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            "not a file name",
-        ))
-    })?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
+pub fn write_atomic(path: &Path, write: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>) -> Result<(), IoError> {
+    let err = |source| IoError::Io { path: path.to_path_buf(), source };
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().ok_or_else(|| err(std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file name")))?;
+    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
     let result = (|| {
         let file = File::create(&tmp)?;
         let mut w = BufWriter::with_capacity(1 << 20, file);
@@ -118,12 +92,7 @@ impl PointCloud<'_> {
     fn check(&self, path: &Path) -> Result<(), IoError> {
         for (name, f) in self.fields {
             if f.len() != self.points.len() {
-                return Err(IoError::FieldLength {
-                    path: path.into(),
-                    name: name.to_string(),
-                    len: f.len(),
-                    points: self.points.len(),
-                });
+                return Err(IoError::FieldLength { path: path.into(), name: name.to_string(), len: f.len(), points: self.points.len() });
             }
         }
         Ok(())
@@ -132,12 +101,7 @@ impl PointCloud<'_> {
 
 /// Writes `cloud` by the extension of `path`: `.vtu`, `.csv` or `.ply`.
 pub fn write_points(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
-    match path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(|e| e.to_ascii_lowercase())
-        .as_deref()
-    {
+    match path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref() {
         Some("vtu") => write_vtu(path, cloud),
         Some("csv") => write_csv(path, cloud),
         Some("ply") => write_ply(path, cloud),
@@ -160,40 +124,19 @@ pub fn write_vtu(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
         offset += 8 + data.len();
         blocks.push(data);
     };
-    xml.push_str("<?xml version=\"1.0\"?>\n<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\">\n");
+    xml.push_str(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\">\n",
+    );
     xml.push_str(&format!("  <UnstructuredGrid>\n    <Piece NumberOfPoints=\"{n}\" NumberOfCells=\"{n}\">\n      <PointData>\n"));
     for (name, f) in cloud.fields {
         let (ty, comps) = f.vtk_type();
         array(&mut xml, name, ty, comps, f.bytes());
     }
     xml.push_str("      </PointData>\n      <Points>\n");
-    array(
-        &mut xml,
-        "Points",
-        "Float64",
-        3,
-        cloud
-            .points
-            .iter()
-            .flatten()
-            .flat_map(|x| x.to_le_bytes())
-            .collect(),
-    );
+    array(&mut xml, "Points", "Float64", 3, cloud.points.iter().flatten().flat_map(|x| x.to_le_bytes()).collect());
     xml.push_str("      </Points>\n      <Cells>\n");
-    array(
-        &mut xml,
-        "connectivity",
-        "Int64",
-        1,
-        (0..n as i64).flat_map(|i| i.to_le_bytes()).collect(),
-    );
-    array(
-        &mut xml,
-        "offsets",
-        "Int64",
-        1,
-        (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect(),
-    );
+    array(&mut xml, "connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
+    array(&mut xml, "offsets", "Int64", 1, (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect());
     array(&mut xml, "types", "UInt8", 1, vec![1u8; n]);
     xml.push_str("      </Cells>\n    </Piece>\n  </UnstructuredGrid>\n  <AppendedData encoding=\"raw\">\n   _");
     write_atomic(path, |w| {
@@ -238,15 +181,8 @@ pub fn write_csv(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
 pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
     cloud.check(path)?;
     write_atomic(path, |w| {
-        write!(
-            w,
-            "ply\nformat binary_little_endian 1.0\ncomment written by emps\nelement vertex {}\n",
-            cloud.points.len()
-        )?;
-        write!(
-            w,
-            "property double x\nproperty double y\nproperty double z\n"
-        )?;
+        write!(w, "ply\nformat binary_little_endian 1.0\ncomment written by emps\nelement vertex {}\n", cloud.points.len())?;
+        write!(w, "property double x\nproperty double y\nproperty double z\n")?;
         for (name, f) in cloud.fields {
             match f {
                 Field::F64(_) => writeln!(w, "property double {name}")?,
@@ -292,41 +228,18 @@ mod tests {
         let path = dir.path().join("p.vtu");
         let pts = [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]];
         let kind = [1i32, 2];
-        write_points(
-            &path,
-            &PointCloud {
-                points: &pts,
-                fields: &[("kind", Field::I32(&kind))],
-            },
-        )
-        .unwrap();
+        write_points(&path, &PointCloud { points: &pts, fields: &[("kind", Field::I32(&kind))] }).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         let text = String::from_utf8_lossy(&bytes);
         assert!(text.contains("NumberOfPoints=\"2\""));
         // The appended block starts after '_' and its first array (kind) is 8 + 8 bytes.
         let marker = text.find("encoding=\"raw\">").unwrap();
         let start = marker + bytes[marker..].iter().position(|&b| b == b'_').unwrap() + 1;
-        assert_eq!(
-            u64::from_le_bytes(bytes[start..start + 8].try_into().unwrap()),
-            8
-        );
-        assert_eq!(
-            i32::from_le_bytes(bytes[start + 8..start + 12].try_into().unwrap()),
-            1
-        );
+        assert_eq!(u64::from_le_bytes(bytes[start..start + 8].try_into().unwrap()), 8);
+        assert_eq!(i32::from_le_bytes(bytes[start + 8..start + 12].try_into().unwrap()), 1);
         let points_at = start + 16;
-        assert_eq!(
-            u64::from_le_bytes(bytes[points_at..points_at + 8].try_into().unwrap()),
-            48
-        );
-        assert_eq!(
-            f64::from_le_bytes(
-                bytes[points_at + 8 + 24..points_at + 8 + 32]
-                    .try_into()
-                    .unwrap()
-            ),
-            3.0
-        );
+        assert_eq!(u64::from_le_bytes(bytes[points_at..points_at + 8].try_into().unwrap()), 48);
+        assert_eq!(f64::from_le_bytes(bytes[points_at + 8 + 24..points_at + 8 + 32].try_into().unwrap()), 3.0);
         // No temporary file is left behind.
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
@@ -336,26 +249,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let pts = [[0.0; 3]];
         let bad = [1.0, 2.0];
-        let cloud = PointCloud {
-            points: &pts,
-            fields: &[("p", Field::F64(&bad))],
-        };
-        assert!(matches!(
-            write_points(&dir.path().join("a.csv"), &cloud),
-            Err(IoError::FieldLength { .. })
-        ));
-        let ok = PointCloud {
-            points: &pts,
-            fields: &[],
-        };
-        assert!(matches!(
-            write_points(&dir.path().join("a.txt"), &ok),
-            Err(IoError::UnknownExtension { .. })
-        ));
+        let cloud = PointCloud { points: &pts, fields: &[("p", Field::F64(&bad))] };
+        assert!(matches!(write_points(&dir.path().join("a.csv"), &cloud), Err(IoError::FieldLength { .. })));
+        let ok = PointCloud { points: &pts, fields: &[] };
+        assert!(matches!(write_points(&dir.path().join("a.txt"), &ok), Err(IoError::UnknownExtension { .. })));
         write_points(&dir.path().join("a.csv"), &ok).unwrap();
-        assert_eq!(
-            std::fs::read_to_string(dir.path().join("a.csv")).unwrap(),
-            "x,y,z\n0,0,0\n"
-        );
+        assert_eq!(std::fs::read_to_string(dir.path().join("a.csv")).unwrap(), "x,y,z\n0,0,0\n");
     }
 }

@@ -28,16 +28,7 @@ pub fn mesh_of(soup: &[Triangle]) -> (Mesh, MeshReport) {
 }
 
 pub fn vox(mesh: &Mesh, watertight: bool, spacing: f64, method: InsideMethod) -> Voxels {
-    voxelize(
-        mesh,
-        watertight,
-        &VoxelizeOptions {
-            spacing,
-            method,
-            ..Default::default()
-        },
-    )
-    .unwrap()
+    voxelize(mesh, watertight, &VoxelizeOptions { spacing, method, ..Default::default() }).unwrap()
 }
 
 pub fn surface_area(mesh: &Mesh) -> f64 {
