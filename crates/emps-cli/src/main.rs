@@ -1,5 +1,6 @@
 //! The `emps` command: CAD to particles, and (later stages) the E-MPS solver.
 
+mod bench;
 mod shape;
 mod voxelize;
 
@@ -18,6 +19,8 @@ struct Cli {
 enum Command {
     /// Turn an STL solid into particles on a cubic lattice, and report what was found and lost.
     Voxelize(voxelize::VoxelizeArgs),
+    /// Measure the solver's speed (particle-steps per second) on the standard 3D dam break.
+    Bench(bench::BenchArgs),
     /// Generate a built-in shape as an STL file.
     #[command(subcommand)]
     Shape(shape::ShapeCommand),
@@ -48,6 +51,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Voxelize(args) => voxelize::run(args),
         Command::Shape(cmd) => shape::run(cmd),
+        Command::Bench(args) => bench::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

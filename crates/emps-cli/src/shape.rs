@@ -58,7 +58,8 @@ pub fn run(cmd: ShapeCommand) -> Result<()> {
                 bail!("internal error: the generated tetrapod is not watertight ({report:?})");
             }
             let soup = mesh.triangle_soup();
-            let bytes = if a.ascii { to_ascii_stl(&soup, "emps_tetrapod").into_bytes() } else { to_binary_stl(&soup, "emps tetrapod (metres)") };
+            let bytes =
+                if a.ascii { to_ascii_stl(&soup, "emps_tetrapod").into_bytes() } else { to_binary_stl(&soup, "emps tetrapod (metres)") };
             emps_io::write_bytes(&a.output, &bytes)?;
             let checked = mesh;
             let m = mesh_mass_properties(&checked);

@@ -84,7 +84,8 @@ fn voxelize_writes_every_format_and_a_full_summary() {
     let stl = write(dir.path(), "box.stl", &to_binary_stl(&shapes::box_soup(DVec3::new(20.0, 10.0, 5.0)), "b"));
     for ext in ["vtu", "csv", "ply"] {
         let out = dir.path().join(format!("p.{ext}"));
-        let (o, _) = emps(&["voxelize", stl.to_str().unwrap(), "--unit", "mm", "--spacing", "0.001", "--json", "-o", out.to_str().unwrap()]);
+        let (o, _) =
+            emps(&["voxelize", stl.to_str().unwrap(), "--unit", "mm", "--spacing", "0.001", "--json", "-o", out.to_str().unwrap()]);
         let j = json(&o);
         assert_eq!(j["particles"], 1000);
         assert_eq!(j["watertight"], true);

@@ -1,0 +1,38 @@
+//! Moving walls with a prescribed motion (the study's partition plate).
+
+use glam::DVec3;
+
+/// A group of wall (and dummy) particles that starts moving at `start_time` with `velocity`
+/// and stops after travelling `travel` metres.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Gate {
+    /// Velocity while moving (m/s).
+    pub velocity: DVec3,
+    /// When it starts (s).
+    pub start_time: f64,
+    /// How far it moves before it stops (m).
+    pub travel: f64,
+}
+
+impl Gate {
+    /// When it stops (s).
+    pub fn end_time(&self) -> f64 {
+        let speed = self.velocity.length();
+        if speed > 0.0 {
+            self.start_time + self.travel / speed
+        } else {
+            self.start_time
+        }
+    }
+
+    /// Velocity during the step that starts at `t` and lasts `dt`: the gate moves during the
+    /// steps that start in [start_time, end_time), so it covers `travel` to within one step.
+    pub fn velocity_at(&self, t: f64, dt: f64) -> DVec3 {
+        let end = self.end_time();
+        if t + 0.5 * dt >= self.start_time && t + 0.5 * dt < end {
+            self.velocity
+        } else {
+            DVec3::ZERO
+        }
+    }
+}

@@ -1,0 +1,32 @@
+//! # emps-solver: the Explicit MPS method
+//!
+//! The solve stage of emps, implementing METHOD.md sections 2 to 6 with no I/O:
+//!
+//! - [`kernel`]: weight functions and reference values n0, n0_grad, lambda0;
+//! - [`neighbours`]: cell grid with particles sorted by cell;
+//! - [`viscosity`], [`collision`], [`number_density`], [`pressure_gradient`]: the operators of
+//!   the six-step order, one module each;
+//! - [`gate`]: walls with prescribed motion; [`scene`]: building particles on the global lattice;
+//! - [`simulation`]: the state and [`Simulation::advance`], one time step.
+//!
+//! Results are bitwise independent of the number of threads: every per-particle sum runs over its
+//! neighbours in a fixed order, and reductions use fixed chunks.
+
+pub mod collision;
+pub mod gate;
+pub mod kernel;
+pub mod neighbours;
+pub mod number_density;
+pub mod params;
+pub mod particles;
+pub mod pressure_gradient;
+pub mod scene;
+pub mod simulation;
+pub mod viscosity;
+
+pub use gate::Gate;
+pub use kernel::ReferenceValues;
+pub use params::{GradientForm, ParameterError, Parameters};
+pub use particles::{Kind, Particles};
+pub use scene::{build_scene, Box3, GateSpec, SceneError, SceneReport, SceneSpec, SolidSpec, TankSpec};
+pub use simulation::{Diagnostics, SetupError, Simulation, StageTimers, StepError};

@@ -1,0 +1,371 @@
+//! Cell-linked neighbour search with particles sorted by cell (the layout DualSPHysics uses:
+//! particles reordered so each cell is a contiguous range, x-adjacent cells adjacent in memory).
+//!
+//! The search reach is `re + 2 skin`: a grid built from positions r_b still finds every pair within
+//! re at positions r as long as no particle has moved farther than `skin` from r_b. The simulation
+//! tracks that bound and rebuilds the grid when it would be exceeded.
+//!
+//! Cells have edge `reach / m` (`m` = cells per reach, 1 or 2), and each particle's candidates are
+//! the particles of the `(2m + 1)^3` cells around its cell, scanned as `(2m + 1)^2` contiguous
+//! ranges (one per (dy, dz) row of x-cells). Smaller cells mean fewer candidates per particle. The
+//! grid has `m` empty layers of padding cells on every side, so no scan needs a bounds test.
+
+use glam::DVec3;
+
+/// The grid and the cell of every (sorted) particle.
+#[derive(Clone, Debug, Default)]
+pub struct CellGrid {
+    /// Lower corner of cell (1, 1, 1) (the first cell inside the padding).
+    pub origin: DVec3,
+    pub cell_size: f64,
+    /// Cells per axis including the padding.
+    pub dims: [usize; 3],
+    /// `start[c]..start[c + 1]` are the particles of cell c.
+    pub start: Vec<u32>,
+    /// Cell of each particle, in sorted order.
+    pub cell: Vec<u32>,
+    /// Cells per reach (scan half-width in cells).
+    pub per_reach: usize,
+    /// Blocks of BLOCK^3 cells that hold at least one freely moving particle.
+    block_busy: Vec<bool>,
+    block_dims: [usize; 3],
+    /// Single-precision copies of the positions (sorted order), for the candidate filter.
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    /// Bound on the filter's rounding error (m).
+    filter_slack: f64,
+    /// Offsets, from a particle's cell, of the first cell of each row.
+    rows: Vec<isize>,
+}
+
+/// Marks a particle outside the grid.
+pub const OUTSIDE: u32 = u32::MAX;
+
+/// Edge of a block, in cells (for skipping walls with no fluid nearby).
+const BLOCK: usize = 4;
+
+impl CellGrid {
+    /// A grid covering `[min, max]` that finds every pair closer than `reach`, with `per_reach`
+    /// cells per reach.
+    pub fn new(min: DVec3, max: DVec3, reach: f64, per_reach: usize) -> CellGrid {
+        let m = per_reach.max(1);
+        let cell_size = reach / m as f64;
+        let n = ((max - min) / cell_size).ceil().max(DVec3::ONE);
+        let pad = 2 * m;
+        let dims = [n.x as usize + pad, n.y as usize + pad, n.z as usize + pad];
+        let (gx, gxy) = (dims[0] as isize, (dims[0] * dims[1]) as isize);
+        let mi = m as isize;
+        let mut rows = Vec::new();
+        for dz in -mi..=mi {
+            for dy in -mi..=mi {
+                rows.push(dz * gxy + dy * gx - mi);
+            }
+        }
+        let block_dims = dims.map(|d| d.div_ceil(BLOCK));
+        CellGrid {
+            origin: min,
+            cell_size,
+            dims,
+            start: vec![0; dims[0] * dims[1] * dims[2] + 1],
+            cell: Vec::new(),
+            per_reach: m,
+            block_busy: vec![false; block_dims.iter().product()],
+            block_dims,
+            xs: Vec::new(),
+            ys: Vec::new(),
+            zs: Vec::new(),
+            filter_slack: 0.0,
+            rows,
+        }
+    }
+
+    /// Bytes the grid holds on the heap.
+    pub fn heap_bytes(&self) -> usize {
+        4 * (self.start.capacity() + self.cell.capacity() + self.xs.capacity() + self.ys.capacity() + self.zs.capacity())
+            + self.block_busy.capacity()
+            + 8 * self.rows.capacity()
+    }
+
+    pub fn cell_count(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    /// Cell of a position, or OUTSIDE when it is not strictly inside the unpadded grid.
+    #[inline]
+    pub fn cell_of(&self, p: DVec3) -> u32 {
+        let q = (p - self.origin) / self.cell_size;
+        let (x, y, z) = (q.x.floor(), q.y.floor(), q.z.floor());
+        let pad = 2 * self.per_reach;
+        let inside = x >= 0.0
+            && y >= 0.0
+            && z >= 0.0
+            && x < (self.dims[0] - pad) as f64
+            && y < (self.dims[1] - pad) as f64
+            && z < (self.dims[2] - pad) as f64;
+        if !inside {
+            return OUTSIDE;
+        }
+        let m = self.per_reach;
+        let (x, y, z) = (x as usize + m, y as usize + m, z as usize + m);
+        ((z * self.dims[1] + y) * self.dims[0] + x) as u32
+    }
+
+    /// Stable counting sort by cell. Returns the permutation (new index -> old index) of the
+    /// particles kept and fills `start` and `cell`. `cells[i]` is the cell of old particle i
+    /// (OUTSIDE for those to drop).
+    pub fn sort(&mut self, cells: &[u32], permutation: &mut Vec<u32>) {
+        let nc = self.cell_count();
+        self.start.clear();
+        self.start.resize(nc + 1, 0);
+        for &c in cells {
+            if c != OUTSIDE {
+                self.start[c as usize + 1] += 1;
+            }
+        }
+        for c in 0..nc {
+            self.start[c + 1] += self.start[c];
+        }
+        let kept = self.start[nc] as usize;
+        permutation.clear();
+        permutation.resize(kept, 0);
+        self.cell.clear();
+        self.cell.resize(kept, 0);
+        // Next free slot of each cell: reuse a running copy of the starts.
+        let mut next: Vec<u32> = self.start[..nc].to_vec();
+        for (i, &c) in cells.iter().enumerate() {
+            if c != OUTSIDE {
+                let slot = next[c as usize] as usize;
+                next[c as usize] += 1;
+                permutation[slot] = i as u32;
+                self.cell[slot] = c;
+            }
+        }
+    }
+
+    /// Calls `f(j)` for every particle j in the cells around particle i's cell (i itself
+    /// included), in a fixed order.
+    #[inline(always)]
+    pub fn for_each_candidate(&self, i: usize, mut f: impl FnMut(usize)) {
+        let c = self.cell[i] as isize;
+        let span = 2 * self.per_reach + 1;
+        for &row in &self.rows {
+            let first = (c + row) as usize;
+            let (a, b) = (self.start[first] as usize, self.start[first + span] as usize);
+            for j in a..b {
+                f(j);
+            }
+        }
+    }
+}
+
+impl CellGrid {
+    #[inline(always)]
+    fn coords(&self, c: usize) -> [usize; 3] {
+        [c % self.dims[0], (c / self.dims[0]) % self.dims[1], c / (self.dims[0] * self.dims[1])]
+    }
+
+    /// Records which blocks hold a particle for which `busy(i)` is true (call after `sort`).
+    pub fn mark_blocks(&mut self, busy: impl Fn(usize) -> bool) {
+        self.block_busy.iter_mut().for_each(|b| *b = false);
+        for i in 0..self.cell.len() {
+            if busy(i) {
+                let [x, y, z] = self.coords(self.cell[i] as usize);
+                let b = ((z / BLOCK) * self.block_dims[1] + y / BLOCK) * self.block_dims[0] + x / BLOCK;
+                self.block_busy[b] = true;
+            }
+        }
+    }
+
+    /// Whether any particle marked by `mark_blocks` may lie within the search reach of particle i
+    /// (false means certainly none).
+    #[inline]
+    pub fn near_busy(&self, i: usize) -> bool {
+        let m = self.per_reach;
+        let [x, y, z] = self.coords(self.cell[i] as usize);
+        let (bx0, bx1) = ((x - m) / BLOCK, (x + m) / BLOCK);
+        let (by0, by1) = ((y - m) / BLOCK, (y + m) / BLOCK);
+        let (bz0, bz1) = ((z - m) / BLOCK, (z + m) / BLOCK);
+        for bz in bz0..=bz1 {
+            for by in by0..=by1 {
+                for bx in bx0..=bx1 {
+                    if self.block_busy[(bz * self.block_dims[1] + by) * self.block_dims[0] + bx] {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// Like [`for_each_neighbour`](Self::for_each_neighbour) for a radius below one cell: scans
+    /// only the 3 x 3 x 3 cells around particle i's cell. `sqrt(r2max) + 2 skin` must not exceed
+    /// the cell size.
+    #[inline(always)]
+    pub fn for_each_close_neighbour(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(usize, DVec3, f64)) {
+        let pi = pos[i];
+        let c = self.cell[i] as usize;
+        let (gx, gxy) = (self.dims[0], self.dims[0] * self.dims[1]);
+        for dz in 0..3 {
+            for dy in 0..3 {
+                let first = c + dz * gxy + dy * gx - gxy - gx - 1;
+                let (a, b) = (self.start[first] as usize, self.start[first + 3] as usize);
+                for (k, pj) in pos[a..b].iter().enumerate() {
+                    let d = *pj - pi;
+                    let r2 = d.x * d.x + d.y * d.y + d.z * d.z;
+                    if r2 < r2max && a + k != i {
+                        f(a + k, d, r2);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Copies the positions into the single-precision arrays the candidate filter reads. Call
+    /// after positions change and before the next neighbour pass.
+    pub fn refresh_positions(&mut self, pos: &[DVec3]) {
+        use rayon::prelude::*;
+        self.xs.resize(pos.len(), 0.0);
+        self.ys.resize(pos.len(), 0.0);
+        self.zs.resize(pos.len(), 0.0);
+        let largest = pos.par_iter().map(|p| p.abs().max_element()).reduce(|| 0.0, f64::max);
+        // Rounding to f32 moves each coordinate by at most half an ulp of the largest.
+        self.filter_slack = 4.0 * f32::EPSILON as f64 * largest.max(1e-30);
+        self.xs.par_iter_mut().zip(self.ys.par_iter_mut()).zip(self.zs.par_iter_mut()).zip(pos.par_iter()).for_each(|(((x, y), z), p)| {
+            *x = p.x as f32;
+            *y = p.y as f32;
+            *z = p.z as f32;
+        });
+    }
+
+    /// Calls `f(j, r_j - r_i, |r_j - r_i|^2)` for every particle j != i closer than `sqrt(r2max)`
+    /// to particle i, in a fixed order (the order of the sorted particles within each row).
+    ///
+    /// Candidates are first filtered eight at a time in single precision with a safety margin
+    /// larger than the rounding error, without branches; the few that pass are tested exactly in
+    /// double precision. The result is the same as testing every candidate in double precision.
+    #[inline(always)]
+    pub fn for_each_neighbour(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(usize, DVec3, f64)) {
+        let pi = pos[i];
+        let (px, py, pz) = (self.xs[i], self.ys[i], self.zs[i]);
+        let loose = r2max.sqrt() + 2.0 * self.filter_slack;
+        let lim = (loose * loose * (1.0 + 1e-6)) as f32;
+        let c = self.cell[i] as isize;
+        let span = 2 * self.per_reach + 1;
+        let mut exact = |j: usize| {
+            let d = pos[j] - pi;
+            let r2 = d.x * d.x + d.y * d.y + d.z * d.z;
+            if r2 < r2max && j != i {
+                f(j, d, r2);
+            }
+        };
+        for &row in &self.rows {
+            let first = (c + row) as usize;
+            let (a, b) = (self.start[first] as usize, self.start[first + span] as usize);
+            let (xs, ys, zs) = (&self.xs[a..b], &self.ys[a..b], &self.zs[a..b]);
+            let n = b - a;
+            let mut k = 0;
+            #[cfg(target_arch = "x86_64")]
+            {
+                // SSE2 is part of x86_64: four candidates per compare, one movemask.
+                use std::arch::x86_64::*;
+                // SAFETY: SSE2 is always available on x86_64; loads are unaligned and stay within
+                // the slices (k + 4 <= n).
+                unsafe {
+                    let (vx, vy, vz, vl) = (_mm_set1_ps(px), _mm_set1_ps(py), _mm_set1_ps(pz), _mm_set1_ps(lim));
+                    while k + 4 <= n {
+                        let dx = _mm_sub_ps(_mm_loadu_ps(xs.as_ptr().add(k)), vx);
+                        let dy = _mm_sub_ps(_mm_loadu_ps(ys.as_ptr().add(k)), vy);
+                        let dz = _mm_sub_ps(_mm_loadu_ps(zs.as_ptr().add(k)), vz);
+                        let r2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
+                        let mut mask = _mm_movemask_ps(_mm_cmplt_ps(r2, vl)) as u32;
+                        while mask != 0 {
+                            let t = mask.trailing_zeros() as usize;
+                            mask &= mask - 1;
+                            exact(a + k + t);
+                        }
+                        k += 4;
+                    }
+                }
+            }
+            while k < n {
+                let (dx, dy, dz) = (xs[k] - px, ys[k] - py, zs[k] - pz);
+                if dx * dx + dy * dy + dz * dz < lim {
+                    exact(a + k);
+                }
+                k += 1;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The grid finds exactly the pairs all-pairs search finds, after particles moved by less
+    /// than the skin.
+    #[test]
+    fn grid_search_matches_brute_force() {
+        let re = 0.021;
+        let skin = 0.003;
+        let mut state = 7u64;
+        let mut rnd = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let pts: Vec<DVec3> = (0..3000).map(|_| DVec3::new(rnd() * 0.2, rnd() * 0.1, rnd() * 0.15)).collect();
+        for per_reach in [1, 2, 3] {
+            let mut grid = CellGrid::new(DVec3::ZERO, DVec3::new(0.2, 0.1, 0.15), re + 2.0 * skin, per_reach);
+            let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
+            let mut perm = Vec::new();
+            grid.sort(&cells, &mut perm);
+            assert_eq!(perm.len(), pts.len());
+            // Move every particle by up to `skin` after binning.
+            let mut grid = grid;
+            let moved: Vec<DVec3> =
+                perm.iter().map(|&o| pts[o as usize] + skin * 0.999 * (DVec3::new(rnd(), rnd(), rnd()) * 2.0 - 1.0).normalize()).collect();
+            for i in 0..moved.len() {
+                let mut found = Vec::new();
+                grid.for_each_candidate(i, |j| {
+                    if j != i && moved[j].distance(moved[i]) < re {
+                        found.push(j);
+                    }
+                });
+                found.sort();
+                let brute: Vec<usize> = (0..moved.len()).filter(|&j| j != i && moved[j].distance(moved[i]) < re).collect();
+                assert_eq!(found, brute, "particle {i}");
+                let mut filtered = Vec::new();
+                if i == 0 {
+                    grid.refresh_positions(&moved);
+                }
+                grid.for_each_neighbour(i, &moved, re * re, |j, d, r2| {
+                    assert!((d - (moved[j] - moved[i])).length() == 0.0 && r2 < re * re);
+                    filtered.push(j);
+                });
+                filtered.sort();
+                assert_eq!(filtered, brute, "particle {i}");
+                let close = 0.5 * grid.cell_size - 2.0 * skin;
+                if close > 0.0 {
+                    let mut near = Vec::new();
+                    grid.for_each_close_neighbour(i, &moved, close * close, |j, _, _| near.push(j));
+                    near.sort();
+                    let brute: Vec<usize> = (0..moved.len()).filter(|&j| j != i && moved[j].distance(moved[i]) < close).collect();
+                    assert_eq!(near, brute, "particle {i}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn particles_outside_are_dropped_and_sort_is_stable() {
+        let mut grid = CellGrid::new(DVec3::ZERO, DVec3::ONE, 0.5, 1);
+        let pts = [DVec3::splat(0.1), DVec3::splat(2.0), DVec3::splat(0.2), DVec3::splat(-0.1), DVec3::splat(0.9)];
+        let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
+        assert_eq!(cells[1], OUTSIDE);
+        assert_eq!(cells[3], OUTSIDE);
+        let mut perm = Vec::new();
+        grid.sort(&cells, &mut perm);
+        assert_eq!(perm, vec![0, 2, 4]);
+    }
+}

@@ -1,0 +1,64 @@
+//! Step 4 of METHOD.md section 5: number density and pressure (section 4).
+//!
+//! ```text
+//! n_i = sum_{j != i} w(r_ij)                 (all kinds)
+//! rho_i = rho0 n_i / n0
+//! P_i = c^2 (rho_i - rho0)  if rho_i > rho0, else 0       (fluid, wall and rigid; dummies P = 0)
+//! ```
+//!
+//! Wall particles with no freely moving particle within reach are skipped (n = P = 0): their
+//! pressure would reach no one.
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use crate::kernel::weights_from_r2;
+use crate::neighbours::CellGrid;
+use crate::particles::Kind;
+use crate::viscosity::CHUNK;
+
+/// Fills `n` and `pressure`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn number_density_and_pressure(
+    grid: &CellGrid,
+    pos: &[DVec3],
+    kind: &[Kind],
+    re: f64,
+    n0: f64,
+    rho0: f64,
+    sound_speed: f64,
+    n: &mut [f64],
+    pressure: &mut [f64],
+) {
+    let re2 = re * re;
+    let inv_re = 1.0 / re;
+    let c2 = sound_speed * sound_speed;
+    n.par_chunks_mut(CHUNK).zip(pressure.par_chunks_mut(CHUNK)).enumerate().for_each(|(c, (nc, pc))| {
+        for k in 0..nc.len() {
+            let i = c * CHUNK + k;
+            // Dummies get no pressure, and a wall with no fluid near gives its pressure to nobody.
+            if kind[i] == Kind::Dummy || (kind[i] == Kind::Wall && !grid.near_busy(i)) {
+                nc[k] = 0.0;
+                pc[k] = 0.0;
+                continue;
+            }
+            let mut sum = 0.0;
+            grid.for_each_neighbour(i, pos, re2, |_, _, r2| {
+                sum += weights_from_r2(r2, re, inv_re).0;
+            });
+            nc[k] = sum;
+            pc[k] = equation_of_state(sum, n0, rho0, c2);
+        }
+    });
+}
+
+/// `P = c^2 (rho - rho0)` for `rho = rho0 n / n0 > rho0`, else 0.
+#[inline]
+pub fn equation_of_state(n: f64, n0: f64, rho0: f64, c2: f64) -> f64 {
+    let rho = rho0 * n / n0;
+    if rho > rho0 {
+        c2 * (rho - rho0)
+    } else {
+        0.0
+    }
+}

@@ -1,0 +1,185 @@
+//! Parameters of the method, with their units and defaults.
+
+use glam::DVec3;
+use thiserror::Error;
+
+/// Which pressure-gradient normalisation to use (METHOD.md sections 3 and 5a).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GradientForm {
+    /// The study's operator: `d / n0_grad * sum (P_j + P_i) r_ij / r^2 w_grad`.
+    Study,
+    /// The same sum divided by `max(sum_j w_grad, n0_grad)` instead of `n0_grad`, so a particle
+    /// with more neighbours than the ideal lattice (a disordered set) is not over-pushed. The
+    /// default: still water then matches rho0 g h (see the tests).
+    Corrected,
+}
+
+/// Everything the solver needs besides the particles. Lengths in metres, times in seconds.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Parameters {
+    /// Particle spacing l0 (m).
+    pub spacing: f64,
+    /// Effective radius re as a multiple of l0 (default 2.1).
+    pub effective_radius: f64,
+    /// Fluid density rho0 (kg/m^3, default 1000).
+    pub density: f64,
+    /// Kinematic viscosity nu (m^2/s, default 1e-6).
+    pub viscosity: f64,
+    /// Gravity (m/s^2, default (0, 0, -9.81)).
+    pub gravity: DVec3,
+    /// Sound speed c (m/s) of the equation of state `P = c^2 (rho - rho0)`.
+    pub sound_speed: f64,
+    /// Time step (s).
+    pub dt: f64,
+    /// Predicted maximum speed u_max (m/s): sets c by the Mach number and the blow-up limit.
+    pub max_speed: f64,
+    /// Collision distance as a multiple of l0 (default 0.5).
+    pub collision_distance: f64,
+    /// Restitution coefficient of the collision stabiliser (default 0.2).
+    pub restitution: f64,
+    pub gradient: GradientForm,
+    /// Particles outside this box are taken out of the computation (m).
+    pub domain_min: DVec3,
+    pub domain_max: DVec3,
+    /// Neighbour-search margin as a multiple of l0 (default 0.1): the cell grid is rebuilt only
+    /// when particles have moved farther than this since it was built.
+    pub skin: f64,
+    /// Cells of the neighbour grid per search reach (1 or 2; default 2: fewer candidates).
+    pub cells_per_reach: usize,
+    /// A speed above this multiple of `max_speed`, or a non-finite value, stops the run (default 10).
+    pub blow_up_factor: f64,
+}
+
+/// The study's Mach number for the sound speed.
+pub const MACH: f64 = 0.2;
+/// Recommended acoustic Courant number c dt / l0.
+pub const ACOUSTIC_COURANT: f64 = 0.4;
+/// Recommended velocity Courant number u_max dt / l0.
+pub const VELOCITY_COURANT: f64 = 0.2;
+
+impl Parameters {
+    /// Defaults for a spacing, a maximum speed and a domain: c = u_max / 0.2 and dt from the
+    /// Courant limits.
+    pub fn new(spacing: f64, max_speed: f64, domain_min: DVec3, domain_max: DVec3) -> Parameters {
+        let sound_speed = max_speed / MACH;
+        let mut p = Parameters {
+            spacing,
+            effective_radius: 2.1,
+            density: 1000.0,
+            viscosity: 1e-6,
+            gravity: DVec3::new(0.0, 0.0, -9.81),
+            sound_speed,
+            dt: 0.0,
+            max_speed,
+            collision_distance: 0.5,
+            restitution: 0.2,
+            gradient: GradientForm::Corrected,
+            domain_min,
+            domain_max,
+            skin: 0.1,
+            cells_per_reach: 2,
+            blow_up_factor: 10.0,
+        };
+        p.dt = p.auto_dt();
+        p
+    }
+
+    /// re (m).
+    pub fn re(&self) -> f64 {
+        self.effective_radius * self.spacing
+    }
+
+    /// The largest dt within both Courant limits.
+    pub fn auto_dt(&self) -> f64 {
+        (ACOUSTIC_COURANT * self.spacing / self.sound_speed).min(VELOCITY_COURANT * self.spacing / self.max_speed)
+    }
+
+    /// c dt / l0.
+    pub fn acoustic_courant(&self) -> f64 {
+        self.sound_speed * self.dt / self.spacing
+    }
+
+    /// u_max dt / l0.
+    pub fn velocity_courant(&self) -> f64 {
+        self.max_speed * self.dt / self.spacing
+    }
+
+    /// Warnings worth printing before a run (a dt beyond the recommended Courant limits).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if self.acoustic_courant() > ACOUSTIC_COURANT * 1.0001 {
+            w.push(format!(
+                "dt = {:.3e} s gives an acoustic Courant number c dt / l0 = {:.3} (c = {:.3} m/s, l0 = {} m), above the recommended {ACOUSTIC_COURANT}; \
+                 the method blows up between 1.0 and 1.2",
+                self.dt,
+                self.acoustic_courant(),
+                self.sound_speed,
+                self.spacing
+            ));
+        }
+        if self.velocity_courant() > VELOCITY_COURANT * 1.0001 {
+            w.push(format!(
+                "dt = {:.3e} s gives a velocity Courant number u_max dt / l0 = {:.3} (u_max = {:.3} m/s), above the recommended {VELOCITY_COURANT}",
+                self.dt,
+                self.velocity_courant(),
+                self.max_speed
+            ));
+        }
+        w
+    }
+
+    /// Checks that every value is usable, naming the first that is not.
+    pub fn validate(&self) -> Result<(), ParameterError> {
+        let positive = [
+            ("spacing", self.spacing),
+            ("effective_radius", self.effective_radius),
+            ("density", self.density),
+            ("sound_speed", self.sound_speed),
+            ("dt", self.dt),
+            ("max_speed", self.max_speed),
+            ("collision_distance", self.collision_distance),
+            ("skin", self.skin),
+            ("blow_up_factor", self.blow_up_factor),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ParameterError::NotPositive { name, value: v });
+            }
+        }
+        if !(self.viscosity.is_finite() && self.viscosity >= 0.0) {
+            return Err(ParameterError::NotPositive { name: "viscosity", value: self.viscosity });
+        }
+        if !(0.0..=1.0).contains(&self.restitution) {
+            return Err(ParameterError::OutOfRange { name: "restitution", value: self.restitution, range: "0 to 1" });
+        }
+        if self.effective_radius < 1.5 || self.effective_radius > 4.0 {
+            return Err(ParameterError::OutOfRange {
+                name: "effective_radius",
+                value: self.effective_radius,
+                range: "1.5 to 4 (times l0)",
+            });
+        }
+        if !(1..=3).contains(&self.cells_per_reach) {
+            return Err(ParameterError::OutOfRange { name: "cells_per_reach", value: self.cells_per_reach as f64, range: "1 to 3" });
+        }
+        if !self.gravity.is_finite() {
+            return Err(ParameterError::NotFinite { name: "gravity" });
+        }
+        if !(self.domain_min.is_finite() && self.domain_max.is_finite() && self.domain_min.cmplt(self.domain_max).all()) {
+            return Err(ParameterError::NotFinite { name: "domain" });
+        }
+        Ok(())
+    }
+}
+
+#[non_exhaustive]
+#[derive(Debug, Error, PartialEq)]
+pub enum ParameterError {
+    #[error("{name} must be a positive finite number, got {value}")]
+    NotPositive { name: &'static str, value: f64 },
+    #[error("{name} must be within {range}, got {value}")]
+    OutOfRange { name: &'static str, value: f64, range: &'static str },
+    #[error("{name} must be finite (and the domain's min below its max)")]
+    NotFinite { name: &'static str },
+}

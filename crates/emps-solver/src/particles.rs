@@ -1,0 +1,84 @@
+//! The particle set, as a structure of arrays.
+
+use glam::DVec3;
+
+/// What a particle is (METHOD.md sections 5 to 7).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[repr(u8)]
+pub enum Kind {
+    /// Water: moves under gravity, viscosity and pressure.
+    Fluid = 0,
+    /// Wall: fixed or prescribed motion; gets a pressure and pushes the fluid.
+    Wall = 1,
+    /// Dummy: behind the walls; counts in the number density only (pressure zero).
+    Dummy = 2,
+    /// Rigid-body particle: moves like fluid, then its body's rigid motion is imposed.
+    Rigid = 3,
+}
+
+impl Kind {
+    pub const ALL: [Kind; 4] = [Kind::Fluid, Kind::Wall, Kind::Dummy, Kind::Rigid];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Fluid => "fluid",
+            Kind::Wall => "wall",
+            Kind::Dummy => "dummy",
+            Kind::Rigid => "rigid",
+        }
+    }
+
+    /// Fluid and rigid particles are integrated; walls and dummies are prescribed.
+    #[inline(always)]
+    pub fn moves_freely(self) -> bool {
+        matches!(self, Kind::Fluid | Kind::Rigid)
+    }
+}
+
+/// All particles. Arrays are reordered by cell regularly; `id` follows each particle.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Particles {
+    /// Position (m).
+    pub pos: Vec<DVec3>,
+    /// Velocity (m/s).
+    pub vel: Vec<DVec3>,
+    pub kind: Vec<Kind>,
+    /// Gate number + 1 for gate particles, body number + 1 for rigid ones, 0 otherwise.
+    pub group: Vec<u16>,
+    /// Creation index, stable across reorders.
+    pub id: Vec<u32>,
+    /// Pressure (Pa) from the last step.
+    pub pressure: Vec<f64>,
+    /// Particle number density n (dimensionless) from the last step.
+    pub number_density: Vec<f64>,
+}
+
+impl Particles {
+    pub fn len(&self) -> usize {
+        self.pos.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.pos.is_empty()
+    }
+
+    /// Appends a particle at rest.
+    pub fn push(&mut self, pos: DVec3, kind: Kind, group: u16) {
+        self.id.push(self.pos.len() as u32);
+        self.pos.push(pos);
+        self.vel.push(DVec3::ZERO);
+        self.kind.push(kind);
+        self.group.push(group);
+        self.pressure.push(0.0);
+        self.number_density.push(0.0);
+    }
+
+    /// Number of particles of each kind, indexed by `Kind as usize`.
+    pub fn counts(&self) -> [usize; 4] {
+        let mut c = [0; 4];
+        for k in &self.kind {
+            c[*k as usize] += 1;
+        }
+        c
+    }
+}

@@ -1,0 +1,62 @@
+//! Steps 5 and 6 of METHOD.md section 5: the pressure gradient and the corrector.
+//!
+//! ```text
+//! <grad P>_i = d / N_i * sum_{j != i} (P_j + P_i) r_ij / r^2 w_grad(r_ij)     (all kinds, dummies P_j = 0)
+//! N_i = n0_grad                              (GradientForm::Study)
+//! N_i = max(sum_j w_grad(r_ij), n0_grad)     (GradientForm::Corrected)
+//! u_i = u*_i - <grad P>_i / rho_i dt,   r_i = r*_i - <grad P>_i / rho_i dt^2
+//! ```
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use crate::kernel::weights_from_r2;
+use crate::neighbours::CellGrid;
+use crate::params::GradientForm;
+use crate::particles::Kind;
+use crate::viscosity::CHUNK;
+
+/// Writes the corrected velocity of freely moving particles into `out` (others copied).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn correct_velocity(
+    grid: &CellGrid,
+    pos: &[DVec3],
+    vel: &[DVec3],
+    kind: &[Kind],
+    pressure: &[f64],
+    density: &(impl Fn(usize) -> f64 + Sync),
+    re: f64,
+    n0_grad: f64,
+    form: GradientForm,
+    dt: f64,
+    out: &mut [DVec3],
+) {
+    let re2 = re * re;
+    let inv_re = 1.0 / re;
+    const D: f64 = 3.0;
+    out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+        for (k, o) in chunk.iter_mut().enumerate() {
+            let i = c * CHUNK + k;
+            if !kind[i].moves_freely() {
+                *o = vel[i];
+                continue;
+            }
+            let p_i = pressure[i];
+            let mut sum = DVec3::ZERO;
+            let mut weights = 0.0;
+            grid.for_each_neighbour(i, pos, re2, |j, d, r2| {
+                if r2 > 0.0 {
+                    let (_, w, inv_r) = weights_from_r2(r2, re, inv_re);
+                    sum += (pressure[j] + p_i) * (inv_r * inv_r * w) * d;
+                    weights += w;
+                }
+            });
+            let norm = match form {
+                GradientForm::Study => n0_grad,
+                GradientForm::Corrected => weights.max(n0_grad),
+            };
+            let grad = D / norm * sum;
+            *o = vel[i] - grad / density(i) * dt;
+        }
+    });
+}

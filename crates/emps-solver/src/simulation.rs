@@ -1,0 +1,488 @@
+//! The E-MPS time step (METHOD.md section 5) and the simulation state.
+
+use std::time::{Duration, Instant};
+
+use glam::DVec3;
+use rayon::prelude::*;
+use thiserror::Error;
+
+use crate::collision::collide;
+use crate::gate::Gate;
+use crate::kernel::ReferenceValues;
+use crate::neighbours::{CellGrid, OUTSIDE};
+use crate::number_density::number_density_and_pressure;
+use crate::params::{ParameterError, Parameters};
+use crate::particles::{Kind, Particles};
+use crate::pressure_gradient::correct_velocity;
+use crate::viscosity::{predict_velocity, CHUNK};
+
+/// Wall-clock time spent in each stage since the simulation was made.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct StageTimers {
+    pub sort: Duration,
+    pub viscosity: Duration,
+    pub collision: Duration,
+    pub density: Duration,
+    pub gradient: Duration,
+    pub update: Duration,
+}
+
+impl StageTimers {
+    pub fn total(&self) -> Duration {
+        self.sort + self.viscosity + self.collision + self.density + self.gradient + self.update
+    }
+
+    pub fn stages(&self) -> [(&'static str, Duration); 6] {
+        [
+            ("sort", self.sort),
+            ("viscosity", self.viscosity),
+            ("collision", self.collision),
+            ("density", self.density),
+            ("gradient", self.gradient),
+            ("update", self.update),
+        ]
+    }
+}
+
+/// Why a step could not be completed.
+#[non_exhaustive]
+#[derive(Debug, Error, PartialEq)]
+pub enum StepError {
+    #[error("blow-up at t = {time:.6} s (step {step}): particle {id} ({kind}) has speed {speed:.3e} m/s, beyond {limit:.3e} m/s (10 x u_max); reduce dt or check the set-up")]
+    BlowUp { time: f64, step: u64, id: u32, kind: &'static str, speed: f64, limit: f64 },
+    #[error("blow-up at t = {time:.6} s (step {step}): particle {id} ({kind}) has a non-finite position or velocity")]
+    NotFinite { time: f64, step: u64, id: u32, kind: &'static str },
+}
+
+#[non_exhaustive]
+#[derive(Debug, Error, PartialEq)]
+pub enum SetupError {
+    #[error(transparent)]
+    Parameters(#[from] ParameterError),
+    #[error("particle arrays have different lengths")]
+    Inconsistent,
+    #[error("particle {id} of group {group} refers to gate {group} but only {gates} gates are defined")]
+    NoSuchGate { id: u32, group: u16, gates: usize },
+    #[error("collision_distance + 2 skin exceeds the neighbour cell size; lower cells_per_reach or the collision distance")]
+    CollisionReach,
+    #[error("the grid would have {cells:.3e} cells; the domain is too large for the spacing")]
+    GridTooLarge { cells: f64 },
+}
+
+/// Diagnostics of the current state.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Diagnostics {
+    pub time: f64,
+    pub step: u64,
+    /// Kinetic energy of the fluid (J).
+    pub kinetic_energy: f64,
+    /// Potential energy of the fluid, m g . (-r) (J).
+    pub potential_energy: f64,
+    /// Largest fluid speed (m/s).
+    pub max_speed: f64,
+    /// Largest pressure (Pa).
+    pub max_pressure: f64,
+    /// Fluid particles taken out of the computation so far.
+    pub fluid_out: u64,
+    /// All particles taken out so far.
+    pub particles_out: u64,
+}
+
+/// The state and the stepping machinery.
+pub struct Simulation {
+    pub params: Parameters,
+    pub reference: ReferenceValues,
+    pub particles: Particles,
+    pub gates: Vec<Gate>,
+    /// Density of each rigid body (kg/m^3), indexed by group - 1 of its particles.
+    pub body_density: Vec<f64>,
+    /// Steps done.
+    pub step: u64,
+    /// Particles taken out of the computation, by kind.
+    pub removed: [u64; 4],
+    pub timers: StageTimers,
+    /// Grid rebuilds beyond the one at the start of each step.
+    pub extra_sorts: u64,
+    grid: CellGrid,
+    next_vel: Vec<DVec3>,
+    cells: Vec<u32>,
+    permutation: Vec<u32>,
+    scratch_kind: Vec<Kind>,
+    scratch_u16: Vec<u16>,
+    scratch_u32: Vec<u32>,
+    /// Upper bound of how far any particle has moved since the grid was built.
+    drift: f64,
+}
+
+impl Simulation {
+    pub fn new(params: Parameters, particles: Particles, gates: Vec<Gate>, body_density: Vec<f64>) -> Result<Simulation, SetupError> {
+        params.validate()?;
+        let n = particles.len();
+        if [
+            particles.vel.len(),
+            particles.kind.len(),
+            particles.group.len(),
+            particles.id.len(),
+            particles.pressure.len(),
+            particles.number_density.len(),
+        ]
+        .iter()
+        .any(|&l| l != n)
+        {
+            return Err(SetupError::Inconsistent);
+        }
+        for i in 0..n {
+            let g = particles.group[i];
+            if g > 0 && matches!(particles.kind[i], Kind::Wall | Kind::Dummy) && g as usize > gates.len() {
+                return Err(SetupError::NoSuchGate { id: particles.id[i], group: g, gates: gates.len() });
+            }
+        }
+        let reach = params.re() + 2.0 * params.skin * params.spacing;
+        // The collision scan covers one cell around a particle's cell.
+        if (params.collision_distance + 2.0 * params.skin) * params.spacing > reach / params.cells_per_reach as f64 {
+            return Err(SetupError::CollisionReach);
+        }
+        let cell_size = reach / params.cells_per_reach as f64;
+        let cells = ((params.domain_max - params.domain_min) / cell_size + DVec3::splat(5.0)).to_array().iter().product::<f64>();
+        if cells > 2e8 {
+            return Err(SetupError::GridTooLarge { cells });
+        }
+        let reference = ReferenceValues::cubic_lattice(params.spacing, params.re());
+        let mut particles = particles;
+        for v in [&mut particles.pressure, &mut particles.number_density] {
+            v.shrink_to_fit();
+        }
+        particles.pos.shrink_to_fit();
+        particles.vel.shrink_to_fit();
+        particles.kind.shrink_to_fit();
+        particles.group.shrink_to_fit();
+        particles.id.shrink_to_fit();
+        let grid = CellGrid::new(params.domain_min, params.domain_max, reach, params.cells_per_reach);
+        let mut sim = Simulation {
+            params,
+            reference,
+            particles,
+            gates,
+            body_density,
+            step: 0,
+            removed: [0; 4],
+            timers: StageTimers::default(),
+            extra_sorts: 0,
+            grid,
+            next_vel: Vec::new(),
+            cells: Vec::new(),
+            permutation: Vec::new(),
+            scratch_kind: Vec::new(),
+            scratch_u16: Vec::new(),
+            scratch_u32: Vec::new(),
+            drift: f64::INFINITY,
+        };
+        sim.sort();
+        sim.grid.refresh_positions(&sim.particles.pos);
+        sim.update_pressure();
+        Ok(sim)
+    }
+
+    /// Simulated time (s): steps times dt, so it never drifts.
+    pub fn time(&self) -> f64 {
+        self.step as f64 * self.params.dt
+    }
+
+    /// Bytes held per particle by the particle arrays and the solver's work arrays.
+    pub fn bytes_per_particle(&self) -> f64 {
+        let n = self.particles.len().max(1) as f64;
+        let p = &self.particles;
+        let per = |cap: usize, size: usize| (cap * size) as f64;
+        let arrays = per(p.pos.capacity(), 24)
+            + per(p.vel.capacity(), 24)
+            + per(p.kind.capacity(), 1)
+            + per(p.group.capacity(), 2)
+            + per(p.id.capacity(), 4)
+            + per(p.pressure.capacity(), 8)
+            + per(p.number_density.capacity(), 8)
+            + per(self.next_vel.capacity(), 24)
+            + per(self.cells.capacity(), 4)
+            + per(self.permutation.capacity(), 4)
+            + per(self.scratch_kind.capacity(), 1)
+            + per(self.scratch_u16.capacity(), 2)
+            + per(self.scratch_u32.capacity(), 4)
+            + self.grid.heap_bytes() as f64;
+        arrays / n
+    }
+
+    /// Sorts the particles by cell (dropping those outside the domain) and rebuilds the grid.
+    fn sort(&mut self) {
+        let n = self.particles.len();
+        let grid = &self.grid;
+        let pos = &self.particles.pos;
+        self.cells.resize(n, 0);
+        self.cells.par_chunks_mut(4096).enumerate().for_each(|(c, chunk)| {
+            for (k, cell) in chunk.iter_mut().enumerate() {
+                let p = pos[c * 4096 + k];
+                *cell = if p.is_finite() { grid.cell_of(p) } else { OUTSIDE };
+            }
+        });
+        for i in 0..n {
+            if self.cells[i] == OUTSIDE {
+                self.removed[self.particles.kind[i] as usize] += 1;
+            }
+        }
+        self.grid.sort(&self.cells, &mut self.permutation);
+        let perm = &self.permutation;
+        let p = &mut self.particles;
+        permute(&mut p.pos, perm, &mut self.next_vel);
+        permute(&mut p.vel, perm, &mut self.next_vel);
+        permute(&mut p.kind, perm, &mut self.scratch_kind);
+        permute(&mut p.group, perm, &mut self.scratch_u16);
+        permute(&mut p.id, perm, &mut self.scratch_u32);
+        let kept = perm.len();
+        p.pressure.resize(kept, 0.0);
+        p.number_density.resize(kept, 0.0);
+        self.next_vel.resize(kept, DVec3::ZERO);
+        let kind = &self.particles.kind;
+        self.grid.mark_blocks(|i| kind[i].moves_freely());
+        self.drift = 0.0;
+    }
+
+    /// Rebuilds the grid if particles may have moved farther than the skin since it was built.
+    fn ensure_grid(&mut self) {
+        if self.drift > self.params.skin * self.params.spacing {
+            let t = Instant::now();
+            self.sort();
+            self.extra_sorts += 1;
+            self.timers.sort += t.elapsed();
+        }
+    }
+
+    /// Number density and pressure at the current positions.
+    fn update_pressure(&mut self) {
+        let p = &mut self.particles;
+        number_density_and_pressure(
+            &self.grid,
+            &p.pos,
+            &p.kind,
+            self.params.re(),
+            self.reference.n0,
+            self.params.density,
+            self.params.sound_speed,
+            &mut p.number_density,
+            &mut p.pressure,
+        );
+    }
+
+    /// Moves every particle by its velocity change (new - old) times dt, and swaps in the new
+    /// velocities. Returns the largest move.
+    fn apply_velocity_change(&mut self) -> f64 {
+        let dt = self.params.dt;
+        let p = &mut self.particles;
+        let largest = p
+            .pos
+            .par_chunks_mut(CHUNK)
+            .zip(p.vel.par_chunks_mut(CHUNK))
+            .zip(self.next_vel.par_chunks(CHUNK))
+            .map(|((pos, vel), next)| {
+                let mut largest: f64 = 0.0;
+                for k in 0..pos.len() {
+                    let dr = (next[k] - vel[k]) * dt;
+                    pos[k] += dr;
+                    vel[k] = next[k];
+                    largest = largest.max(dr.length());
+                }
+                largest
+            })
+            .reduce(|| 0.0, f64::max);
+        largest
+    }
+
+    /// One time step, in the order of METHOD.md section 5.
+    pub fn advance(&mut self) -> Result<(), StepError> {
+        let dt = self.params.dt;
+        let t_start = self.time();
+
+        // Sort by cell at r^n (and drop particles that left the domain).
+        let t = Instant::now();
+        self.sort();
+        self.timers.sort += t.elapsed();
+
+        // Prescribed wall velocities: gates move, other walls rest.
+        for (g, gate) in self.gates.iter().enumerate() {
+            let v = gate.velocity_at(t_start, dt);
+            let group = (g + 1) as u16;
+            let p = &mut self.particles;
+            for i in 0..p.len() {
+                if p.group[i] == group && !p.kind[i].moves_freely() {
+                    p.vel[i] = v;
+                }
+            }
+        }
+
+        // 1-2. Viscosity and gravity at r^n; predictor u* = u + a dt, r* = r + u* dt.
+        let t = Instant::now();
+        self.grid.refresh_positions(&self.particles.pos);
+        let lambda_coeff = 2.0 * 3.0 / (self.reference.lambda0 * self.reference.n0);
+        {
+            let p = &self.particles;
+            predict_velocity(
+                &self.grid,
+                &p.pos,
+                &p.vel,
+                &p.kind,
+                self.params.re(),
+                lambda_coeff,
+                self.params.viscosity,
+                self.params.gravity,
+                dt,
+                &mut self.next_vel,
+            );
+        }
+        std::mem::swap(&mut self.particles.vel, &mut self.next_vel);
+        let p = &mut self.particles;
+        let moved = p
+            .pos
+            .par_chunks_mut(CHUNK)
+            .zip(p.vel.par_chunks(CHUNK))
+            .map(|(pos, vel)| {
+                let mut largest: f64 = 0.0;
+                for k in 0..pos.len() {
+                    let dr = vel[k] * dt;
+                    pos[k] += dr;
+                    largest = largest.max(dr.length());
+                }
+                largest
+            })
+            .reduce(|| 0.0, f64::max);
+        self.drift += moved;
+        self.timers.viscosity += t.elapsed();
+
+        // 3. Collision at r*.
+        self.ensure_grid();
+        let t = Instant::now();
+        {
+            let p = &self.particles;
+            let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
+            collide(
+                &self.grid,
+                &p.pos,
+                &p.vel,
+                &p.kind,
+                &mass,
+                self.params.collision_distance * self.params.spacing,
+                self.params.restitution,
+                &mut self.next_vel,
+            );
+        }
+        self.drift += self.apply_velocity_change();
+        self.timers.collision += t.elapsed();
+
+        // 4. Number density and pressure at the corrected r*.
+        self.ensure_grid();
+        let t = Instant::now();
+        self.grid.refresh_positions(&self.particles.pos);
+        self.update_pressure();
+        self.timers.density += t.elapsed();
+
+        // 5-6. Pressure gradient; corrector u = u* + a dt, r = r* + a dt^2.
+        let t = Instant::now();
+        {
+            let cell = self.params.spacing.powi(3);
+            let p = &self.particles;
+            let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
+            let density = |i: usize| mass(i) / cell;
+            correct_velocity(
+                &self.grid,
+                &p.pos,
+                &p.vel,
+                &p.kind,
+                &p.pressure,
+                &density,
+                self.params.re(),
+                self.reference.n0_grad,
+                self.params.gradient,
+                dt,
+                &mut self.next_vel,
+            );
+        }
+        self.timers.gradient += t.elapsed();
+        let t = Instant::now();
+        self.drift += self.apply_velocity_change();
+        self.step += 1;
+        let check = self.check_blow_up();
+        self.timers.update += t.elapsed();
+        check
+    }
+
+    /// Stops on a non-finite value or a speed far beyond u_max.
+    fn check_blow_up(&self) -> Result<(), StepError> {
+        let p = &self.particles;
+        let limit = self.params.blow_up_factor * self.params.max_speed;
+        let (worst, speed2) = p
+            .vel
+            .par_iter()
+            .zip(p.pos.par_iter())
+            .enumerate()
+            .map(|(i, (v, x))| if v.is_finite() && x.is_finite() { (i, v.length_squared()) } else { (i, f64::INFINITY) })
+            .reduce(|| (usize::MAX, -1.0), |a, b| if b.1 > a.1 || (b.1 == a.1 && b.0 < a.0) { b } else { a });
+        if worst == usize::MAX {
+            return Ok(());
+        }
+        let (time, step, id, kind) = (self.time(), self.step, p.id[worst], p.kind[worst].name());
+        if !speed2.is_finite() {
+            return Err(StepError::NotFinite { time, step, id, kind });
+        }
+        if speed2 > limit * limit {
+            return Err(StepError::BlowUp { time, step, id, kind, speed: speed2.sqrt(), limit });
+        }
+        Ok(())
+    }
+
+    /// Energies, extremes and losses of the current state.
+    pub fn diagnostics(&self) -> Diagnostics {
+        let p = &self.particles;
+        let m = self.params.density * self.params.spacing.powi(3);
+        let g = self.params.gravity;
+        // Fixed chunks summed in order: the same bits whatever the thread count.
+        let parts: Vec<(f64, f64, f64)> = p
+            .vel
+            .par_chunks(4096)
+            .zip(p.pos.par_chunks(4096))
+            .zip(p.kind.par_chunks(4096))
+            .map(|((v, x), k)| {
+                let mut acc = (0.0, 0.0, 0.0f64);
+                for i in 0..v.len() {
+                    if k[i] == Kind::Fluid {
+                        acc.0 += 0.5 * m * v[i].length_squared();
+                        acc.1 += -m * g.dot(x[i]);
+                        acc.2 = acc.2.max(v[i].length());
+                    }
+                }
+                acc
+            })
+            .collect();
+        let (ke, pe, vmax) = parts.iter().fold((0.0, 0.0, 0.0f64), |a, b| (a.0 + b.0, a.1 + b.1, a.2.max(b.2)));
+        let pmax = p.pressure.par_iter().copied().reduce(|| 0.0, f64::max);
+        Diagnostics {
+            time: self.time(),
+            step: self.step,
+            kinetic_energy: ke,
+            potential_energy: pe,
+            max_speed: vmax,
+            max_pressure: pmax,
+            fluid_out: self.removed[Kind::Fluid as usize],
+            particles_out: self.removed.iter().sum(),
+        }
+    }
+}
+
+/// Mass of particle i (kg): rho l0^3 with the fluid's or its body's density.
+fn mass_fn<'a>(params: &Parameters, kind: &'a [Kind], group: &'a [u16], bodies: &'a [f64]) -> impl Fn(usize) -> f64 + Sync + 'a {
+    let cell = params.spacing.powi(3);
+    let rho0 = params.density;
+    move |i| if kind[i] == Kind::Rigid { bodies[group[i] as usize - 1] * cell } else { rho0 * cell }
+}
+
+/// Reorders `v` by `perm` (new index -> old index) through `scratch`, dropping unlisted entries.
+fn permute<T: Copy + Send + Sync>(v: &mut Vec<T>, perm: &[u32], scratch: &mut Vec<T>) {
+    scratch.clear();
+    scratch.par_extend(perm.par_iter().map(|&o| v[o as usize]));
+    std::mem::swap(v, scratch);
+}

@@ -1,0 +1,52 @@
+//! Step 1 and 2 of METHOD.md section 5: viscosity and gravity, then the predictor velocity.
+//!
+//! ```text
+//! <lap u>_i = 2 d / (lambda0 n0) * sum_{j != i} (u_j - u_i) w(r_ij)      (fluid and wall j, not dummies)
+//! a_i = g + nu <lap u>_i,   u*_i = u_i + a_i dt
+//! ```
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use crate::kernel::weights_from_r2;
+use crate::neighbours::CellGrid;
+use crate::particles::Kind;
+
+pub(crate) const CHUNK: usize = 512;
+
+/// Writes u* into `out` for freely moving particles and copies the velocity of the others.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn predict_velocity(
+    grid: &CellGrid,
+    pos: &[DVec3],
+    vel: &[DVec3],
+    kind: &[Kind],
+    re: f64,
+    laplacian_coefficient: f64,
+    viscosity: f64,
+    gravity: DVec3,
+    dt: f64,
+    out: &mut [DVec3],
+) {
+    let re2 = re * re;
+    let inv_re = 1.0 / re;
+    out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+        for (k, o) in chunk.iter_mut().enumerate() {
+            let i = c * CHUNK + k;
+            if !kind[i].moves_freely() {
+                *o = vel[i];
+                continue;
+            }
+            let ui = vel[i];
+            let mut lap = DVec3::ZERO;
+            if viscosity > 0.0 {
+                grid.for_each_neighbour(i, pos, re2, |j, _, r2| {
+                    if kind[j] != Kind::Dummy {
+                        lap += (vel[j] - ui) * weights_from_r2(r2, re, inv_re).0;
+                    }
+                });
+            }
+            *o = ui + (gravity + viscosity * laplacian_coefficient * lap) * dt;
+        }
+    });
+}

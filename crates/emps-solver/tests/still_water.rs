@@ -1,0 +1,95 @@
+//! Still water in a tank: hydrostatic pressure, rest, no leaks (METHOD.md sections 5a and 9).
+
+use emps_solver::*;
+use glam::DVec3;
+
+pub fn still_water(l0: f64, depth: f64, width: f64, gradient: GradientForm) -> Simulation {
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth + 0.05) };
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth) }],
+        gates: vec![],
+        solids: vec![],
+    };
+    let (particles, gates, _) = build_scene(&spec).unwrap();
+    let u_max = (2.0 * 9.81 * depth).sqrt();
+    let margin = DVec3::splat(5.0 * l0);
+    let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, depth));
+    params.gradient = gradient;
+    Simulation::new(params, particles, gates, vec![]).unwrap()
+}
+
+/// Per depth bin of two layers below the free surface: (sum of P, sum of depth h, samples). The
+/// free surface is the top of the highest layer of fluid particles (their centre plus l0 / 2).
+fn accumulate_layers(sim: &Simulation, acc: &mut Vec<(f64, f64, usize)>) {
+    let p = &sim.particles;
+    let l0 = sim.params.spacing;
+    let fluid: Vec<usize> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).collect();
+    let top = fluid.iter().map(|&i| p.pos[i].z).fold(f64::MIN, f64::max);
+    for &i in &fluid {
+        let k = ((top + 0.5 * l0 - p.pos[i].z) / (2.0 * l0)).floor() as usize;
+        if acc.len() <= k {
+            acc.resize(k + 1, (0.0, 0.0, 0));
+        }
+        acc[k].0 += p.pressure[i];
+        acc[k].1 += top + 0.5 * l0 - p.pos[i].z;
+        acc[k].2 += 1;
+    }
+}
+
+/// Ratios P / (rho0 g h) of the time- and bin-averaged pressure, bins below the top `skip`.
+fn hydrostatic_ratios(acc: &[(f64, f64, usize)], rho_g: f64, skip: usize) -> Vec<f64> {
+    acc.iter().skip(skip).filter(|s| s.2 > 0).map(|s| s.0 / (rho_g * s.1)).collect()
+}
+
+#[test]
+fn still_water_settles_to_hydrostatic_pressure() {
+    let (l0, depth) = (0.01, 0.2);
+    let mut means = Vec::new();
+    for form in [GradientForm::Corrected, GradientForm::Study] {
+        let mut sim = still_water(l0, depth, 0.1, form);
+        let fluid0 = sim.particles.counts()[0];
+        let settle = (1.5 / sim.params.dt).round() as u64;
+        for _ in 0..settle {
+            sim.advance().unwrap();
+        }
+        // Average over the next 0.5 s.
+        let mut acc = Vec::new();
+        let mut rms_max: f64 = 0.0;
+        for _ in 0..50 {
+            for _ in 0..((0.01 / sim.params.dt).round() as u64) {
+                sim.advance().unwrap();
+            }
+            accumulate_layers(&sim, &mut acc);
+            let p = &sim.particles;
+            let v2: Vec<f64> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.vel[i].length_squared()).collect();
+            rms_max = rms_max.max((v2.iter().sum::<f64>() / v2.len() as f64).sqrt());
+        }
+        let ratios = hydrostatic_ratios(&acc, 1000.0 * 9.81, 2);
+        let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+        let worst = ratios.iter().map(|r| (r - 1.0).abs()).fold(0.0, f64::max);
+        eprintln!(
+            "{form:?}: P / rho0 g h by 2-layer bin (below the top 4 layers) {:?}; mean {mean:.4}, rms speed up to {rms_max:.4} m/s",
+            ratios.iter().map(|r| (r * 1000.0).round() / 1000.0).collect::<Vec<_>>()
+        );
+        means.push(mean);
+        if form == GradientForm::Corrected {
+            assert!(worst < 0.05, "corrected gradient: a depth bin is {:.1}% off rho0 g h", 100.0 * worst);
+        }
+        // At rest: the rms speed stays a small fraction of sqrt(g H).
+        let scale = (9.81 * depth).sqrt();
+        assert!(rms_max < 0.03 * scale, "still water moves: rms {rms_max} m/s against sqrt(g H) = {scale}");
+        // No particle left, none went through a wall.
+        assert_eq!(sim.particles.counts()[0], fluid0);
+        assert_eq!(sim.removed, [0; 4]);
+        let p = &sim.particles;
+        assert!((0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).all(|i| {
+            let x = p.pos[i];
+            x.x > 0.0 && x.y > 0.0 && x.z > 0.0 && x.x < 0.1 && x.y < 0.1
+        }));
+    }
+    // The study's normalisation pushes harder than the corrected one: its pressure settles lower.
+    assert!(means[1] < means[0], "study {} vs corrected {}", means[1], means[0]);
+}
