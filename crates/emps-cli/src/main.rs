@@ -1,6 +1,8 @@
 //! The `emps` command: CAD to particles, and (later stages) the E-MPS solver.
 
 mod bench;
+mod case;
+mod run;
 mod shape;
 mod voxelize;
 
@@ -19,6 +21,10 @@ struct Cli {
 enum Command {
     /// Turn an STL solid into particles on a cubic lattice, and report what was found and lost.
     Voxelize(voxelize::VoxelizeArgs),
+    /// Run a case file: snapshots, log, checkpoints and a summary in the output folder.
+    Run(run::RunArgs),
+    /// Validate a case file and print what it would create.
+    Check(run::CheckArgs),
     /// Measure the solver's speed (particle-steps per second) on the standard 3D dam break.
     Bench(bench::BenchArgs),
     /// Generate a built-in shape as an STL file.
@@ -52,6 +58,8 @@ fn main() -> ExitCode {
         Command::Voxelize(args) => voxelize::run(args),
         Command::Shape(cmd) => shape::run(cmd),
         Command::Bench(args) => bench::run(args),
+        Command::Run(args) => run::run(args),
+        Command::Check(args) => run::check(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

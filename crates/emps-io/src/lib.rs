@@ -257,3 +257,16 @@ mod tests {
         assert_eq!(std::fs::read_to_string(dir.path().join("a.csv")).unwrap(), "x,y,z\n0,0,0\n");
     }
 }
+
+/// A ParaView collection (`.pvd`) listing snapshot files with their times.
+pub fn write_pvd(path: &Path, entries: &[(f64, String)]) -> Result<(), IoError> {
+    write_atomic(path, |w| {
+        writeln!(w, "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\" byte_order=\"LittleEndian\">\n  <Collection>")?;
+        for (t, file) in entries {
+            writeln!(w, "    <DataSet timestep=\"{t}\" group=\"\" part=\"0\" file=\"{file}\"/>")?;
+        }
+        writeln!(w, "  </Collection>\n</VTKFile>")
+    })
+}
+
+pub mod checkpoint;

@@ -1,0 +1,394 @@
+//! The case file (TOML): reading, validation with the field's path and line, and building the
+//! scene. The fields are documented in docs/case-file.md.
+
+use std::path::{Path, PathBuf};
+
+use emps_geometry::DVec3;
+use emps_solver::{build_scene, Box3, Gate, GateSpec, GradientForm, Parameters, Particles, SceneReport, SceneSpec, SolidSpec, TankSpec};
+use serde::Deserialize;
+
+fn default_re() -> f64 {
+    2.1
+}
+fn default_density() -> f64 {
+    1000.0
+}
+fn default_viscosity() -> f64 {
+    1e-6
+}
+fn default_gravity() -> [f64; 3] {
+    [0.0, 0.0, -9.81]
+}
+fn default_mach() -> f64 {
+    0.2
+}
+fn default_collision() -> f64 {
+    0.5
+}
+fn default_restitution() -> f64 {
+    0.2
+}
+fn default_layers() -> usize {
+    2
+}
+fn default_one() -> f64 {
+    1.0
+}
+fn default_gradient() -> GradientForm {
+    GradientForm::Corrected
+}
+fn default_true() -> bool {
+    true
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CaseFile {
+    pub simulation: SimulationSection,
+    #[serde(default)]
+    pub output: OutputSection,
+    pub tank: TankSection,
+    #[serde(default)]
+    pub fluid: Vec<BoxSection>,
+    #[serde(default)]
+    pub gate: Vec<GateSection>,
+    #[serde(default)]
+    pub obstacle: Vec<ObstacleSection>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimulationSection {
+    pub spacing: f64,
+    pub end_time: f64,
+    pub dt: Option<f64>,
+    #[serde(default = "default_re")]
+    pub effective_radius: f64,
+    #[serde(default = "default_density")]
+    pub density: f64,
+    #[serde(default = "default_viscosity")]
+    pub viscosity: f64,
+    #[serde(default = "default_gravity")]
+    pub gravity: [f64; 3],
+    pub max_speed: Option<f64>,
+    pub sound_speed: Option<f64>,
+    #[serde(default = "default_mach")]
+    pub mach: f64,
+    #[serde(default = "default_collision")]
+    pub collision_distance: f64,
+    #[serde(default = "default_restitution")]
+    pub restitution: f64,
+    #[serde(default = "default_gradient")]
+    pub gradient: GradientForm,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputSection {
+    /// Seconds between snapshots and log lines (default: end_time / 50).
+    pub interval: Option<f64>,
+    /// Seconds between checkpoints (default: 1 s; 0 for none).
+    pub checkpoint_interval: Option<f64>,
+    /// Write VTU snapshots (default true).
+    #[serde(default = "default_true")]
+    pub snapshots: bool,
+}
+
+impl Default for OutputSection {
+    fn default() -> Self {
+        OutputSection { interval: None, checkpoint_interval: None, snapshots: true }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TankSection {
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+    #[serde(default = "default_layers")]
+    pub wall_layers: usize,
+    #[serde(default = "default_layers")]
+    pub dummy_layers: usize,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoxSection {
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GateSection {
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+    pub start_time: f64,
+    pub velocity: [f64; 3],
+    pub travel: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObstacleSection {
+    /// STL file, relative to the case file's folder.
+    pub file: String,
+    #[serde(default)]
+    pub unit: Option<String>,
+    #[serde(default = "default_one")]
+    pub scale: f64,
+    #[serde(default)]
+    pub rotate: [f64; 3],
+    #[serde(default)]
+    pub translate: [f64; 3],
+    #[serde(default = "default_layers")]
+    pub wall_layers: usize,
+    #[serde(default = "default_layers")]
+    pub dummy_layers: usize,
+}
+
+/// An error in a case file, with where it is.
+#[derive(Debug)]
+pub struct CaseError {
+    pub file: String,
+    pub line: Option<usize>,
+    pub path: String,
+    pub message: String,
+}
+
+impl std::fmt::Display for CaseError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.line {
+            Some(l) => write!(f, "{}:{}: {}: {}", self.file, l, self.path, self.message),
+            None => write!(f, "{}: {}: {}", self.file, self.path, self.message),
+        }
+    }
+}
+
+impl std::error::Error for CaseError {}
+
+/// The line of `key` in the `index`-th `[section]` or `[[section]]` block (1-based), found by
+/// scanning the text; the section's header line when the key is not written out.
+pub fn locate(text: &str, section: &str, index: usize, key: Option<&str>) -> Option<usize> {
+    let mut seen = 0usize;
+    let mut inside = false;
+    let mut header_line = None;
+    for (n, raw) in text.lines().enumerate() {
+        let line = raw.trim();
+        if line.starts_with('[') {
+            let name = line.trim_start_matches('[').split(']').next().unwrap_or("").trim();
+            if inside {
+                break;
+            }
+            if name == section {
+                if seen == index {
+                    inside = true;
+                    header_line = Some(n + 1);
+                }
+                seen += 1;
+            }
+            continue;
+        }
+        if inside {
+            if let Some(k) = key {
+                let lhs = line.split('=').next().unwrap_or("").trim();
+                if line.contains('=') && lhs == k {
+                    return Some(n + 1);
+                }
+            }
+        }
+    }
+    header_line
+}
+
+/// A validated case, ready to build.
+pub struct Case {
+    pub file: PathBuf,
+    pub parsed: CaseFile,
+    pub params: Parameters,
+    pub spec: SceneSpec,
+    pub end_time: f64,
+    pub output_interval: f64,
+    pub checkpoint_interval: f64,
+}
+
+/// The section path and line an error at `offset` of `text` is in (for TOML parse errors).
+fn path_at(text: &str, offset: usize) -> (usize, String) {
+    let line = text[..offset.min(text.len())].matches('\n').count() + 1;
+    let mut section = String::from("(top level)");
+    let mut counts: std::collections::HashMap<String, usize> = Default::default();
+    for raw in text.lines().take(line) {
+        let l = raw.trim();
+        if l.starts_with("[[") {
+            let name = l.trim_matches(|c| c == '[' || c == ']').trim().to_string();
+            let c = counts.entry(name.clone()).or_insert(0);
+            section = format!("{name}[{}]", *c);
+            *c += 1;
+        } else if l.starts_with('[') {
+            section = l.trim_matches(|c| c == '[' || c == ']').trim().to_string();
+        }
+    }
+    let key = text.lines().nth(line - 1).and_then(|l| l.split_once('=')).map(|(k, _)| k.trim().to_string());
+    match key {
+        Some(k) if !k.starts_with('[') => (line, format!("{section}.{k}")),
+        _ => (line, section),
+    }
+}
+
+impl Case {
+    /// Reads and validates a case file.
+    pub fn load(file: &Path, end_time_override: Option<f64>) -> Result<Case, CaseError> {
+        let name = file.display().to_string();
+        let err = |line: Option<usize>, path: &str, message: String| CaseError { file: name.clone(), line, path: path.to_string(), message };
+        let text = std::fs::read_to_string(file).map_err(|e| err(None, "(file)", format!("cannot read: {e}")))?;
+        let parsed: CaseFile = toml::from_str(&text).map_err(|e| {
+            let (line, path) = e.span().map(|s| path_at(&text, s.start)).unwrap_or((0, "(file)".into()));
+            err((line > 0).then_some(line), &path, e.message().trim().to_string())
+        })?;
+        let at = |section: &str, index: usize, key: &str| locate(&text, section, index, Some(key));
+        let s = &parsed.simulation;
+        let positive = |v: f64, section: &str, key: &str| -> Result<(), CaseError> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(err(at(section, 0, key), &format!("{section}.{key}"), format!("must be a positive number, got {v}")))
+            }
+        };
+        positive(s.spacing, "simulation", "spacing")?;
+        positive(s.end_time, "simulation", "end_time")?;
+        if let Some(dt) = s.dt {
+            positive(dt, "simulation", "dt")?;
+        }
+        if let Some(v) = s.max_speed {
+            positive(v, "simulation", "max_speed")?;
+        }
+        if let Some(v) = s.sound_speed {
+            positive(v, "simulation", "sound_speed")?;
+        }
+        positive(s.density, "simulation", "density")?;
+        positive(s.mach, "simulation", "mach")?;
+        positive(s.effective_radius, "simulation", "effective_radius")?;
+        let end_time = end_time_override.unwrap_or(s.end_time);
+        if !(end_time.is_finite() && end_time > 0.0) {
+            return Err(err(None, "--end-time", format!("must be a positive number, got {end_time}")));
+        }
+        let l0 = s.spacing;
+
+        // Tank.
+        let t = &parsed.tank;
+        let (tmin, tmax) = (DVec3::from_array(t.min), DVec3::from_array(t.max));
+        if !(tmin.is_finite() && tmax.is_finite()) || (tmax - tmin).min_element() < 2.0 * l0 {
+            return Err(err(at("tank", 0, "max"), "tank.max", format!("the tank {:?} to {:?} must be at least two spacings in every direction", t.min, t.max)));
+        }
+        let cells = (tmax - tmin) / l0;
+        if (cells - cells.round()).abs().max_element() > 1e-6 * cells.max_element() {
+            return Err(err(
+                at("tank", 0, "max"),
+                "tank.max",
+                format!("the tank's size {:?} m must be a whole number of spacings ({l0} m) along each axis", (tmax - tmin).to_array()),
+            ));
+        }
+        if t.wall_layers == 0 || t.wall_layers + t.dummy_layers < 3 {
+            return Err(err(at("tank", 0, "wall_layers"), "tank.wall_layers", "need at least 1 wall layer and 3 layers in all (wall + dummy) at re = 2.1 l0".into()));
+        }
+        let interior = Box3 { min: tmin, max: tmax };
+
+        // Fluid blocks.
+        if parsed.fluid.is_empty() {
+            return Err(err(None, "fluid", "the case has no [[fluid]] block".into()));
+        }
+        let mut fluids = Vec::new();
+        for (i, f) in parsed.fluid.iter().enumerate() {
+            let b = Box3 { min: DVec3::from_array(f.min), max: DVec3::from_array(f.max) };
+            if !(b.min.is_finite() && b.max.is_finite()) || b.min.cmpge(b.max).any() {
+                return Err(err(at("fluid", i, "max"), &format!("fluid[{i}].max"), format!("{:?} must be above min {:?} on every axis", f.max, f.min)));
+            }
+            if !interior.contains_box(&b, 1e-9) {
+                let key = if interior.contains(b.min) { "max" } else { "min" };
+                return Err(err(
+                    at("fluid", i, key),
+                    &format!("fluid[{i}].{key}"),
+                    format!("the block {:?} to {:?} is not inside the tank {:?} to {:?}", f.min, f.max, t.min, t.max),
+                ));
+            }
+            fluids.push(b);
+        }
+
+        // Gates.
+        let mut gates = Vec::new();
+        let mut top = tmax.z;
+        for (i, g) in parsed.gate.iter().enumerate() {
+            let b = Box3 { min: DVec3::from_array(g.min), max: DVec3::from_array(g.max) };
+            if !interior.contains_box(&b, 1e-9) || b.min.cmpge(b.max).any() {
+                return Err(err(at("gate", i, "max"), &format!("gate[{i}]"), format!("the plate {:?} to {:?} must be a box inside the tank", g.min, g.max)));
+            }
+            let v = DVec3::from_array(g.velocity);
+            if !v.is_finite() || !(g.travel.is_finite() && g.travel >= 0.0) || !g.start_time.is_finite() {
+                return Err(err(at("gate", i, "velocity"), &format!("gate[{i}]"), "velocity, travel and start_time must be finite, travel zero or more".into()));
+            }
+            if g.travel > 0.0 && v.length() == 0.0 {
+                return Err(err(at("gate", i, "velocity"), &format!("gate[{i}].velocity"), "is zero but travel is not".into()));
+            }
+            top = top.max(b.max.z + g.travel * v.z.abs() / v.length().max(1e-30));
+            gates.push(GateSpec { region: b, gate: Gate { velocity: v, start_time: g.start_time, travel: g.travel } });
+        }
+
+        // Obstacles: voxelised on the scene lattice (cells from the tank's inner corner).
+        let dir = file.parent().unwrap_or(Path::new("."));
+        let mut solids = Vec::new();
+        for (i, o) in parsed.obstacle.iter().enumerate() {
+            let path = dir.join(&o.file);
+            let cells = crate::voxelize::voxelize_for_scene(&path, o.unit.as_deref(), o.scale, o.rotate, o.translate, l0, tmin)
+                .map_err(|e| err(at("obstacle", i, "file"), &format!("obstacle[{i}].file"), format!("{e:#}")))?;
+            let outside = cells.iter().any(|c| {
+                let p = tmin + l0 * (DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) + DVec3::splat(0.5));
+                !interior.contains(p)
+            });
+            if outside {
+                return Err(err(at("obstacle", i, "file"), &format!("obstacle[{i}]"), "part of the obstacle lies outside the tank".into()));
+            }
+            solids.push(SolidSpec { name: o.file.clone(), cells, wall_layers: o.wall_layers, dummy_layers: o.dummy_layers });
+        }
+
+        let g = DVec3::from_array(s.gravity);
+        let water_top = fluids.iter().map(|b| b.max.z).fold(f64::MIN, f64::max);
+        let u_max = s.max_speed.unwrap_or_else(|| (2.0 * g.length() * (water_top - tmin.z)).sqrt());
+        let layers = (t.wall_layers + t.dummy_layers + 3) as f64 * l0;
+        let domain_min = tmin - DVec3::splat(layers);
+        let domain_max = DVec3::new(tmax.x + layers, tmax.y + layers, top + (tmax.z - tmin.z) + layers);
+        let mut params = Parameters::new(l0, u_max, domain_min, domain_max);
+        params.effective_radius = s.effective_radius;
+        params.density = s.density;
+        params.viscosity = s.viscosity;
+        params.gravity = g;
+        params.sound_speed = s.sound_speed.unwrap_or(u_max / s.mach);
+        params.collision_distance = s.collision_distance;
+        params.restitution = s.restitution;
+        params.gradient = s.gradient;
+        params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
+        params.validate().map_err(|e| err(at("simulation", 0, "spacing"), "simulation", e.to_string()))?;
+
+        let output_interval = parsed.output.interval.unwrap_or(end_time / 50.0);
+        if !(output_interval.is_finite() && output_interval > 0.0) {
+            return Err(err(at("output", 0, "interval"), "output.interval", format!("must be a positive number, got {output_interval}")));
+        }
+        let checkpoint_interval = parsed.output.checkpoint_interval.unwrap_or(1.0);
+        if !(checkpoint_interval.is_finite() && checkpoint_interval >= 0.0) {
+            return Err(err(at("output", 0, "checkpoint_interval"), "output.checkpoint_interval", "must be zero (none) or a positive number".into()));
+        }
+        let spec = SceneSpec {
+            spacing: l0,
+            origin: tmin,
+            tank: Some(TankSpec { interior, wall_layers: t.wall_layers, dummy_layers: t.dummy_layers }),
+            fluids,
+            gates,
+            solids,
+        };
+        Ok(Case { file: file.to_path_buf(), parsed, params, spec, end_time, output_interval, checkpoint_interval })
+    }
+
+    /// Builds the particles.
+    pub fn build(&self) -> anyhow::Result<(Particles, Vec<Gate>, SceneReport)> {
+        Ok(build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?)
+    }
+}

@@ -1,0 +1,322 @@
+//! `emps run CASE` and `emps check CASE`: the simulation driver. It observes the solver: snapshots,
+//! log, checkpoints, progress and the summary are all written here, never inside the physics.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use emps_io::checkpoint::{read_checkpoint, write_checkpoint, Header};
+use emps_io::{write_atomic, write_points, write_pvd, Field, PointCloud};
+use emps_solver::{Particles, Simulation};
+use serde_json::json;
+
+use crate::case::Case;
+
+#[derive(Args)]
+pub struct RunArgs {
+    /// Case file (TOML).
+    pub case: PathBuf,
+    /// Output folder (default: out/<case name>).
+    #[arg(long, short)]
+    pub output: Option<PathBuf>,
+    /// Simulated end time (s), overriding the case's.
+    #[arg(long, value_parser = crate::parse_positive)]
+    pub end_time: Option<f64>,
+    /// Worker threads (default: all cores). Results do not depend on it.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Continue the run whose outputs are in this folder, from its last checkpoint.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// No progress display.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Args)]
+pub struct CheckArgs {
+    /// Case file (TOML).
+    pub case: PathBuf,
+}
+
+/// Snapshot of the particles as VTU.
+pub fn write_snapshot(path: &Path, p: &Particles) -> Result<()> {
+    let points: Vec<[f64; 3]> = p.pos.iter().map(|v| v.to_array()).collect();
+    let vel: Vec<[f64; 3]> = p.vel.iter().map(|v| v.to_array()).collect();
+    let kind: Vec<u8> = p.kind.iter().map(|k| *k as u8).collect();
+    let id: Vec<i32> = p.id.iter().map(|&i| i as i32).collect();
+    let group: Vec<i32> = p.group.iter().map(|&g| g as i32).collect();
+    let fields = [
+        ("kind", Field::U8(&kind)),
+        ("velocity", Field::Vec3(&vel)),
+        ("pressure", Field::F64(&p.pressure)),
+        ("number_density", Field::F64(&p.number_density)),
+        ("id", Field::I32(&id)),
+        ("group", Field::I32(&group)),
+    ];
+    write_points(path, &PointCloud { points: &points, fields: &fields })?;
+    Ok(())
+}
+
+struct Progress {
+    bar: Option<indicatif::ProgressBar>,
+    last_line: Instant,
+    start: Instant,
+}
+
+impl Progress {
+    fn new(quiet: bool, total_steps: u64, first: u64) -> Progress {
+        let bar = (!quiet && std::io::stderr().is_terminal()).then(|| {
+            let b = indicatif::ProgressBar::new(total_steps);
+            b.set_style(
+                indicatif::ProgressStyle::with_template("{bar:30} t = {msg} | {per_sec} | ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            b.set_position(first);
+            b
+        });
+        Progress { bar, last_line: Instant::now(), start: Instant::now() }
+    }
+
+    fn update(&mut self, quiet: bool, sim: &Simulation, end_step: u64, first: u64) {
+        if let Some(b) = &self.bar {
+            if sim.step % 16 == 0 || sim.step == end_step {
+                b.set_position(sim.step);
+                b.set_message(format!("{:.4} / {:.4} s", sim.time(), end_step as f64 * sim.params.dt));
+            }
+        } else if !quiet && self.last_line.elapsed() > Duration::from_secs(5) {
+            self.last_line = Instant::now();
+            let done = (sim.step - first) as f64;
+            let rate = done / self.start.elapsed().as_secs_f64();
+            let eta = (end_step - sim.step) as f64 / rate.max(1e-9);
+            eprintln!("t = {:.4} / {:.4} s, step {} / {end_step}, {rate:.0} steps/s, ETA {eta:.0} s", sim.time(), end_step as f64 * sim.params.dt, sim.step);
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+    }
+}
+
+/// Everything the driver writes, kept together so a resumed run can extend it.
+struct Outputs {
+    dir: PathBuf,
+    log: Vec<String>,
+    pvd: Vec<(f64, String)>,
+    next_snapshot: u64,
+}
+
+impl Outputs {
+    fn log_header() -> &'static str {
+        "time,step,dt,kinetic_energy,potential_energy,max_speed,max_pressure,fluid_out,particles_out"
+    }
+
+    fn record(&mut self, sim: &Simulation, snapshots: bool) -> Result<()> {
+        let d = sim.diagnostics();
+        self.log.push(format!(
+            "{},{},{},{},{},{},{},{},{}",
+            d.time, d.step, sim.params.dt, d.kinetic_energy, d.potential_energy, d.max_speed, d.max_pressure, d.fluid_out, d.particles_out
+        ));
+        write_atomic(&self.dir.join("log.csv"), |w| {
+            use std::io::Write;
+            writeln!(w, "{}", Self::log_header())?;
+            for l in &self.log {
+                writeln!(w, "{l}")?;
+            }
+            Ok(())
+        })?;
+        if snapshots {
+            let name = format!("snapshots/particles_{:05}.vtu", self.next_snapshot);
+            write_snapshot(&self.dir.join(&name), &sim.particles)?;
+            self.pvd.push((sim.time(), name));
+            self.next_snapshot += 1;
+            write_pvd(&self.dir.join("particles.pvd"), &self.pvd)?;
+        }
+        Ok(())
+    }
+
+    fn state(&self) -> serde_json::Value {
+        json!({ "log": self.log, "pvd": self.pvd, "next_snapshot": self.next_snapshot })
+    }
+
+    fn restore(dir: &Path, v: &serde_json::Value) -> Result<Outputs> {
+        let log = serde_json::from_value(v["log"].clone()).context("checkpoint: driver state")?;
+        let pvd = serde_json::from_value(v["pvd"].clone()).context("checkpoint: driver state")?;
+        let next_snapshot = v["next_snapshot"].as_u64().context("checkpoint: driver state")?;
+        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot })
+    }
+}
+
+fn header(sim: &Simulation, outputs: &Outputs) -> Header {
+    Header {
+        step: sim.step,
+        removed: sim.removed,
+        particles: sim.particles.len(),
+        params: sim.params,
+        gates: sim.gates.clone(),
+        body_density: sim.body_density.clone(),
+        extra: outputs.state(),
+    }
+}
+
+fn counts_json(c: [usize; 4]) -> serde_json::Value {
+    json!({ "fluid": c[0], "wall": c[1], "dummy": c[2], "rigid": c[3], "total": c.iter().sum::<usize>() })
+}
+
+pub fn check(a: CheckArgs) -> Result<()> {
+    let case = Case::load(&a.case, None)?;
+    let (particles, _, report) = case.build()?;
+    let c = report.counts;
+    let p = &case.params;
+    let n = particles.len();
+    let steps = (case.end_time / p.dt).round() as u64;
+    println!("{}: valid", a.case.display());
+    println!("  particles: {} fluid, {} wall, {} dummy, {} rigid ({} in all)", c[0], c[1], c[2], c[3], n);
+    if report.fluid_overlap_removed > 0 {
+        println!("  fluid cells left out where walls, gates or obstacles are: {}", report.fluid_overlap_removed);
+    }
+    println!("  l0 = {} m, re = {} l0, rho0 = {} kg/m^3, nu = {} m^2/s", p.spacing, p.effective_radius, p.density, p.viscosity);
+    println!("  u_max = {:.4} m/s, c = {:.4} m/s, dt = {:.4e} s", p.max_speed, p.sound_speed, p.dt);
+    println!("  Courant numbers: acoustic c dt / l0 = {:.3}, velocity u_max dt / l0 = {:.3}", p.acoustic_courant(), p.velocity_courant());
+    println!("  {} steps to t = {} s, {:.3e} particle-steps", steps, case.end_time, steps as f64 * n as f64);
+    println!("  memory: about {:.0} MB ({} bytes per particle)", n as f64 * 150.0 / 1e6, 150);
+    for w in p.warnings() {
+        println!("  warning: {w}");
+    }
+    Ok(())
+}
+
+pub fn run(a: RunArgs) -> Result<()> {
+    if let Some(t) = a.threads {
+        if t == 0 {
+            bail!("--threads must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
+    }
+    let case = Case::load(&a.case, a.end_time)?;
+    let stem = a.case.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "case".into());
+    let dir = a.resume.clone().or(a.output.clone()).unwrap_or_else(|| PathBuf::from("out").join(&stem));
+    std::fs::create_dir_all(dir.join("snapshots")).with_context(|| format!("{}: cannot create the output folder", dir.display()))?;
+
+    let (mut sim, mut outputs, initial_counts, overlap) = if let Some(rdir) = &a.resume {
+        let path = rdir.join("checkpoint.bin");
+        let (h, particles) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
+        if h.params != case.params {
+            bail!("{}: the case's parameters differ from the checkpoint's in {}; resume with the case file the run started from", a.case.display(), path.display());
+        }
+        let mut sim = Simulation::new(h.params, particles, h.gates, h.body_density)?;
+        sim.step = h.step;
+        sim.removed = h.removed;
+        let outputs = Outputs::restore(&dir, &h.extra)?;
+        let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
+        let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
+        eprintln!("resuming {} at t = {:.4} s (step {})", dir.display(), sim.time(), sim.step);
+        (sim, outputs, initial, overlap)
+    } else {
+        let (particles, gates, report) = case.build()?;
+        let sim = Simulation::new(case.params, particles, gates, vec![])?;
+        let outputs = Outputs { dir: dir.clone(), log: Vec::new(), pvd: Vec::new(), next_snapshot: 0 };
+        (sim, outputs, report.counts, report.fluid_overlap_removed)
+    };
+    for w in sim.params.warnings() {
+        eprintln!("warning: {w}");
+    }
+    let dt = sim.params.dt;
+    let end_step = (case.end_time / dt).round() as u64;
+    let every = ((case.output_interval / dt).round() as u64).max(1);
+    let checkpoint_every = if case.checkpoint_interval > 0.0 { ((case.checkpoint_interval / dt).round() as u64).max(1) } else { u64::MAX };
+    let snapshots = case.parsed.output.snapshots;
+    if sim.step == 0 {
+        outputs.record(&sim, snapshots)?;
+    }
+    let extra_state = |outputs: &Outputs| {
+        let mut v = outputs.state();
+        v["initial_counts"] = json!(initial_counts);
+        v["fluid_overlap_removed"] = json!(overlap);
+        v
+    };
+    let first = sim.step;
+    let started = Instant::now();
+    let mut progress = Progress::new(a.quiet, end_step, first);
+    let mut last_good: Option<(u64, Particles, [u64; 4])> = None;
+    let mut failure = None;
+    while sim.step < end_step {
+        if let Err(e) = sim.advance() {
+            failure = Some(e);
+            break;
+        }
+        progress.update(a.quiet, &sim, end_step, first);
+        if sim.step % every == 0 || sim.step == end_step {
+            outputs.record(&sim, snapshots)?;
+            last_good = Some((sim.step, sim.particles.clone(), sim.removed));
+        }
+        if sim.step % checkpoint_every == 0 || sim.step == end_step {
+            let mut h = header(&sim, &outputs);
+            h.extra = extra_state(&outputs);
+            write_checkpoint(&dir.join("checkpoint.bin"), &h, &sim.particles)?;
+        }
+    }
+    progress.finish();
+    let wall = started.elapsed().as_secs_f64();
+    let steps_done = sim.step - first;
+    let n = sim.particles.len();
+    let d = sim.diagnostics();
+    let timers: serde_json::Map<String, serde_json::Value> = sim.timers.stages().iter().map(|(k, v)| (k.to_string(), json!(v.as_secs_f64()))).collect();
+    let mut summary = json!({
+        "case": a.case.display().to_string(),
+        "status": if failure.is_some() { "blow-up" } else { "finished" },
+        "particles_initial": counts_json(initial_counts),
+        "particles_final": counts_json(sim.particles.counts()),
+        "particles_out": { "fluid": sim.removed[0], "wall": sim.removed[1], "dummy": sim.removed[2], "rigid": sim.removed[3] },
+        "fluid_overlap_removed": overlap,
+        "steps": sim.step,
+        "steps_this_run": steps_done,
+        "simulated_time": sim.time(),
+        "wall_seconds": wall,
+        "particle_steps_per_second": n as f64 * steps_done as f64 / wall.max(1e-9),
+        "threads": rayon::current_num_threads(),
+        "dt": dt,
+        "sound_speed": sim.params.sound_speed,
+        "max_speed_assumed": sim.params.max_speed,
+        "acoustic_courant": sim.params.acoustic_courant(),
+        "velocity_courant": sim.params.velocity_courant(),
+        "bytes_per_particle": sim.bytes_per_particle(),
+        "stage_seconds": timers,
+        "final": d,
+    });
+    if let Some(e) = &failure {
+        summary["error"] = json!(e.to_string());
+        if let Some((step, particles, removed)) = &last_good {
+            write_snapshot(&dir.join("snapshots/last_good.vtu"), particles)?;
+            let mut h = header(&sim, &outputs);
+            h.step = *step;
+            h.removed = *removed;
+            h.particles = particles.len();
+            h.extra = extra_state(&outputs);
+            write_checkpoint(&dir.join("checkpoint_last_good.bin"), &h, particles)?;
+            summary["last_good_step"] = json!(step);
+        }
+    }
+    write_atomic(&dir.join("summary.json"), |w| {
+        use std::io::Write;
+        writeln!(w, "{}", serde_json::to_string_pretty(&summary).unwrap_or_default())
+    })?;
+    if let Some(e) = failure {
+        bail!("{e}; the last good state is in {}", dir.join("snapshots/last_good.vtu").display());
+    }
+    if !a.quiet {
+        eprintln!(
+            "{}: t = {:.4} s in {} steps ({wall:.1} s, {:.2} million particle-steps/s); {} particles out; results in {}",
+            a.case.display(),
+            sim.time(),
+            sim.step,
+            summary["particle_steps_per_second"].as_f64().unwrap_or(0.0) / 1e6,
+            d.particles_out,
+            dir.display()
+        );
+    }
+    Ok(())
+}

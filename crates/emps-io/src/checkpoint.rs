@@ -1,0 +1,110 @@
+//! Checkpoints: the complete state of a simulation, so that a resumed run continues bitwise as
+//! the uninterrupted one would.
+//!
+//! Layout: the 8 bytes `EMPSCKP1`, a little-endian u64 header length, a JSON header
+//! ([`Header`]), then the particle arrays in order, little-endian: positions and velocities
+//! (3 x f64 each), kinds (u8), groups (u16), ids (u32).
+
+use std::io::Write;
+use std::path::Path;
+
+use emps_solver::{Gate, Kind, Parameters, Particles};
+use glam::DVec3;
+use thiserror::Error;
+
+use crate::{write_atomic, IoError};
+
+const MAGIC: &[u8; 8] = b"EMPSCKP1";
+
+/// Everything but the particle arrays.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Header {
+    pub step: u64,
+    pub removed: [u64; 4],
+    pub particles: usize,
+    pub params: Parameters,
+    pub gates: Vec<Gate>,
+    pub body_density: Vec<f64>,
+    /// Free-form state of the driver (output counters, rigid bodies' poses...), as JSON.
+    pub extra: serde_json::Value,
+}
+
+#[non_exhaustive]
+#[derive(Debug, Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("{path}: not an emps checkpoint (bad magic bytes)")]
+    BadMagic { path: String },
+    #[error("{path}: damaged checkpoint: {what}")]
+    Damaged { path: String, what: String },
+    #[error(transparent)]
+    Write(#[from] IoError),
+}
+
+/// Writes a checkpoint atomically.
+pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles) -> Result<(), CheckpointError> {
+    let json = serde_json::to_vec(header).map_err(|e| CheckpointError::Damaged { path: path.display().to_string(), what: e.to_string() })?;
+    write_atomic(path, |w| {
+        w.write_all(MAGIC)?;
+        w.write_all(&(json.len() as u64).to_le_bytes())?;
+        w.write_all(&json)?;
+        for v in p.pos.iter().chain(&p.vel) {
+            for c in v.to_array() {
+                w.write_all(&c.to_le_bytes())?;
+            }
+        }
+        w.write_all(&p.kind.iter().map(|k| *k as u8).collect::<Vec<u8>>())?;
+        for g in &p.group {
+            w.write_all(&g.to_le_bytes())?;
+        }
+        for id in &p.id {
+            w.write_all(&id.to_le_bytes())?;
+        }
+        Ok(())
+    })?;
+    Ok(())
+}
+
+/// Reads a checkpoint, checking every length before it allocates.
+pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles), CheckpointError> {
+    let name = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: name.clone(), source })?;
+    let damaged = |what: &str| CheckpointError::Damaged { path: name.clone(), what: what.to_string() };
+    if bytes.len() < 16 || &bytes[..8] != MAGIC {
+        return Err(CheckpointError::BadMagic { path: name });
+    }
+    let hlen = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
+    if hlen > bytes.len() - 16 {
+        return Err(damaged("header longer than the file"));
+    }
+    let header: Header = serde_json::from_slice(&bytes[16..16 + hlen]).map_err(|e| damaged(&e.to_string()))?;
+    let n = header.particles;
+    let body = &bytes[16 + hlen..];
+    if (body.len() as u128) != (n as u128) * (48 + 48 + 1 + 2 + 4) {
+        return Err(damaged(&format!("{} bytes of particle data for {n} particles", body.len())));
+    }
+    let f = |o: usize| f64::from_le_bytes(body[o..o + 8].try_into().unwrap());
+    let mut p = Particles::default();
+    p.pos = (0..n).map(|i| DVec3::new(f(24 * i), f(24 * i + 8), f(24 * i + 16))).collect();
+    let v0 = 24 * n;
+    p.vel = (0..n).map(|i| DVec3::new(f(v0 + 24 * i), f(v0 + 24 * i + 8), f(v0 + 24 * i + 16))).collect();
+    let k0 = 48 * n;
+    p.kind = body[k0..k0 + n]
+        .iter()
+        .map(|&k| match k {
+            0 => Ok(Kind::Fluid),
+            1 => Ok(Kind::Wall),
+            2 => Ok(Kind::Dummy),
+            3 => Ok(Kind::Rigid),
+            _ => Err(damaged(&format!("particle kind {k}"))),
+        })
+        .collect::<Result<_, _>>()?;
+    let g0 = k0 + n;
+    p.group = (0..n).map(|i| u16::from_le_bytes([body[g0 + 2 * i], body[g0 + 2 * i + 1]])).collect();
+    let i0 = g0 + 2 * n;
+    p.id = (0..n).map(|i| u32::from_le_bytes(body[i0 + 4 * i..i0 + 4 * i + 4].try_into().unwrap())).collect();
+    p.pressure = vec![0.0; n];
+    p.number_density = vec![0.0; n];
+    Ok((header, p))
+}

@@ -1,0 +1,121 @@
+//! Dam break against experiments (METHOD.md section 9): the surge-front position Z = z / a
+//! against T = t sqrt(2 g / a) for a column of width a and height 2a, compared with Martin and
+//! Moyce (1952) and Koshizuka et al. (1995) from ../shared/validation, as a time-aligned
+//! comparison (one shift in T) and as the late front speed dZ/dT.
+
+use std::path::PathBuf;
+
+use emps_solver::*;
+use glam::DVec3;
+
+fn read_csv(name: &str) -> Option<Vec<(f64, f64)>> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/validation").join(name);
+    let text = std::fs::read_to_string(&path).ok()?;
+    Some(
+        text.lines()
+            .skip(1)
+            .filter_map(|l| {
+                let mut it = l.split(',').map(|v| v.trim().parse::<f64>());
+                Some((it.next()?.ok()?, it.next()?.ok()?))
+            })
+            .collect(),
+    )
+}
+
+/// Runs a column of width `a`, height 2a, `cells` particles across a, in a slab `thickness`
+/// particles thick (y), released at t = 0; returns (T, Z) of the front and the fluid counts.
+fn run_dam_break(a: f64, cells: usize, thickness: usize, t_end: f64) -> (Vec<(f64, f64)>, usize, usize) {
+    let l0 = a / cells as f64;
+    let width = thickness as f64 * l0;
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(5.0 * a, width, (2.2 * a / l0).round() * l0) };
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(a, width, 2.0 * a) }],
+        gates: vec![],
+        solids: vec![],
+    };
+    let (particles, gates, report) = build_scene(&spec).unwrap();
+    let u_max = (2.0 * 9.81 * 2.0 * a).sqrt();
+    let margin = DVec3::splat(6.0 * l0);
+    let params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 2.0 * a));
+    let mut sim = Simulation::new(params, particles, gates, vec![]).unwrap();
+    let scale = (2.0 * 9.81 / a).sqrt();
+    let every = ((0.02 / scale) / sim.params.dt).round().max(1.0) as u64;
+    let mut front = vec![(0.0, 1.0)];
+    while sim.time() * scale < t_end {
+        sim.advance().unwrap();
+        if sim.step % every == 0 {
+            let p = &sim.particles;
+            let x = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.pos[i].x).fold(0.0, f64::max) + 0.5 * l0;
+            front.push((sim.time() * scale, x / a));
+        }
+    }
+    (front, report.counts[0], sim.particles.counts()[0])
+}
+
+/// Simulated Z at T by linear interpolation.
+fn z_at(sim: &[(f64, f64)], t: f64) -> f64 {
+    let k = sim.partition_point(|p| p.0 < t).clamp(1, sim.len() - 1);
+    let (a, b) = (sim[k - 1], sim[k]);
+    a.1 + (b.1 - a.1) * (t - a.0) / (b.0 - a.0)
+}
+
+/// Best single shift in T (simulation time = experiment time + shift) and the mean relative
+/// error of Z after it, over experimental points with T in (0.3, t_max].
+fn aligned_error(sim: &[(f64, f64)], exp: &[(f64, f64)], t_max: f64) -> (f64, f64) {
+    let points: Vec<&(f64, f64)> = exp.iter().filter(|p| p.0 > 0.3 && p.0 <= t_max).collect();
+    let err = |shift: f64| points.iter().map(|p| (z_at(sim, p.0 + shift) - p.1).abs() / p.1).sum::<f64>() / points.len() as f64;
+    let mut best = (0.0, err(0.0));
+    for k in -60..=60 {
+        let s = k as f64 * 0.01;
+        let e = err(s);
+        if e < best.1 {
+            best = (s, e);
+        }
+    }
+    best
+}
+
+/// Least-squares slope dZ/dT over T in [t0, t1].
+fn slope(points: &[(f64, f64)], t0: f64, t1: f64) -> f64 {
+    let p: Vec<&(f64, f64)> = points.iter().filter(|p| p.0 >= t0 && p.0 <= t1).collect();
+    let n = p.len() as f64;
+    let (mx, my) = (p.iter().map(|q| q.0).sum::<f64>() / n, p.iter().map(|q| q.1).sum::<f64>() / n);
+    p.iter().map(|q| (q.0 - mx) * (q.1 - my)).sum::<f64>() / p.iter().map(|q| (q.0 - mx).powi(2)).sum::<f64>()
+}
+
+#[test]
+fn surge_front_follows_martin_moyce_and_koshizuka() {
+    let (Some(mm), Some(kz)) = (read_csv("martin_moyce_1952_a2.25in.csv"), read_csv("koshizuka_etal_1995.csv")) else {
+        eprintln!("skipping: ../shared/validation is absent");
+        return;
+    };
+    // Martin and Moyce's column: a = 2.25 in; l0 = a / 20; a slab four particles thick.
+    let (front, fluid0, fluid1) = run_dam_break(0.05715, 20, 4, 3.2);
+    assert_eq!(fluid0, fluid1, "fluid particles were lost");
+    // Tolerances: Martin and Moyce's two digitisations differ by about 2%, and Koshizuka's front
+    // is slower late in the run than Martin and Moyce's (dZ/dT about 1.1 against 1.35 over
+    // T = 1.2 to 3), so its speed is reported, not asserted.
+    for (name, exp, tolerance, check_speed) in [("Martin and Moyce 1952 (a = 2.25 in)", &mm, 0.05, true), ("Koshizuka et al. 1995", &kz, 0.06, false)] {
+        let (shift, err) = aligned_error(&front, exp, 3.0);
+        let unshifted = {
+            let pts: Vec<&(f64, f64)> = exp.iter().filter(|p| p.0 > 0.3 && p.0 <= 3.0).collect();
+            pts.iter().map(|p| (z_at(&front, p.0) - p.1).abs() / p.1).sum::<f64>() / pts.len() as f64
+        };
+        let (s_sim, s_exp) = (slope(&front, 1.5, 3.0), slope(exp, 1.5, 3.0));
+        eprintln!(
+            "{name}: mean |Z error| {:.1}% unshifted, {:.1}% with simulation time shifted by {shift:+.2} in T; late front speed dZ/dT {s_sim:.3} against {s_exp:.3}",
+            100.0 * unshifted,
+            100.0 * err
+        );
+        // METHOD.md 5a: the front leads by a near-constant time (the gate-release delay of the
+        // experiment); after one shift the error falls to a few percent.
+        assert!(err < tolerance, "{name}: mean error {err} after the shift");
+        assert!(shift.abs() <= 0.5, "{name}: shift {shift}");
+        if check_speed {
+            assert!((s_sim - s_exp).abs() / s_exp < 0.1, "{name}: front speed {s_sim} against {s_exp}");
+        }
+    }
+}
