@@ -239,7 +239,8 @@ impl Case {
     /// Reads and validates a case file.
     pub fn load(file: &Path, end_time_override: Option<f64>) -> Result<Case, CaseError> {
         let name = file.display().to_string();
-        let err = |line: Option<usize>, path: &str, message: String| CaseError { file: name.clone(), line, path: path.to_string(), message };
+        let err =
+            |line: Option<usize>, path: &str, message: String| CaseError { file: name.clone(), line, path: path.to_string(), message };
         let text = std::fs::read_to_string(file).map_err(|e| err(None, "(file)", format!("cannot read: {e}")))?;
         let parsed: CaseFile = toml::from_str(&text).map_err(|e| {
             let (line, path) = e.span().map(|s| path_at(&text, s.start)).unwrap_or((0, "(file)".into()));
@@ -278,7 +279,11 @@ impl Case {
         let t = &parsed.tank;
         let (tmin, tmax) = (DVec3::from_array(t.min), DVec3::from_array(t.max));
         if !(tmin.is_finite() && tmax.is_finite()) || (tmax - tmin).min_element() < 2.0 * l0 {
-            return Err(err(at("tank", 0, "max"), "tank.max", format!("the tank {:?} to {:?} must be at least two spacings in every direction", t.min, t.max)));
+            return Err(err(
+                at("tank", 0, "max"),
+                "tank.max",
+                format!("the tank {:?} to {:?} must be at least two spacings in every direction", t.min, t.max),
+            ));
         }
         let cells = (tmax - tmin) / l0;
         if (cells - cells.round()).abs().max_element() > 1e-6 * cells.max_element() {
@@ -289,7 +294,11 @@ impl Case {
             ));
         }
         if t.wall_layers == 0 || t.wall_layers + t.dummy_layers < 3 {
-            return Err(err(at("tank", 0, "wall_layers"), "tank.wall_layers", "need at least 1 wall layer and 3 layers in all (wall + dummy) at re = 2.1 l0".into()));
+            return Err(err(
+                at("tank", 0, "wall_layers"),
+                "tank.wall_layers",
+                "need at least 1 wall layer and 3 layers in all (wall + dummy) at re = 2.1 l0".into(),
+            ));
         }
         let interior = Box3 { min: tmin, max: tmax };
 
@@ -301,7 +310,11 @@ impl Case {
         for (i, f) in parsed.fluid.iter().enumerate() {
             let b = Box3 { min: DVec3::from_array(f.min), max: DVec3::from_array(f.max) };
             if !(b.min.is_finite() && b.max.is_finite()) || b.min.cmpge(b.max).any() {
-                return Err(err(at("fluid", i, "max"), &format!("fluid[{i}].max"), format!("{:?} must be above min {:?} on every axis", f.max, f.min)));
+                return Err(err(
+                    at("fluid", i, "max"),
+                    &format!("fluid[{i}].max"),
+                    format!("{:?} must be above min {:?} on every axis", f.max, f.min),
+                ));
             }
             if !interior.contains_box(&b, 1e-9) {
                 let key = if interior.contains(b.min) { "max" } else { "min" };
@@ -320,11 +333,19 @@ impl Case {
         for (i, g) in parsed.gate.iter().enumerate() {
             let b = Box3 { min: DVec3::from_array(g.min), max: DVec3::from_array(g.max) };
             if !interior.contains_box(&b, 1e-9) || b.min.cmpge(b.max).any() {
-                return Err(err(at("gate", i, "max"), &format!("gate[{i}]"), format!("the plate {:?} to {:?} must be a box inside the tank", g.min, g.max)));
+                return Err(err(
+                    at("gate", i, "max"),
+                    &format!("gate[{i}]"),
+                    format!("the plate {:?} to {:?} must be a box inside the tank", g.min, g.max),
+                ));
             }
             let v = DVec3::from_array(g.velocity);
             if !v.is_finite() || !(g.travel.is_finite() && g.travel >= 0.0) || !g.start_time.is_finite() {
-                return Err(err(at("gate", i, "velocity"), &format!("gate[{i}]"), "velocity, travel and start_time must be finite, travel zero or more".into()));
+                return Err(err(
+                    at("gate", i, "velocity"),
+                    &format!("gate[{i}]"),
+                    "velocity, travel and start_time must be finite, travel zero or more".into(),
+                ));
             }
             if g.travel > 0.0 && v.length() == 0.0 {
                 return Err(err(at("gate", i, "velocity"), &format!("gate[{i}].velocity"), "is zero but travel is not".into()));
@@ -374,7 +395,11 @@ impl Case {
         }
         let checkpoint_interval = parsed.output.checkpoint_interval.unwrap_or(1.0);
         if !(checkpoint_interval.is_finite() && checkpoint_interval >= 0.0) {
-            return Err(err(at("output", 0, "checkpoint_interval"), "output.checkpoint_interval", "must be zero (none) or a positive number".into()));
+            return Err(err(
+                at("output", 0, "checkpoint_interval"),
+                "output.checkpoint_interval",
+                "must be zero (none) or a positive number".into(),
+            ));
         }
         let spec = SceneSpec {
             spacing: l0,

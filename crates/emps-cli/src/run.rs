@@ -41,18 +41,42 @@ pub struct CheckArgs {
     pub case: PathBuf,
 }
 
-/// Snapshot of the particles as VTU.
-pub fn write_snapshot(path: &Path, p: &Particles) -> Result<()> {
-    let points: Vec<[f64; 3]> = p.pos.iter().map(|v| v.to_array()).collect();
-    let vel: Vec<[f64; 3]> = p.vel.iter().map(|v| v.to_array()).collect();
-    let kind: Vec<u8> = p.kind.iter().map(|k| *k as u8).collect();
-    let id: Vec<i32> = p.id.iter().map(|&i| i as i32).collect();
-    let group: Vec<i32> = p.group.iter().map(|&g| g as i32).collect();
+/// Which particles a snapshot holds.
+#[derive(Clone, Copy, PartialEq)]
+pub enum Selection {
+    All,
+    /// Fluid, rigid and gate particles: what moves.
+    Moving,
+    /// Walls and dummies that never move (written once, as the boundary).
+    Static,
+}
+
+fn is_static(p: &Particles, i: usize) -> bool {
+    !p.kind[i].moves_freely() && p.group[i] == 0
+}
+
+/// Snapshot of (a selection of) the particles as VTU, with the particles ordered by id.
+pub fn write_snapshot(path: &Path, p: &Particles, selection: Selection) -> Result<()> {
+    let mut keep: Vec<usize> = (0..p.len())
+        .filter(|&i| match selection {
+            Selection::All => true,
+            Selection::Moving => !is_static(p, i),
+            Selection::Static => is_static(p, i),
+        })
+        .collect();
+    keep.sort_by_key(|&i| p.id[i]);
+    let points: Vec<[f64; 3]> = keep.iter().map(|&i| p.pos[i].to_array()).collect();
+    let vel: Vec<[f64; 3]> = keep.iter().map(|&i| p.vel[i].to_array()).collect();
+    let kind: Vec<u8> = keep.iter().map(|&i| p.kind[i] as u8).collect();
+    let id: Vec<i32> = keep.iter().map(|&i| p.id[i] as i32).collect();
+    let group: Vec<i32> = keep.iter().map(|&i| p.group[i] as i32).collect();
+    let pressure: Vec<f64> = keep.iter().map(|&i| p.pressure[i]).collect();
+    let n: Vec<f64> = keep.iter().map(|&i| p.number_density[i]).collect();
     let fields = [
         ("kind", Field::U8(&kind)),
         ("velocity", Field::Vec3(&vel)),
-        ("pressure", Field::F64(&p.pressure)),
-        ("number_density", Field::F64(&p.number_density)),
+        ("pressure", Field::F64(&pressure)),
+        ("number_density", Field::F64(&n)),
         ("id", Field::I32(&id)),
         ("group", Field::I32(&group)),
     ];
@@ -71,7 +95,8 @@ impl Progress {
         let bar = (!quiet && std::io::stderr().is_terminal()).then(|| {
             let b = indicatif::ProgressBar::new(total_steps);
             b.set_style(
-                indicatif::ProgressStyle::with_template("{bar:30} t = {msg} | {per_sec} | ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+                indicatif::ProgressStyle::with_template("{bar:30} t = {msg} | {per_sec} | ETA {eta}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
             b.set_position(first);
             b
@@ -90,7 +115,12 @@ impl Progress {
             let done = (sim.step - first) as f64;
             let rate = done / self.start.elapsed().as_secs_f64();
             let eta = (end_step - sim.step) as f64 / rate.max(1e-9);
-            eprintln!("t = {:.4} / {:.4} s, step {} / {end_step}, {rate:.0} steps/s, ETA {eta:.0} s", sim.time(), end_step as f64 * sim.params.dt, sim.step);
+            eprintln!(
+                "t = {:.4} / {:.4} s, step {} / {end_step}, {rate:.0} steps/s, ETA {eta:.0} s",
+                sim.time(),
+                end_step as f64 * sim.params.dt,
+                sim.step
+            );
         }
     }
 
@@ -104,8 +134,10 @@ impl Progress {
 /// Everything the driver writes, kept together so a resumed run can extend it.
 struct Outputs {
     dir: PathBuf,
-    log: Vec<String>,
-    pvd: Vec<(f64, String)>,
+    /// (step, CSV row)
+    log: Vec<(u64, String)>,
+    /// (step, time, snapshot file)
+    pvd: Vec<(u64, f64, String)>,
     next_snapshot: u64,
 }
 
@@ -116,25 +148,47 @@ impl Outputs {
 
     fn record(&mut self, sim: &Simulation, snapshots: bool) -> Result<()> {
         let d = sim.diagnostics();
-        self.log.push(format!(
-            "{},{},{},{},{},{},{},{},{}",
-            d.time, d.step, sim.params.dt, d.kinetic_energy, d.potential_energy, d.max_speed, d.max_pressure, d.fluid_out, d.particles_out
+        self.log.push((
+            sim.step,
+            format!(
+                "{},{},{},{},{},{},{},{},{}",
+                d.time,
+                d.step,
+                sim.params.dt,
+                d.kinetic_energy,
+                d.potential_energy,
+                d.max_speed,
+                d.max_pressure,
+                d.fluid_out,
+                d.particles_out
+            ),
         ));
         write_atomic(&self.dir.join("log.csv"), |w| {
             use std::io::Write;
             writeln!(w, "{}", Self::log_header())?;
-            for l in &self.log {
+            for (_, l) in &self.log {
                 writeln!(w, "{l}")?;
             }
             Ok(())
         })?;
         if snapshots {
             let name = format!("snapshots/particles_{:05}.vtu", self.next_snapshot);
-            write_snapshot(&self.dir.join(&name), &sim.particles)?;
-            self.pvd.push((sim.time(), name));
+            write_snapshot(&self.dir.join(&name), &sim.particles, Selection::Moving)?;
+            self.pvd.push((sim.step, sim.time(), name));
             self.next_snapshot += 1;
-            write_pvd(&self.dir.join("particles.pvd"), &self.pvd)?;
+            self.write_pvd()?;
         }
+        Ok(())
+    }
+
+    /// Part 0: what moves, one file per time; part 1: the fixed walls, one file for all times.
+    fn write_pvd(&self) -> Result<()> {
+        let mut entries = Vec::new();
+        for (_, t, f) in &self.pvd {
+            entries.push((*t, f.clone(), 0));
+            entries.push((*t, "snapshots/boundary.vtu".to_string(), 1));
+        }
+        write_pvd(&self.dir.join("particles.pvd"), &entries)?;
         Ok(())
     }
 
@@ -142,10 +196,15 @@ impl Outputs {
         json!({ "log": self.log, "pvd": self.pvd, "next_snapshot": self.next_snapshot })
     }
 
-    fn restore(dir: &Path, v: &serde_json::Value) -> Result<Outputs> {
-        let log = serde_json::from_value(v["log"].clone()).context("checkpoint: driver state")?;
-        let pvd = serde_json::from_value(v["pvd"].clone()).context("checkpoint: driver state")?;
-        let next_snapshot = v["next_snapshot"].as_u64().context("checkpoint: driver state")?;
+    /// The driver state of a checkpoint, keeping only the outputs on the schedule (every
+    /// `every` steps): a run stopped between outputs wrote one extra at its end, which the
+    /// uninterrupted run does not have.
+    fn restore(dir: &Path, v: &serde_json::Value, every: u64) -> Result<Outputs> {
+        let mut log: Vec<(u64, String)> = serde_json::from_value(v["log"].clone()).context("checkpoint: driver state")?;
+        let mut pvd: Vec<(u64, f64, String)> = serde_json::from_value(v["pvd"].clone()).context("checkpoint: driver state")?;
+        log.retain(|e| e.0 % every == 0);
+        pvd.retain(|e| e.0 % every == 0);
+        let next_snapshot = pvd.len() as u64;
         Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot })
     }
 }
@@ -168,10 +227,12 @@ fn counts_json(c: [usize; 4]) -> serde_json::Value {
 
 pub fn check(a: CheckArgs) -> Result<()> {
     let case = Case::load(&a.case, None)?;
-    let (particles, _, report) = case.build()?;
+    let (particles, gates, report) = case.build()?;
     let c = report.counts;
     let p = &case.params;
     let n = particles.len();
+    let sim = Simulation::new(case.params, particles, gates, vec![])?;
+    let bytes = sim.bytes_per_particle();
     let steps = (case.end_time / p.dt).round() as u64;
     println!("{}: valid", a.case.display());
     println!("  particles: {} fluid, {} wall, {} dummy, {} rigid ({} in all)", c[0], c[1], c[2], c[3], n);
@@ -182,7 +243,7 @@ pub fn check(a: CheckArgs) -> Result<()> {
     println!("  u_max = {:.4} m/s, c = {:.4} m/s, dt = {:.4e} s", p.max_speed, p.sound_speed, p.dt);
     println!("  Courant numbers: acoustic c dt / l0 = {:.3}, velocity u_max dt / l0 = {:.3}", p.acoustic_courant(), p.velocity_courant());
     println!("  {} steps to t = {} s, {:.3e} particle-steps", steps, case.end_time, steps as f64 * n as f64);
-    println!("  memory: about {:.0} MB ({} bytes per particle)", n as f64 * 150.0 / 1e6, 150);
+    println!("  memory: about {:.0} MB for the solver ({bytes:.0} bytes per particle)", n as f64 * bytes / 1e6);
     for w in p.warnings() {
         println!("  warning: {w}");
     }
@@ -205,12 +266,17 @@ pub fn run(a: RunArgs) -> Result<()> {
         let path = rdir.join("checkpoint.bin");
         let (h, particles) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
         if h.params != case.params {
-            bail!("{}: the case's parameters differ from the checkpoint's in {}; resume with the case file the run started from", a.case.display(), path.display());
+            bail!(
+                "{}: the case's parameters differ from the checkpoint's in {}; resume with the case file the run started from",
+                a.case.display(),
+                path.display()
+            );
         }
         let mut sim = Simulation::new(h.params, particles, h.gates, h.body_density)?;
         sim.step = h.step;
         sim.removed = h.removed;
-        let outputs = Outputs::restore(&dir, &h.extra)?;
+        let every = ((case.output_interval / h.params.dt).round() as u64).max(1);
+        let outputs = Outputs::restore(&dir, &h.extra, every)?;
         let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
         let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
         eprintln!("resuming {} at t = {:.4} s (step {})", dir.display(), sim.time(), sim.step);
@@ -230,6 +296,9 @@ pub fn run(a: RunArgs) -> Result<()> {
     let checkpoint_every = if case.checkpoint_interval > 0.0 { ((case.checkpoint_interval / dt).round() as u64).max(1) } else { u64::MAX };
     let snapshots = case.parsed.output.snapshots;
     if sim.step == 0 {
+        if snapshots {
+            write_snapshot(&dir.join("snapshots/boundary.vtu"), &sim.particles, Selection::Static)?;
+        }
         outputs.record(&sim, snapshots)?;
     }
     let extra_state = |outputs: &Outputs| {
@@ -241,7 +310,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let first = sim.step;
     let started = Instant::now();
     let mut progress = Progress::new(a.quiet, end_step, first);
-    let mut last_good: Option<(u64, Particles, [u64; 4])> = None;
+    let mut last_good: Option<(u64, Particles, [u64; 4])> = Some((sim.step, sim.particles.clone(), sim.removed));
     let mut failure = None;
     while sim.step < end_step {
         if let Err(e) = sim.advance() {
@@ -264,7 +333,8 @@ pub fn run(a: RunArgs) -> Result<()> {
     let steps_done = sim.step - first;
     let n = sim.particles.len();
     let d = sim.diagnostics();
-    let timers: serde_json::Map<String, serde_json::Value> = sim.timers.stages().iter().map(|(k, v)| (k.to_string(), json!(v.as_secs_f64()))).collect();
+    let timers: serde_json::Map<String, serde_json::Value> =
+        sim.timers.stages().iter().map(|(k, v)| (k.to_string(), json!(v.as_secs_f64()))).collect();
     let mut summary = json!({
         "case": a.case.display().to_string(),
         "status": if failure.is_some() { "blow-up" } else { "finished" },
@@ -290,7 +360,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     if let Some(e) = &failure {
         summary["error"] = json!(e.to_string());
         if let Some((step, particles, removed)) = &last_good {
-            write_snapshot(&dir.join("snapshots/last_good.vtu"), particles)?;
+            write_snapshot(&dir.join("snapshots/last_good.vtu"), particles, Selection::All)?;
             let mut h = header(&sim, &outputs);
             h.step = *step;
             h.removed = *removed;

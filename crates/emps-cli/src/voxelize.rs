@@ -102,7 +102,15 @@ fn rotation(deg: [f64; 3]) -> DMat3 {
 
 /// Voxelises an STL file onto a scene's lattice (cells from `origin`, centre placement) and
 /// returns the lattice cells inside.
-pub fn voxelize_for_scene(path: &Path, unit: Option<&str>, scale: f64, rotate: [f64; 3], translate: [f64; 3], spacing: f64, origin: DVec3) -> Result<Vec<[i64; 3]>> {
+pub fn voxelize_for_scene(
+    path: &Path,
+    unit: Option<&str>,
+    scale: f64,
+    rotate: [f64; 3],
+    translate: [f64; 3],
+    spacing: f64,
+    origin: DVec3,
+) -> Result<Vec<[i64; 3]>> {
     let factor = match unit.unwrap_or("m") {
         "mm" => 1e-3,
         "cm" => 1e-2,

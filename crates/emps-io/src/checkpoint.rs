@@ -44,7 +44,8 @@ pub enum CheckpointError {
 
 /// Writes a checkpoint atomically.
 pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles) -> Result<(), CheckpointError> {
-    let json = serde_json::to_vec(header).map_err(|e| CheckpointError::Damaged { path: path.display().to_string(), what: e.to_string() })?;
+    let json =
+        serde_json::to_vec(header).map_err(|e| CheckpointError::Damaged { path: path.display().to_string(), what: e.to_string() })?;
     write_atomic(path, |w| {
         w.write_all(MAGIC)?;
         w.write_all(&(json.len() as u64).to_le_bytes())?;
@@ -81,7 +82,7 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles), CheckpointErr
     let header: Header = serde_json::from_slice(&bytes[16..16 + hlen]).map_err(|e| damaged(&e.to_string()))?;
     let n = header.particles;
     let body = &bytes[16 + hlen..];
-    if (body.len() as u128) != (n as u128) * (48 + 48 + 1 + 2 + 4) {
+    if (body.len() as u128) != (n as u128) * (24 + 24 + 1 + 2 + 4) {
         return Err(damaged(&format!("{} bytes of particle data for {n} particles", body.len())));
     }
     let f = |o: usize| f64::from_le_bytes(body[o..o + 8].try_into().unwrap());

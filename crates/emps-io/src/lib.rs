@@ -258,12 +258,12 @@ mod tests {
     }
 }
 
-/// A ParaView collection (`.pvd`) listing snapshot files with their times.
-pub fn write_pvd(path: &Path, entries: &[(f64, String)]) -> Result<(), IoError> {
+/// A ParaView collection (`.pvd`) listing snapshot files with their times and part numbers.
+pub fn write_pvd(path: &Path, entries: &[(f64, String, u32)]) -> Result<(), IoError> {
     write_atomic(path, |w| {
         writeln!(w, "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\" byte_order=\"LittleEndian\">\n  <Collection>")?;
-        for (t, file) in entries {
-            writeln!(w, "    <DataSet timestep=\"{t}\" group=\"\" part=\"0\" file=\"{file}\"/>")?;
+        for (t, file, part) in entries {
+            writeln!(w, "    <DataSet timestep=\"{t}\" group=\"\" part=\"{part}\" file=\"{file}\"/>")?;
         }
         writeln!(w, "  </Collection>\n</VTKFile>")
     })

@@ -98,7 +98,9 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
     // Tolerances: Martin and Moyce's two digitisations differ by about 2%, and Koshizuka's front
     // is slower late in the run than Martin and Moyce's (dZ/dT about 1.1 against 1.35 over
     // T = 1.2 to 3), so its speed is reported, not asserted.
-    for (name, exp, tolerance, check_speed) in [("Martin and Moyce 1952 (a = 2.25 in)", &mm, 0.05, true), ("Koshizuka et al. 1995", &kz, 0.06, false)] {
+    for (name, exp, tolerance, check_speed) in
+        [("Martin and Moyce 1952 (a = 2.25 in)", &mm, 0.05, true), ("Koshizuka et al. 1995", &kz, 0.06, false)]
+    {
         let (shift, err) = aligned_error(&front, exp, 3.0);
         let unshifted = {
             let pts: Vec<&(f64, f64)> = exp.iter().filter(|p| p.0 > 0.3 && p.0 <= 3.0).collect();

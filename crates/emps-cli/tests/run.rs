@@ -1,0 +1,161 @@
+//! `emps run` and `emps check` end to end: outputs, determinism across thread counts, resume,
+//! blow-up handling and case-file errors.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn emps(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_emps")).args(args).output().unwrap()
+}
+
+fn ok(out: Output) -> Output {
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+/// A small dam break: 6 x 4 x 8 fluid particles at l0 = 1 cm.
+fn small_case(dir: &Path, extra: &str) -> PathBuf {
+    let text = format!(
+        r#"
+[simulation]
+spacing = 0.01
+end_time = 0.06
+{extra}
+
+[output]
+interval = 0.01
+checkpoint_interval = 0.02
+
+[tank]
+min = [0.0, 0.0, 0.0]
+max = [0.2, 0.04, 0.1]
+
+[[fluid]]
+min = [0.0, 0.0, 0.0]
+max = [0.06, 0.04, 0.08]
+"#
+    );
+    let p = dir.join("small.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn a_run_writes_snapshots_log_checkpoint_and_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = small_case(dir.path(), "");
+    let out = dir.path().join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["status"], "finished");
+    assert_eq!(summary["particles_initial"]["fluid"], 192);
+    for key in ["steps", "simulated_time", "wall_seconds", "particle_steps_per_second", "dt", "sound_speed", "acoustic_courant"] {
+        assert!(summary[key].as_f64().is_some(), "{key}");
+    }
+    assert!((summary["simulated_time"].as_f64().unwrap() - 0.06).abs() < summary["dt"].as_f64().unwrap());
+    let log = std::fs::read_to_string(out.join("log.csv")).unwrap();
+    assert!(log.starts_with("time,step,dt,kinetic_energy,potential_energy,max_speed,max_pressure,fluid_out,particles_out"));
+    assert_eq!(log.lines().count(), 1 + 7, "{log}");
+    let pvd = std::fs::read_to_string(out.join("particles.pvd")).unwrap();
+    assert_eq!(pvd.matches("part=\"0\"").count(), 7);
+    assert!(out.join("snapshots/boundary.vtu").exists() && out.join("snapshots/particles_00006.vtu").exists());
+    assert!(out.join("checkpoint.bin").exists());
+    // No temporary file is left anywhere.
+    for entry in std::fs::read_dir(&out).unwrap().chain(std::fs::read_dir(out.join("snapshots")).unwrap()) {
+        let name = entry.unwrap().file_name().to_string_lossy().to_string();
+        assert!(!name.starts_with('.'), "{name}");
+    }
+}
+
+#[test]
+fn results_are_bitwise_the_same_with_one_and_two_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = small_case(dir.path(), "");
+    let (a, b) = (dir.path().join("t1"), dir.path().join("t2"));
+    ok(emps(&["run", s(&case), "-o", s(&a), "--threads", "1", "--quiet"]));
+    ok(emps(&["run", s(&case), "-o", s(&b), "--threads", "2", "--quiet"]));
+    for f in ["checkpoint.bin", "log.csv", "snapshots/particles_00006.vtu"] {
+        assert!(std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(), "{f} differs");
+    }
+}
+
+#[test]
+fn a_resumed_run_equals_the_uninterrupted_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = small_case(dir.path(), "");
+    let (whole, part) = (dir.path().join("whole"), dir.path().join("part"));
+    ok(emps(&["run", s(&case), "-o", s(&whole), "--quiet"]));
+    ok(emps(&["run", s(&case), "-o", s(&part), "--end-time", "0.03", "--quiet"]));
+    ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
+    for f in ["checkpoint.bin", "log.csv", "particles.pvd", "snapshots/particles_00006.vtu"] {
+        assert!(std::fs::read(whole.join(f)).unwrap() == std::fs::read(part.join(f)).unwrap(), "{f} differs");
+    }
+    // Resuming with other physics is refused.
+    let other = small_case(dir.path(), "restitution = 0.5");
+    let out = emps(&["run", s(&other), "--resume", s(&part), "--quiet"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("differ"));
+}
+
+#[test]
+fn a_blow_up_stops_with_a_message_and_keeps_the_last_good_state() {
+    let dir = tempfile::tempdir().unwrap();
+    // Acoustic Courant number far beyond the stability limit.
+    let case = small_case(dir.path(), "dt = 0.004");
+    let out_dir = dir.path().join("out");
+    let out = emps(&["run", s(&case), "-o", s(&out_dir), "--quiet"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("warning") && err.contains("Courant"), "{err}");
+    assert!(err.contains("blow-up"), "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["status"], "blow-up");
+    assert!(out_dir.join("snapshots/last_good.vtu").exists());
+    assert!(out_dir.join("checkpoint_last_good.bin").exists());
+}
+
+#[test]
+fn case_errors_name_the_field_and_the_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = std::fs::read_to_string(small_case(dir.path(), "")).unwrap();
+    let cases = [
+        (good.replace("end_time = 0.06", "end_time = 0.06\nspeling = 3"), "simulation.speling", "unknown field"),
+        (good.replace("spacing = 0.01", "spacing = \"fine\""), "simulation.spacing", "invalid type"),
+        (good.replace("spacing = 0.01", "spacing = -0.01"), "simulation.spacing", "positive"),
+        (good.replace("max = [0.06, 0.04, 0.08]", "max = [0.36, 0.04, 0.08]"), "fluid[0].max", "not inside the tank"),
+        (good.replace("max = [0.2, 0.04, 0.1]", "max = [0.2055, 0.04, 0.1]"), "tank.max", "whole number"),
+    ];
+    for (text, path, what) in cases {
+        let f = dir.path().join("bad.toml");
+        std::fs::write(&f, &text).unwrap();
+        let expected_line = text.lines().position(|l| {
+            let key = path.rsplit('.').next().unwrap();
+            l.trim_start().starts_with(key.split('[').next().unwrap())
+                && (path.starts_with("simulation")
+                    || path.starts_with("fluid") && l.contains("0.36")
+                    || path.starts_with("tank") && l.contains("0.2055"))
+        });
+        for cmd in ["check", "run"] {
+            let out = emps(&[cmd, s(&f), "-o", s(&dir.path().join("o"))][..if cmd == "check" { 2 } else { 4 }]);
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(!out.status.success(), "{cmd} accepted: {text}");
+            assert!(err.contains(path) && err.contains(what), "{cmd}: '{err}' should name {path} and say {what}");
+            let line = format!(":{}:", expected_line.unwrap() + 1);
+            assert!(err.contains(&line), "{cmd}: '{err}' should name line {line}");
+        }
+    }
+}
+
+#[test]
+fn check_prints_counts_and_time_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = small_case(dir.path(), "");
+    let out = ok(emps(&["check", s(&case)]));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("192 fluid"), "{text}");
+    assert!(text.contains("Courant numbers: acoustic c dt / l0 = 0.400"), "{text}");
+}
