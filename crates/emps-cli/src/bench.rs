@@ -34,12 +34,13 @@ pub fn dam_break(l0: f64) -> Result<Simulation> {
         fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.1, 0.3, 0.2) }],
         gates: vec![],
         solids: vec![],
+        bodies: vec![],
     };
-    let (particles, gates, _) = build_scene(&spec)?;
+    let (particles, gates, bodies, _) = build_scene(&spec)?;
     let u_max = (2.0 * 9.81 * 0.2f64).sqrt();
     let margin = DVec3::splat(6.0 * l0);
     let params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
-    Ok(Simulation::new(params, particles, gates, vec![])?)
+    Ok(Simulation::new(params, particles, gates, bodies)?)
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {

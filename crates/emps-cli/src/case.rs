@@ -4,7 +4,10 @@
 use std::path::{Path, PathBuf};
 
 use emps_geometry::DVec3;
-use emps_solver::{build_scene, Box3, Gate, GateSpec, GradientForm, Parameters, Particles, SceneReport, SceneSpec, SolidSpec, TankSpec};
+use emps_solver::{
+    build_scene, BodySpec, Box3, Gate, GateSpec, GradientForm, Parameters, Particles, RigidBody, SceneReport, SceneSpec, SolidSpec,
+    TankSpec,
+};
 use serde::Deserialize;
 
 fn default_re() -> f64 {
@@ -54,6 +57,67 @@ pub struct CaseFile {
     pub gate: Vec<GateSection>,
     #[serde(default)]
     pub obstacle: Vec<ObstacleSection>,
+    #[serde(default)]
+    pub body: Vec<BodySection>,
+}
+
+fn default_friction() -> f64 {
+    0.6
+}
+
+/// Where a body's mass and inertia come from.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MassFrom {
+    /// The CAD solid: mesh volume times density, mesh inertia (the same at every spacing).
+    Cad,
+    /// The voxelised particles (the study's way).
+    Particles,
+}
+
+fn default_mass_from() -> MassFrom {
+    MassFrom::Cad
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BodySection {
+    pub name: Option<String>,
+    /// STL file, relative to the case file's folder, or...
+    pub file: Option<String>,
+    /// ...a built-in shape: "tetrapod".
+    pub shape: Option<String>,
+    #[serde(default)]
+    pub unit: Option<String>,
+    #[serde(default = "default_one")]
+    pub scale: f64,
+    #[serde(default)]
+    pub rotate: [f64; 3],
+    #[serde(default)]
+    pub translate: [f64; 3],
+    /// Lower the body until its lowest point touches the tank floor.
+    #[serde(default)]
+    pub on_floor: bool,
+    pub density: f64,
+    #[serde(default = "default_mass_from")]
+    pub mass_from: MassFrom,
+    #[serde(default = "default_friction")]
+    pub friction: f64,
+    #[serde(default)]
+    pub velocity: [f64; 3],
+    #[serde(default)]
+    pub angular_velocity: [f64; 3],
+}
+
+/// What the case's bodies were made of, for the summary.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BodyInfo {
+    pub name: String,
+    pub cad_volume: f64,
+    pub particles: usize,
+    pub particle_volume: f64,
+    pub mass: f64,
+    pub mass_from: String,
 }
 
 #[derive(Debug, Deserialize)]
@@ -204,6 +268,7 @@ pub fn locate(text: &str, section: &str, index: usize, key: Option<&str>) -> Opt
 /// A validated case, ready to build.
 pub struct Case {
     pub file: PathBuf,
+    pub body_info: Vec<BodyInfo>,
     pub parsed: CaseFile,
     pub params: Parameters,
     pub spec: SceneSpec,
@@ -303,7 +368,7 @@ impl Case {
         let interior = Box3 { min: tmin, max: tmax };
 
         // Fluid blocks.
-        if parsed.fluid.is_empty() {
+        if parsed.fluid.is_empty() && parsed.body.is_empty() {
             return Err(err(None, "fluid", "the case has no [[fluid]] block".into()));
         }
         let mut fluids = Vec::new();
@@ -371,8 +436,65 @@ impl Case {
             solids.push(SolidSpec { name: o.file.clone(), cells, wall_layers: o.wall_layers, dummy_layers: o.dummy_layers });
         }
 
+        // Rigid bodies: voxelised on the scene lattice, mass from the CAD solid by default.
+        let mut bodies = Vec::new();
+        let mut body_info = Vec::new();
+        for (i, b) in parsed.body.iter().enumerate() {
+            let name = b.name.clone().unwrap_or_else(|| b.shape.clone().or(b.file.clone()).unwrap_or_else(|| format!("body {i}")));
+            let berr = |key: &str, message: String| err(at("body", i, key), &format!("body[{i}] ('{name}')"), message);
+            if !(b.density.is_finite() && b.density > 0.0) {
+                return Err(berr("density", format!("density must be a positive number in kg/m^3, got {}", b.density)));
+            }
+            if !(b.friction.is_finite() && b.friction >= 0.0) {
+                return Err(berr("friction", format!("friction must be zero or more, got {}", b.friction)));
+            }
+            let path = b.file.as_ref().map(|f| dir.join(f));
+            let (mut mesh, report) =
+                crate::voxelize::prepare_mesh(path.as_deref(), b.shape.as_deref(), b.unit.as_deref(), b.scale, b.rotate, b.translate)
+                    .map_err(|e| berr(if b.file.is_some() { "file" } else { "shape" }, format!("{e:#}")))?;
+            if b.on_floor {
+                let dz = tmin.z - mesh.bounds().min.z;
+                mesh.transform(|p| p + DVec3::new(0.0, 0.0, dz), false);
+            }
+            let cells =
+                crate::voxelize::cells_on_lattice(&mesh, report.watertight, l0, tmin).map_err(|e| berr("file", format!("{e:#}")))?;
+            if cells.is_empty() {
+                return Err(berr("scale", format!("the body has no particle at spacing {l0} m")));
+            }
+            let outside = cells
+                .iter()
+                .any(|c| !interior.contains(tmin + l0 * (DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) + DVec3::splat(0.5))));
+            if outside {
+                return Err(berr("translate", "the body is not inside the tank".into()));
+            }
+            let m = emps_geometry::mesh_mass_properties(&mesh);
+            let cad = (m.volume * b.density, m.centre_of_mass, m.inertia_matrix() * b.density);
+            let mass_properties = match b.mass_from {
+                MassFrom::Cad => Some(cad),
+                MassFrom::Particles => None,
+            };
+            let particle_volume = cells.len() as f64 * l0.powi(3);
+            body_info.push(BodyInfo {
+                name: name.clone(),
+                cad_volume: m.volume,
+                particles: cells.len(),
+                particle_volume,
+                mass: if b.mass_from == MassFrom::Cad { cad.0 } else { particle_volume * b.density },
+                mass_from: format!("{:?}", b.mass_from).to_lowercase(),
+            });
+            bodies.push(BodySpec {
+                name,
+                cells,
+                density: b.density,
+                mass_properties,
+                friction: b.friction,
+                velocity: DVec3::from_array(b.velocity),
+                angular_velocity: DVec3::from_array(b.angular_velocity),
+            });
+        }
+
         let g = DVec3::from_array(s.gravity);
-        let water_top = fluids.iter().map(|b| b.max.z).fold(f64::MIN, f64::max);
+        let water_top = fluids.iter().map(|b| b.max.z).fold(tmin.z + l0, f64::max);
         let u_max = s.max_speed.unwrap_or_else(|| (2.0 * g.length() * (water_top - tmin.z)).sqrt());
         let layers = (t.wall_layers + t.dummy_layers + 3) as f64 * l0;
         let domain_min = tmin - DVec3::splat(layers);
@@ -408,12 +530,13 @@ impl Case {
             fluids,
             gates,
             solids,
+            bodies,
         };
-        Ok(Case { file: file.to_path_buf(), parsed, params, spec, end_time, output_interval, checkpoint_interval })
+        Ok(Case { file: file.to_path_buf(), body_info, parsed, params, spec, end_time, output_interval, checkpoint_interval })
     }
 
     /// Builds the particles.
-    pub fn build(&self) -> anyhow::Result<(Particles, Vec<Gate>, SceneReport)> {
+    pub fn build(&self) -> anyhow::Result<(Particles, Vec<Gate>, Vec<RigidBody>, SceneReport)> {
         Ok(build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?)
     }
 }

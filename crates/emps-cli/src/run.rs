@@ -139,6 +139,8 @@ struct Outputs {
     /// (step, time, snapshot file)
     pvd: Vec<(u64, f64, String)>,
     next_snapshot: u64,
+    /// (step, CSV rows of the bodies)
+    bodies: Vec<(u64, String)>,
 }
 
 impl Outputs {
@@ -171,6 +173,50 @@ impl Outputs {
             }
             Ok(())
         })?;
+        if !sim.bodies.is_empty() {
+            let mut rows = String::new();
+            for (b, body) in sim.bodies.iter().enumerate() {
+                let (x, q, v, w) = (body.position, body.orientation, body.velocity, body.angular_velocity);
+                let (f, t, fc) = (body.fluid_force, body.fluid_torque, body.contact_force);
+                rows.push_str(&format!(
+                    "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                    sim.time(),
+                    b,
+                    body.name,
+                    x.x,
+                    x.y,
+                    x.z,
+                    q.w,
+                    q.x,
+                    q.y,
+                    q.z,
+                    v.x,
+                    v.y,
+                    v.z,
+                    w.x,
+                    w.y,
+                    w.z,
+                    f.x,
+                    f.y,
+                    f.z,
+                    t.x,
+                    t.y,
+                    t.z,
+                    fc.x,
+                    fc.y,
+                    fc.z
+                ));
+            }
+            self.bodies.push((sim.step, rows));
+            write_atomic(&self.dir.join("bodies.csv"), |w| {
+                use std::io::Write;
+                writeln!(w, "time,body,name,x,y,z,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,fluid_fx,fluid_fy,fluid_fz,fluid_tx,fluid_ty,fluid_tz,contact_fx,contact_fy,contact_fz")?;
+                for (_, r) in &self.bodies {
+                    write!(w, "{r}")?;
+                }
+                Ok(())
+            })?;
+        }
         if snapshots {
             let name = format!("snapshots/particles_{:05}.vtu", self.next_snapshot);
             write_snapshot(&self.dir.join(&name), &sim.particles, Selection::Moving)?;
@@ -193,7 +239,7 @@ impl Outputs {
     }
 
     fn state(&self) -> serde_json::Value {
-        json!({ "log": self.log, "pvd": self.pvd, "next_snapshot": self.next_snapshot })
+        json!({ "log": self.log, "pvd": self.pvd, "next_snapshot": self.next_snapshot, "bodies": self.bodies })
     }
 
     /// The driver state of a checkpoint, keeping only the outputs on the schedule (every
@@ -202,10 +248,12 @@ impl Outputs {
     fn restore(dir: &Path, v: &serde_json::Value, every: u64) -> Result<Outputs> {
         let mut log: Vec<(u64, String)> = serde_json::from_value(v["log"].clone()).context("checkpoint: driver state")?;
         let mut pvd: Vec<(u64, f64, String)> = serde_json::from_value(v["pvd"].clone()).context("checkpoint: driver state")?;
+        let mut bodies: Vec<(u64, String)> = serde_json::from_value(v["bodies"].clone()).unwrap_or_default();
         log.retain(|e| e.0 % every == 0);
         pvd.retain(|e| e.0 % every == 0);
+        bodies.retain(|e| e.0 % every == 0);
         let next_snapshot = pvd.len() as u64;
-        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot })
+        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies })
     }
 }
 
@@ -216,7 +264,7 @@ fn header(sim: &Simulation, outputs: &Outputs) -> Header {
         particles: sim.particles.len(),
         params: sim.params,
         gates: sim.gates.clone(),
-        body_density: sim.body_density.clone(),
+        bodies: sim.bodies.clone(),
         extra: outputs.state(),
     }
 }
@@ -227,12 +275,24 @@ fn counts_json(c: [usize; 4]) -> serde_json::Value {
 
 pub fn check(a: CheckArgs) -> Result<()> {
     let case = Case::load(&a.case, None)?;
-    let (particles, gates, report) = case.build()?;
+    let (particles, gates, bodies, report) = case.build()?;
     let c = report.counts;
     let p = &case.params;
     let n = particles.len();
-    let sim = Simulation::new(case.params, particles, gates, vec![])?;
+    let sim = Simulation::new(case.params, particles, gates, bodies)?;
     let bytes = sim.bytes_per_particle();
+    for b in &case.body_info {
+        println!(
+            "  body '{}': {} particles, voxel volume {:.4e} m^3 against CAD volume {:.4e} m^3 ({:+.1}%), mass {:.4} kg from the {}",
+            b.name,
+            b.particles,
+            b.particle_volume,
+            b.cad_volume,
+            100.0 * (b.particle_volume - b.cad_volume) / b.cad_volume,
+            b.mass,
+            if b.mass_from == "cad" { "CAD solid" } else { "particles" }
+        );
+    }
     let steps = (case.end_time / p.dt).round() as u64;
     println!("{}: valid", a.case.display());
     println!("  particles: {} fluid, {} wall, {} dummy, {} rigid ({} in all)", c[0], c[1], c[2], c[3], n);
@@ -262,7 +322,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let dir = a.resume.clone().or(a.output.clone()).unwrap_or_else(|| PathBuf::from("out").join(&stem));
     std::fs::create_dir_all(dir.join("snapshots")).with_context(|| format!("{}: cannot create the output folder", dir.display()))?;
 
-    let (mut sim, mut outputs, initial_counts, overlap) = if let Some(rdir) = &a.resume {
+    let (mut sim, mut outputs, initial_counts, overlap, initial_bodies) = if let Some(rdir) = &a.resume {
         let path = rdir.join("checkpoint.bin");
         let (h, particles) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
         if h.params != case.params {
@@ -272,20 +332,24 @@ pub fn run(a: RunArgs) -> Result<()> {
                 path.display()
             );
         }
-        let mut sim = Simulation::new(h.params, particles, h.gates, h.body_density)?;
+        let mut sim = Simulation::new(h.params, particles, h.gates, h.bodies)?;
+        sim.tank = case.spec.tank.map(|t| t.interior);
         sim.step = h.step;
         sim.removed = h.removed;
         let every = ((case.output_interval / h.params.dt).round() as u64).max(1);
         let outputs = Outputs::restore(&dir, &h.extra, every)?;
         let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
         let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
+        let initial_bodies: Vec<(glam::DVec3, glam::DQuat)> = serde_json::from_value(h.extra["initial_bodies"].clone()).unwrap_or_default();
         eprintln!("resuming {} at t = {:.4} s (step {})", dir.display(), sim.time(), sim.step);
-        (sim, outputs, initial, overlap)
+        (sim, outputs, initial, overlap, initial_bodies)
     } else {
-        let (particles, gates, report) = case.build()?;
-        let sim = Simulation::new(case.params, particles, gates, vec![])?;
-        let outputs = Outputs { dir: dir.clone(), log: Vec::new(), pvd: Vec::new(), next_snapshot: 0 };
-        (sim, outputs, report.counts, report.fluid_overlap_removed)
+        let (particles, gates, bodies, report) = case.build()?;
+        let mut sim = Simulation::new(case.params, particles, gates, bodies)?;
+        sim.tank = case.spec.tank.map(|t| t.interior);
+        let outputs = Outputs { dir: dir.clone(), log: Vec::new(), pvd: Vec::new(), next_snapshot: 0, bodies: Vec::new() };
+        let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
+        (sim, outputs, report.counts, report.fluid_overlap_removed, initial_bodies)
     };
     for w in sim.params.warnings() {
         eprintln!("warning: {w}");
@@ -305,6 +369,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         let mut v = outputs.state();
         v["initial_counts"] = json!(initial_counts);
         v["fluid_overlap_removed"] = json!(overlap);
+        v["initial_bodies"] = json!(initial_bodies);
         v
     };
     let first = sim.step;
@@ -356,6 +421,24 @@ pub fn run(a: RunArgs) -> Result<()> {
         "bytes_per_particle": sim.bytes_per_particle(),
         "stage_seconds": timers,
         "final": d,
+        "bodies": sim.bodies.iter().enumerate().map(|(b, body)| {
+            let (x0, q0) = initial_bodies.get(b).copied().unwrap_or((body.position, body.orientation));
+            let info = case.body_info.get(b);
+            let turn = (body.orientation * q0.inverse()).normalize();
+            json!({
+                "name": body.name,
+                "mass": body.mass,
+                "particles": info.map(|i| i.particles),
+                "particle_volume": info.map(|i| i.particle_volume),
+                "cad_volume": info.map(|i| i.cad_volume),
+                "mass_from": info.map(|i| i.mass_from.clone()),
+                "initial_position": x0.to_array(),
+                "final_position": body.position.to_array(),
+                "displacement": (body.position - x0).to_array(),
+                "rotation_degrees": 2.0 * turn.w.abs().min(1.0).acos().to_degrees(),
+                "final_orientation": [body.orientation.w, body.orientation.x, body.orientation.y, body.orientation.z],
+            })
+        }).collect::<Vec<_>>(),
     });
     if let Some(e) = &failure {
         summary["error"] = json!(e.to_string());

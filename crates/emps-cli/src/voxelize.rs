@@ -100,6 +100,43 @@ fn rotation(deg: [f64; 3]) -> DMat3 {
     DMat3::from_quat(DQuat::from_rotation_z(z) * DQuat::from_rotation_y(y) * DQuat::from_rotation_x(x))
 }
 
+/// A solid for a scene: an STL file or a built-in shape, converted to metres and placed.
+pub fn prepare_mesh(
+    path: Option<&Path>,
+    shape: Option<&str>,
+    unit: Option<&str>,
+    scale: f64,
+    rotate: [f64; 3],
+    translate: [f64; 3],
+) -> Result<(Mesh, MeshReport)> {
+    let factor = match unit.unwrap_or("m") {
+        "mm" => 1e-3,
+        "cm" => 1e-2,
+        "m" => 1.0,
+        "in" => 0.0254,
+        other => bail!("unit '{other}' is not one of mm, cm, m, in"),
+    };
+    if !(scale.is_finite() && scale > 0.0) {
+        bail!("scale must be a positive number, got {scale}");
+    }
+    let triangles = match (path, shape) {
+        (Some(p), None) => read_stl_file(p)?.triangles,
+        (None, Some("tetrapod")) => emps_geometry::tetrapod_mesh(&Default::default())?.triangle_soup(),
+        (None, Some(other)) => bail!("unknown shape '{other}' (expected \"tetrapod\")"),
+        _ => bail!("give either file or shape"),
+    };
+    let r = rotation(rotate);
+    let tr = DVec3::from_array(translate);
+    let soup: Vec<_> = triangles.iter().map(|t| t.map(|p| r * (p * factor * scale) + tr)).collect();
+    Ok(repair(&soup, RepairOptions::default()))
+}
+
+/// The lattice cells (cells from `origin`, centre placement) inside a mesh.
+pub fn cells_on_lattice(mesh: &Mesh, watertight: bool, spacing: f64, origin: DVec3) -> Result<Vec<[i64; 3]>> {
+    let options = VoxelizeOptions { spacing, origin: Some(origin), max_cells: 500_000_000, ..Default::default() };
+    Ok(voxelize(mesh, watertight, &options)?.indices)
+}
+
 /// Voxelises an STL file onto a scene's lattice (cells from `origin`, centre placement) and
 /// returns the lattice cells inside.
 pub fn voxelize_for_scene(
@@ -111,24 +148,8 @@ pub fn voxelize_for_scene(
     spacing: f64,
     origin: DVec3,
 ) -> Result<Vec<[i64; 3]>> {
-    let factor = match unit.unwrap_or("m") {
-        "mm" => 1e-3,
-        "cm" => 1e-2,
-        "m" => 1.0,
-        "in" => 0.0254,
-        other => bail!("unit '{other}' is not one of mm, cm, m, in"),
-    };
-    if !(scale.is_finite() && scale > 0.0) {
-        bail!("scale must be a positive number, got {scale}");
-    }
-    let stl = read_stl_file(path)?;
-    let r = rotation(rotate);
-    let tr = DVec3::from_array(translate);
-    let soup: Vec<_> = stl.triangles.iter().map(|t| t.map(|p| r * (p * factor * scale) + tr)).collect();
-    let (mesh, report) = repair(&soup, RepairOptions::default());
-    let options = VoxelizeOptions { spacing, origin: Some(origin), max_cells: 500_000_000, ..Default::default() };
-    let v = voxelize(&mesh, report.watertight, &options).with_context(|| format!("{}: cannot voxelise", path.display()))?;
-    Ok(v.indices)
+    let (mesh, report) = prepare_mesh(Some(path), None, unit, scale, rotate, translate)?;
+    cells_on_lattice(&mesh, report.watertight, spacing, origin).with_context(|| format!("{}: cannot voxelise", path.display()))
 }
 
 pub fn run(a: VoxelizeArgs) -> Result<()> {

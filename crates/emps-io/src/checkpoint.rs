@@ -8,7 +8,7 @@
 use std::io::Write;
 use std::path::Path;
 
-use emps_solver::{Gate, Kind, Parameters, Particles};
+use emps_solver::{Gate, Kind, Parameters, Particles, RigidBody};
 use glam::DVec3;
 use thiserror::Error;
 
@@ -24,7 +24,7 @@ pub struct Header {
     pub particles: usize,
     pub params: Parameters,
     pub gates: Vec<Gate>,
-    pub body_density: Vec<f64>,
+    pub bodies: Vec<RigidBody>,
     /// Free-form state of the driver (output counters, rigid bodies' poses...), as JSON.
     pub extra: serde_json::Value,
 }

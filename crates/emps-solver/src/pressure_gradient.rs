@@ -23,6 +23,7 @@ pub(crate) fn correct_velocity(
     pos: &[DVec3],
     vel: &[DVec3],
     kind: &[Kind],
+    group: &[u16],
     pressure: &[f64],
     density: &(impl Fn(usize) -> f64 + Sync),
     re: f64,
@@ -42,10 +43,12 @@ pub(crate) fn correct_velocity(
                 continue;
             }
             let p_i = pressure[i];
+            // A rigid particle feels what is outside its body; forces inside a body cancel.
+            let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
             let mut sum = DVec3::ZERO;
             let mut weights = 0.0;
             grid.for_each_neighbour(i, pos, re2, |j, d, r2| {
-                if r2 > 0.0 {
+                if r2 > 0.0 && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
                     let (_, w, inv_r) = weights_from_r2(r2, re, inv_re);
                     sum += (pressure[j] + p_i) * (inv_r * inv_r * w) * d;
                     weights += w;

@@ -11,6 +11,7 @@ use thiserror::Error;
 
 use crate::gate::Gate;
 use crate::particles::{Kind, Particles};
+use crate::rigid_body::RigidBody;
 
 /// An axis-aligned box (m).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -54,6 +55,21 @@ pub struct SolidSpec {
     pub dummy_layers: usize,
 }
 
+/// A rigid body given as lattice cells, with its density and, optionally, the mass, centre of mass
+/// and inertia (about the centre of mass) of its CAD solid; without them they come from the cells.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BodySpec {
+    pub name: String,
+    pub cells: Vec<[i64; 3]>,
+    /// kg/m^3
+    pub density: f64,
+    pub mass_properties: Option<(f64, DVec3, glam::DMat3)>,
+    pub friction: f64,
+    /// Initial velocity (m/s) and angular velocity (rad/s).
+    pub velocity: DVec3,
+    pub angular_velocity: DVec3,
+}
+
 /// A whole scene.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SceneSpec {
@@ -63,6 +79,7 @@ pub struct SceneSpec {
     pub fluids: Vec<Box3>,
     pub gates: Vec<GateSpec>,
     pub solids: Vec<SolidSpec>,
+    pub bodies: Vec<BodySpec>,
 }
 
 /// What building made, besides the particles.
@@ -81,6 +98,12 @@ pub enum SceneError {
     TooLarge { count: f64, limit: f64 },
     #[error("the scene has no fluid particles")]
     NoFluid,
+    #[error("body '{name}' overlaps {what} ({cells} cells)")]
+    BodyOverlap { name: String, what: &'static str, cells: usize },
+    #[error("body '{name}' has no particles at this spacing")]
+    EmptyBody { name: String },
+    #[error("more than 65534 gates and bodies")]
+    TooManyGroups,
 }
 
 /// Lattice cells (for `l0`, `origin`) whose centres lie in `b`.
@@ -98,7 +121,7 @@ fn count_in_box(b: &Box3, l0: f64) -> f64 {
 
 /// Builds the particles and gates of `spec`. Order of precedence: tank walls, then solids, then
 /// gates, then fluid (fluid never overwrites anything; the overlap is counted).
-pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, SceneReport), SceneError> {
+pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, Vec<RigidBody>, SceneReport), SceneError> {
     let l0 = spec.spacing;
     let o = spec.origin;
     let mut budget = 0.0;
@@ -169,6 +192,32 @@ pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, SceneRepor
         }
     }
 
+    // Bodies: they may not overlap walls, gates, obstacles or each other.
+    if spec.gates.len() + spec.bodies.len() > 65534 {
+        return Err(SceneError::TooManyGroups);
+    }
+    for (b, body) in spec.bodies.iter().enumerate() {
+        if body.cells.is_empty() {
+            return Err(SceneError::EmptyBody { name: body.name.clone() });
+        }
+        let mut clash: HashMap<&'static str, usize> = HashMap::new();
+        for c in &body.cells {
+            if let Some((k, _)) = occupied.get(c) {
+                let what = match k {
+                    Kind::Rigid => "another body",
+                    _ => "a wall, gate or obstacle",
+                };
+                *clash.entry(what).or_default() += 1;
+            }
+        }
+        if let Some((what, cells)) = clash.into_iter().max_by_key(|e| (e.1, e.0)) {
+            return Err(SceneError::BodyOverlap { name: body.name.clone(), what, cells });
+        }
+        for c in &body.cells {
+            put(&mut occupied, &mut order, *c, (Kind::Rigid, (b + 1) as u16));
+        }
+    }
+
     let mut report = SceneReport::default();
     for b in &spec.fluids {
         for c in cells_in_box(b, l0, o) {
@@ -185,16 +234,31 @@ pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, SceneRepor
     // Fluid first, then walls, dummies (the order only matters until the first sort).
     let mut particles = Particles::default();
     let mut by_kind: Vec<([i64; 3], Kind, u16)> = order.iter().map(|c| (*c, occupied[c].0, occupied[c].1)).collect();
-    by_kind.sort_by_key(|&(c, k, _)| (k, c[2], c[1], c[0]));
+    // Ids are consecutive within each body (sorted by kind, then group).
+    by_kind.sort_by_key(|&(c, k, g)| (k, g, c[2], c[1], c[0]));
     for (c, kind, group) in by_kind {
         let p = o + l0 * (DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) + DVec3::splat(0.5));
         particles.push(p, kind, group);
     }
     report.counts = particles.counts();
-    if report.counts[Kind::Fluid as usize] == 0 {
+    if report.counts[Kind::Fluid as usize] == 0 && spec.bodies.is_empty() {
         return Err(SceneError::NoFluid);
     }
-    Ok((particles, spec.gates.iter().map(|g| g.gate).collect(), report))
+    let mut bodies = Vec::new();
+    for (b, body) in spec.bodies.iter().enumerate() {
+        let group = (b + 1) as u16;
+        let ids: Vec<usize> = (0..particles.len()).filter(|&i| particles.kind[i] == Kind::Rigid && particles.group[i] == group).collect();
+        let positions: Vec<DVec3> = ids.iter().map(|&i| particles.pos[i]).collect();
+        let mut rb = RigidBody::new(&body.name, &positions, ids[0] as u32, l0, body.density, body.mass_properties, body.friction);
+        rb.velocity = body.velocity;
+        rb.angular_velocity = body.angular_velocity;
+        for &i in &ids {
+            let (_, u) = rb.particle_state(i - ids[0]);
+            particles.vel[i] = u;
+        }
+        bodies.push(rb);
+    }
+    Ok((particles, spec.gates.iter().map(|g| g.gate).collect(), bodies, report))
 }
 
 /// Chebyshev layer (1 = touches the outside) of every cell of a solid, by breadth-first search.
@@ -242,8 +306,9 @@ mod tests {
             fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.04, 0.05, 0.06) }],
             gates: vec![],
             solids: vec![],
+            bodies: vec![],
         };
-        let (p, _, r) = build_scene(&spec).unwrap();
+        let (p, _, _, r) = build_scene(&spec).unwrap();
         assert_eq!(r.counts[0], 4 * 5 * 6);
         // Interior 10 x 5 x 10 cells; walls two layers on five sides up to the top.
         let ring = |a: i64, b: i64, k: i64| (a + 2 * k) * (b + 2 * k) - (a + 2 * (k - 1)) * (b + 2 * (k - 1));
@@ -271,8 +336,9 @@ mod tests {
             fluids: vec![Box3 { min: DVec3::splat(0.1), max: DVec3::splat(0.12) }],
             gates: vec![],
             solids: vec![SolidSpec { name: "cube".into(), cells, wall_layers: 1, dummy_layers: 2 }],
+            bodies: vec![],
         };
-        let (_, _, r) = build_scene(&spec).unwrap();
+        let (_, _, _, r) = build_scene(&spec).unwrap();
         // 7^3 cube: layer 1 = 7^3 - 5^3 walls, layers 2-3 = 5^3 - 1 dummies, centre left out.
         assert_eq!(r.counts[1], 343 - 125);
         assert_eq!(r.counts[2], 125 - 1);

@@ -14,6 +14,7 @@ use crate::number_density::number_density_and_pressure;
 use crate::params::{ParameterError, Parameters};
 use crate::particles::{Kind, Particles};
 use crate::pressure_gradient::correct_velocity;
+use crate::rigid_body::{contact_force, spring_dashpot, ContactModel, RigidBody};
 use crate::viscosity::{predict_velocity, CHUNK};
 
 /// Wall-clock time spent in each stage since the simulation was made.
@@ -25,14 +26,15 @@ pub struct StageTimers {
     pub density: Duration,
     pub gradient: Duration,
     pub update: Duration,
+    pub bodies: Duration,
 }
 
 impl StageTimers {
     pub fn total(&self) -> Duration {
-        self.sort + self.viscosity + self.collision + self.density + self.gradient + self.update
+        self.sort + self.viscosity + self.collision + self.density + self.gradient + self.update + self.bodies
     }
 
-    pub fn stages(&self) -> [(&'static str, Duration); 6] {
+    pub fn stages(&self) -> [(&'static str, Duration); 7] {
         [
             ("sort", self.sort),
             ("viscosity", self.viscosity),
@@ -40,6 +42,7 @@ impl StageTimers {
             ("density", self.density),
             ("gradient", self.gradient),
             ("update", self.update),
+            ("bodies", self.bodies),
         ]
     }
 }
@@ -65,6 +68,8 @@ pub enum SetupError {
     NoSuchGate { id: u32, group: u16, gates: usize },
     #[error("collision_distance + 2 skin exceeds the neighbour cell size; lower cells_per_reach or the collision distance")]
     CollisionReach,
+    #[error("rigid particle {id} refers to body {group}, which does not hold it")]
+    NoSuchBody { id: u32, group: u16 },
     #[error("the grid would have {cells:.3e} cells; the domain is too large for the spacing")]
     GridTooLarge { cells: f64 },
 }
@@ -96,6 +101,11 @@ pub struct Simulation {
     pub gates: Vec<Gate>,
     /// Density of each rigid body (kg/m^3), indexed by group - 1 of its particles.
     pub body_density: Vec<f64>,
+    /// The rigid bodies; particle group g > 0 of kind Rigid belongs to body g - 1.
+    pub bodies: Vec<RigidBody>,
+    /// The tank's interior: bodies touch its floor and sides as planes (the particle centre rests
+    /// l0 / 2 from the face), not as the bumps of its wall particles.
+    pub tank: Option<crate::scene::Box3>,
     /// Steps done.
     pub step: u64,
     /// Particles taken out of the computation, by kind.
@@ -115,7 +125,8 @@ pub struct Simulation {
 }
 
 impl Simulation {
-    pub fn new(params: Parameters, particles: Particles, gates: Vec<Gate>, body_density: Vec<f64>) -> Result<Simulation, SetupError> {
+    pub fn new(params: Parameters, particles: Particles, gates: Vec<Gate>, bodies: Vec<RigidBody>) -> Result<Simulation, SetupError> {
+        let body_density: Vec<f64> = bodies.iter().map(|b| b.density).collect();
         params.validate()?;
         let n = particles.len();
         if [
@@ -135,6 +146,15 @@ impl Simulation {
             let g = particles.group[i];
             if g > 0 && matches!(particles.kind[i], Kind::Wall | Kind::Dummy) && g as usize > gates.len() {
                 return Err(SetupError::NoSuchGate { id: particles.id[i], group: g, gates: gates.len() });
+            }
+            if particles.kind[i] == Kind::Rigid {
+                let ok = g > 0 && (g as usize) <= bodies.len() && {
+                    let b = &bodies[g as usize - 1];
+                    particles.id[i] >= b.first_id && ((particles.id[i] - b.first_id) as usize) < b.offsets.len()
+                };
+                if !ok {
+                    return Err(SetupError::NoSuchBody { id: particles.id[i], group: g });
+                }
             }
         }
         let reach = params.re() + 2.0 * params.skin * params.spacing;
@@ -164,6 +184,8 @@ impl Simulation {
             particles,
             gates,
             body_density,
+            bodies,
+            tank: None,
             step: 0,
             removed: [0; 4],
             timers: StageTimers::default(),
@@ -316,22 +338,32 @@ impl Simulation {
             }
         }
 
-        // 1-2. Viscosity and gravity at r^n; predictor u* = u + a dt, r* = r + u* dt.
+        // Contact forces on rigid bodies at r^n.
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
+        let contacts = self.body_contacts();
+        self.timers.bodies += t.elapsed();
+
+        // 1-2. Viscosity and gravity at r^n; predictor u* = u + a dt, r* = r + u* dt.
+        let t = Instant::now();
         let lambda_coeff = 2.0 * 3.0 / (self.reference.lambda0 * self.reference.n0);
         {
             let p = &self.particles;
+            let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
+            let fluid_mass = self.params.density * self.params.spacing.powi(3);
+            let scale = |i: usize| fluid_mass / mass(i);
             predict_velocity(
                 &self.grid,
                 &p.pos,
                 &p.vel,
                 &p.kind,
+                &p.group,
                 self.params.re(),
                 lambda_coeff,
                 self.params.viscosity,
                 self.params.gravity,
                 dt,
+                &scale,
                 &mut self.next_vel,
             );
         }
@@ -393,6 +425,7 @@ impl Simulation {
                 &p.pos,
                 &p.vel,
                 &p.kind,
+                &p.group,
                 &p.pressure,
                 &density,
                 self.params.re(),
@@ -405,10 +438,112 @@ impl Simulation {
         self.timers.gradient += t.elapsed();
         let t = Instant::now();
         self.drift += self.apply_velocity_change();
+        self.timers.update += t.elapsed();
+
+        // Rigid bodies: fluid force from their particles' momentum change, then rigid motion.
+        let t = Instant::now();
+        self.move_bodies(&contacts);
+        self.timers.bodies += t.elapsed();
+        let t = Instant::now();
         self.step += 1;
         let check = self.check_blow_up();
         self.timers.update += t.elapsed();
         check
+    }
+
+    /// Contact force and torque (about the centre of mass) on each body, from spring-dashpot
+    /// contacts of its particles with walls, dummies and other bodies' particles within l0.
+    fn body_contacts(&self) -> Vec<(DVec3, DVec3)> {
+        let mut out = vec![(DVec3::ZERO, DVec3::ZERO); self.bodies.len()];
+        if self.bodies.is_empty() {
+            return out;
+        }
+        let p = &self.particles;
+        let l0 = self.params.spacing;
+        let models: Vec<ContactModel> = self
+            .bodies
+            .iter()
+            .map(|b| ContactModel::sized(b.mass, self.params.dt, (b.offsets.len() as f64).powf(2.0 / 3.0).ceil() as usize, b.friction, l0))
+            .collect();
+        // Fixed order: particle index order after the sort, neighbours in grid order.
+        for i in 0..p.len() {
+            if p.kind[i] != Kind::Rigid {
+                continue;
+            }
+            let b = p.group[i] as usize - 1;
+            let model = &models[b];
+            let mut f = DVec3::ZERO;
+            let in_tank_walls = |x: DVec3| self.tank.is_some_and(|t| !t.contains(x));
+            self.grid.for_each_neighbour(i, &p.pos, l0 * l0, |j, d, _| {
+                let other_body = p.kind[j] == Kind::Rigid && p.group[j] != p.group[i];
+                let wall = matches!(p.kind[j], Kind::Wall | Kind::Dummy) && !(p.group[j] == 0 && in_tank_walls(p.pos[j]));
+                if wall || other_body {
+                    f += contact_force(model, d, p.vel[j] - p.vel[i]);
+                }
+            });
+            if let Some(t) = &self.tank {
+                let planes = [(t.min, DVec3::Z), (t.min, DVec3::X), (t.max, -DVec3::X), (t.min, DVec3::Y), (t.max, -DVec3::Y)];
+                for (point, normal) in planes {
+                    // A particle touches a face when its centre is closer than l0 / 2 to it.
+                    let gap = (p.pos[i] - point).dot(normal);
+                    if gap < 0.5 * l0 {
+                        f += spring_dashpot(model, 0.5 * l0 - gap, normal, p.vel[i]);
+                    }
+                }
+            }
+            if f != DVec3::ZERO {
+                out[b].0 += f;
+                out[b].1 += (p.pos[i] - self.bodies[b].position).cross(f);
+            }
+        }
+        out
+    }
+
+    /// Turns each body's particle velocities after the fluid-like step into a force and torque,
+    /// moves the body rigidly, and rebuilds its particles from the pose.
+    fn move_bodies(&mut self, contacts: &[(DVec3, DVec3)]) {
+        if self.bodies.is_empty() {
+            return;
+        }
+        let dt = self.params.dt;
+        let g = self.params.gravity;
+        let cell = self.params.spacing.powi(3);
+        let nb = self.bodies.len();
+        let mut force = vec![DVec3::ZERO; nb];
+        let mut torque = vec![DVec3::ZERO; nb];
+        let p = &mut self.particles;
+        for i in 0..p.len() {
+            if p.kind[i] != Kind::Rigid {
+                continue;
+            }
+            let b = p.group[i] as usize - 1;
+            let body = &self.bodies[b];
+            let k = (p.id[i] - body.first_id) as usize;
+            let (r0, u0) = body.particle_state(k);
+            // Momentum change less the particle's weight: what the fluid (and stabiliser) did.
+            let f = body.density * cell * ((p.vel[i] - u0) / dt - g);
+            force[b] += f;
+            torque[b] += (r0 - body.position).cross(f);
+        }
+        for b in 0..nb {
+            let body = &mut self.bodies[b];
+            body.fluid_force = force[b];
+            body.fluid_torque = torque[b];
+            body.contact_force = contacts[b].0;
+            body.contact_torque = contacts[b].1;
+            body.integrate(force[b] + contacts[b].0, torque[b] + contacts[b].1, g, dt);
+        }
+        let mut moved: f64 = 0.0;
+        for i in 0..p.len() {
+            if p.kind[i] == Kind::Rigid {
+                let body = &self.bodies[p.group[i] as usize - 1];
+                let (r, u) = body.particle_state((p.id[i] - body.first_id) as usize);
+                moved = moved.max((r - p.pos[i]).length());
+                p.pos[i] = r;
+                p.vel[i] = u;
+            }
+        }
+        self.drift += moved;
     }
 
     /// Stops on a non-finite value or a speed far beyond u_max.

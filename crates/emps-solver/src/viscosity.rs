@@ -15,17 +15,21 @@ use crate::particles::Kind;
 pub(crate) const CHUNK: usize = 512;
 
 /// Writes u* into `out` for freely moving particles and copies the velocity of the others.
+/// `viscosity_scale(i)` is rho0 / rho_i: a rigid particle of density rho_s gets the reaction of
+/// the fluid's viscous force, not the same acceleration.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn predict_velocity(
     grid: &CellGrid,
     pos: &[DVec3],
     vel: &[DVec3],
     kind: &[Kind],
+    group: &[u16],
     re: f64,
     laplacian_coefficient: f64,
     viscosity: f64,
     gravity: DVec3,
     dt: f64,
+    viscosity_scale: &(impl Fn(usize) -> f64 + Sync),
     out: &mut [DVec3],
 ) {
     let re2 = re * re;
@@ -39,14 +43,16 @@ pub(crate) fn predict_velocity(
             }
             let ui = vel[i];
             let mut lap = DVec3::ZERO;
+            // A rigid body has no internal viscous stress: its own particles are left out.
+            let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
             if viscosity > 0.0 {
                 grid.for_each_neighbour(i, pos, re2, |j, _, r2| {
-                    if kind[j] != Kind::Dummy {
+                    if kind[j] != Kind::Dummy && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
                         lap += (vel[j] - ui) * weights_from_r2(r2, re, inv_re).0;
                     }
                 });
             }
-            *o = ui + (gravity + viscosity * laplacian_coefficient * lap) * dt;
+            *o = ui + (gravity + viscosity_scale(i) * viscosity * laplacian_coefficient * lap) * dt;
         }
     });
 }

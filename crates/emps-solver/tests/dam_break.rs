@@ -35,12 +35,13 @@ fn run_dam_break(a: f64, cells: usize, thickness: usize, t_end: f64) -> (Vec<(f6
         fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(a, width, 2.0 * a) }],
         gates: vec![],
         solids: vec![],
+        bodies: vec![],
     };
-    let (particles, gates, report) = build_scene(&spec).unwrap();
+    let (particles, gates, bodies, report) = build_scene(&spec).unwrap();
     let u_max = (2.0 * 9.81 * 2.0 * a).sqrt();
     let margin = DVec3::splat(6.0 * l0);
     let params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 2.0 * a));
-    let mut sim = Simulation::new(params, particles, gates, vec![]).unwrap();
+    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
     let scale = (2.0 * 9.81 / a).sqrt();
     let every = ((0.02 / scale) / sim.params.dt).round().max(1.0) as u64;
     let mut front = vec![(0.0, 1.0)];

@@ -12,13 +12,14 @@ pub fn still_water(l0: f64, depth: f64, width: f64, gradient: GradientForm) -> S
         fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth) }],
         gates: vec![],
         solids: vec![],
+        bodies: vec![],
     };
-    let (particles, gates, _) = build_scene(&spec).unwrap();
+    let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
     let u_max = (2.0 * 9.81 * depth).sqrt();
     let margin = DVec3::splat(5.0 * l0);
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, depth));
     params.gradient = gradient;
-    Simulation::new(params, particles, gates, vec![]).unwrap()
+    Simulation::new(params, particles, gates, bodies).unwrap()
 }
 
 /// Per depth bin of two layers below the free surface: (sum of P, sum of depth h, samples). The

@@ -1,0 +1,174 @@
+//! Rigid bodies (METHOD.md section 7): free fall, free rotation, Archimedes, resting on the floor,
+//! and momentum exchanged with the fluid.
+
+use emps_solver::*;
+use glam::DVec3;
+
+fn block(min: [i64; 3], size: [i64; 3]) -> Vec<[i64; 3]> {
+    let mut out = Vec::new();
+    for k in 0..size[2] {
+        for j in 0..size[1] {
+            for i in 0..size[0] {
+                out.push([min[0] + i, min[1] + j, min[2] + k]);
+            }
+        }
+    }
+    out
+}
+
+fn body(name: &str, cells: Vec<[i64; 3]>, density: f64) -> BodySpec {
+    BodySpec {
+        name: name.into(),
+        cells,
+        density,
+        mass_properties: None,
+        friction: 0.6,
+        velocity: DVec3::ZERO,
+        angular_velocity: DVec3::ZERO,
+    }
+}
+
+fn vacuum(bodies: Vec<BodySpec>, fluids: Vec<Box3>, gravity: DVec3, gradient: GradientForm) -> Simulation {
+    let l0 = 0.01;
+    let spec = SceneSpec { spacing: l0, origin: DVec3::ZERO, tank: None, fluids, gates: vec![], solids: vec![], bodies };
+    let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let mut params = Parameters::new(l0, 2.0, DVec3::splat(-0.3), DVec3::splat(0.3));
+    params.gravity = gravity;
+    params.gradient = gradient;
+    Simulation::new(params, particles, gates, bodies).unwrap()
+}
+
+#[test]
+fn a_body_in_vacuum_falls_as_g_t2_over_2() {
+    let g = DVec3::new(0.0, 0.0, -9.81);
+    let mut sim = vacuum(vec![body("cube", block([0, 0, 0], [4, 4, 4]), 2300.0)], vec![], g, GradientForm::Corrected);
+    let z0 = sim.bodies[0].position.z;
+    let dt = sim.params.dt;
+    for _ in 0..300 {
+        sim.advance().unwrap();
+    }
+    let t = sim.time();
+    let z = sim.bodies[0].position.z;
+    // Symplectic Euler: z_n = z0 - g dt^2 n (n + 1) / 2, i.e. g t^2 / 2 plus g t dt / 2.
+    let exact = z0 - 0.5 * 9.81 * t * t;
+    assert!((z - exact).abs() <= 0.5 * 9.81 * t * dt * 1.000001, "z {z} against {exact}");
+    assert!((sim.bodies[0].velocity.z + 9.81 * t).abs() < 1e-9);
+    // The particles moved with it, rigidly.
+    let p = &sim.particles;
+    let zs: Vec<f64> = (0..p.len()).map(|i| p.pos[i].z).collect();
+    let spread = zs.iter().cloned().fold(f64::MIN, f64::max) - zs.iter().cloned().fold(f64::MAX, f64::min);
+    assert!((spread - 0.03).abs() < 1e-9, "the body deformed: {spread}");
+}
+
+#[test]
+fn a_spinning_body_keeps_its_angular_momentum() {
+    let mut b = body("box", block([0, 0, 0], [3, 5, 7]), 1500.0);
+    b.angular_velocity = DVec3::new(3.0, -2.0, 5.0);
+    let mut sim = vacuum(vec![b], vec![], DVec3::ZERO, GradientForm::Corrected);
+    let l0 = sim.bodies[0].angular_momentum();
+    let e0 = 0.5 * sim.bodies[0].angular_velocity.dot(l0);
+    for _ in 0..2000 {
+        sim.advance().unwrap();
+    }
+    let body = &sim.bodies[0];
+    let l = body.angular_momentum();
+    let e = 0.5 * body.angular_velocity.dot(l);
+    assert!((l - l0).length() / l0.length() < 1e-10, "L {l} against {l0}");
+    // Not a principal axis: the body tumbles (omega changes) while L and the energy stay.
+    assert!((body.angular_velocity - DVec3::new(3.0, -2.0, 5.0)).length() > 0.1);
+    assert!((e - e0).abs() / e0 < 1e-3, "energy {e} against {e0}");
+    // Still rigid: particle distances kept.
+    let p = &sim.particles;
+    let (a, c) = (0, p.len() - 1);
+    let d0 = ((2.0f64).powi(2) + 4.0f64.powi(2) + 6.0f64.powi(2)).sqrt() * 0.01;
+    let (ia, ic) = ((0..p.len()).find(|&i| p.id[i] == a as u32).unwrap(), (0..p.len()).find(|&i| p.id[i] == c as u32).unwrap());
+    assert!((p.pos[ia].distance(p.pos[ic]) - d0).abs() < 1e-9);
+}
+
+#[test]
+fn momentum_lost_by_the_body_is_gained_by_the_fluid() {
+    // No gravity, no walls: a body thrown into a block of water.
+    let mut b = body("cube", block([0, 0, 0], [4, 4, 4]), 2000.0);
+    b.velocity = DVec3::new(0.8, 0.1, 0.0);
+    let water = Box3 { min: DVec3::new(0.05, -0.02, -0.02), max: DVec3::new(0.13, 0.06, 0.06) };
+    let mut sim = vacuum(vec![b], vec![water], DVec3::ZERO, GradientForm::Study);
+    let m = sim.params.density * sim.params.spacing.powi(3);
+    let momentum = |sim: &Simulation| {
+        let p = &sim.particles;
+        let fluid: DVec3 = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| m * p.vel[i]).sum();
+        (fluid, sim.bodies[0].mass * sim.bodies[0].velocity)
+    };
+    let (f0, b0) = momentum(&sim);
+    for _ in 0..400 {
+        sim.advance().unwrap();
+    }
+    let (f1, b1) = momentum(&sim);
+    // The body was slowed by the water, and the water got exactly that momentum.
+    assert!((b0 - b1).length() > 0.05 * b0.length(), "no interaction: {b0} -> {b1}");
+    assert!(((f1 + b1) - (f0 + b0)).length() < 1e-9 * b0.length(), "momentum {} -> {}", f0 + b0, f1 + b1);
+}
+
+#[test]
+fn a_light_box_floats_at_half_its_height_and_a_heavy_one_rests_on_the_floor() {
+    let l0 = 0.01;
+    let depth = 0.15;
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.3, 0.2, 0.25) };
+    // Light box 6 x 6 x 4 cells, density 500, placed with its bottom 2 cm under the surface;
+    // heavy box 4 x 4 x 4, density 2300, released in mid-water.
+    let light = body("light", block([3, 7, 13], [6, 6, 4]), 500.0);
+    let heavy = body("heavy", block([20, 8, 5], [4, 4, 4]), 2300.0);
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.3, 0.2, depth) }],
+        gates: vec![],
+        solids: vec![],
+        bodies: vec![light, heavy],
+    };
+    let (particles, gates, bodies, report) = build_scene(&spec).unwrap();
+    assert_eq!(report.fluid_overlap_removed, 6 * 6 * 2 + 4 * 4 * 4);
+    let u_max = (2.0 * 9.81 * depth).sqrt();
+    let margin = DVec3::splat(6.0 * l0);
+    let params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
+    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+    sim.tank = Some(interior);
+    let steps = (1.5 / sim.params.dt).round() as u64;
+    let mut drafts = Vec::new();
+    for s in 0..steps {
+        sim.advance().unwrap();
+        if s > steps / 2 && s % 20 == 0 {
+            let p = &sim.particles;
+            // Water level away from the boxes, and the light box's bottom.
+            let level = (0..p.len())
+                .filter(|&i| p.kind[i] == Kind::Fluid && p.pos[i].x > 0.12 && p.pos[i].x < 0.18)
+                .map(|i| p.pos[i].z)
+                .fold(f64::MIN, f64::max)
+                + 0.5 * l0;
+            let bottom = (0..p.len()).filter(|&i| p.kind[i] == Kind::Rigid && p.group[i] == 1).map(|i| p.pos[i].z).fold(f64::MAX, f64::min)
+                - 0.5 * l0;
+            drafts.push(level - bottom);
+        }
+    }
+    let draft = drafts.iter().sum::<f64>() / drafts.len() as f64;
+    eprintln!("light box: mean draft {draft:.4} m (Archimedes: 0.0200 m)");
+    // Archimedes: draft = rho_b / rho0 * height = 0.02 m. The water level and the box bottom are
+    // each known to about half a spacing (one particle layer), hence the tolerance.
+    assert!((draft - 0.02).abs() < 0.5 * l0, "draft {draft}");
+    let heavy = &sim.bodies[1];
+    let p = &sim.particles;
+
+    let lowest = (0..p.len()).filter(|&i| p.kind[i] == Kind::Rigid && p.group[i] == 2).map(|i| p.pos[i].z).fold(f64::MAX, f64::min);
+    eprintln!(
+        "heavy box: lowest particle centre at {lowest:.5} m (touching at {:.5}), speed {:.2e} m/s, centre {:?}, orientation {:?}, fluid force {:?}, contact {:?}",
+        0.5 * l0,
+        heavy.velocity.length(),
+        heavy.position,
+        heavy.orientation,
+        heavy.fluid_force,
+        heavy.contact_force
+    );
+    // Resting: the floor's wall particles sit at -l0 / 2, contact at one spacing.
+    assert!(lowest > 0.5 * l0 - 0.05 * l0 && lowest < 0.5 * l0 + 0.05 * l0, "the heavy box sits at {lowest}");
+    assert!(heavy.velocity.length() < 0.01, "the heavy box still moves at {}", heavy.velocity.length());
+}
