@@ -2,6 +2,7 @@
 
 mod bench;
 mod case;
+mod plot;
 mod run;
 mod shape;
 mod voxelize;
@@ -23,6 +24,8 @@ enum Command {
     Voxelize(voxelize::VoxelizeArgs),
     /// Run a case file: snapshots, log, checkpoints and a summary in the output folder.
     Run(run::RunArgs),
+    /// Draw the rigid bodies' trajectories of one or more runs into one PNG.
+    Plot(plot::PlotArgs),
     /// Validate a case file and print what it would create.
     Check(run::CheckArgs),
     /// Measure the solver's speed (particle-steps per second) on the standard 3D dam break.
@@ -60,6 +63,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => bench::run(args),
         Command::Run(args) => run::run(args),
         Command::Check(args) => run::check(args),
+        Command::Plot(args) => plot::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

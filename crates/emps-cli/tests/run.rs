@@ -159,3 +159,75 @@ fn check_prints_counts_and_time_step() {
     assert!(text.contains("192 fluid"), "{text}");
     assert!(text.contains("Courant numbers: acoustic c dt / l0 = 0.400"), "{text}");
 }
+
+/// A tank with water and a 4 cm box body from an STL file.
+fn body_case(dir: &Path, body: &str) -> PathBuf {
+    let stl = emps_geometry::to_binary_stl(&emps_geometry::shapes::box_soup(emps_geometry::DVec3::splat(0.04)), "box");
+    std::fs::write(dir.join("box.stl"), stl).unwrap();
+    let text = format!(
+        r#"
+[simulation]
+spacing = 0.01
+end_time = 0.03
+
+[output]
+interval = 0.01
+
+[tank]
+min = [0.0, 0.0, 0.0]
+max = [0.2, 0.1, 0.15]
+
+[[fluid]]
+min = [0.0, 0.0, 0.0]
+max = [0.2, 0.1, 0.08]
+
+[[body]]
+{body}
+"#
+    );
+    let p = dir.join("body.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn a_body_case_writes_bodies_csv_and_a_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = body_case(dir.path(), "name = \"box\"\nfile = \"box.stl\"\ntranslate = [0.08, 0.03, 0.06]\ndensity = 500.0");
+    let out = dir.path().join("out");
+    let check = ok(emps(&["check", s(&case)]));
+    assert!(String::from_utf8_lossy(&check.stdout).contains("body 'box': 64 particles"), "{}", String::from_utf8_lossy(&check.stdout));
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    let csv = std::fs::read_to_string(out.join("bodies.csv")).unwrap();
+    assert!(csv.starts_with("time,body,name,x,y,z,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,fluid_fx"));
+    assert_eq!(csv.lines().count(), 1 + 4);
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let b = &summary["bodies"][0];
+    assert_eq!(b["particles"], 64);
+    // The CAD mass (the STL stores single precision).
+    assert!((b["mass"].as_f64().unwrap() / (500.0 * 0.04f64.powi(3)) - 1.0).abs() < 1e-6);
+    // Water where the box is was left out: 4 x 4 x 2 cells below the surface at 8 cm.
+    assert_eq!(summary["fluid_overlap_removed"], 32);
+    let png = dir.path().join("t.png");
+    ok(emps(&["plot", s(&out), s(&out), "--labels", "a,b", "-o", s(&png)]));
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+}
+
+#[test]
+fn bad_bodies_are_refused_before_any_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        ("file = \"box.stl\"\ndensity = 0.0", "density"),
+        ("file = \"nowhere.stl\"\ndensity = 500.0", "nowhere.stl"),
+        ("file = \"box.stl\"\ntranslate = [0.18, 0.03, 0.06]\ndensity = 500.0", "not inside the tank"),
+        ("shape = \"sphere\"\ndensity = 500.0", "unknown shape"),
+    ];
+    for (body, what) in cases {
+        let case = body_case(dir.path(), body);
+        let out = emps(&["run", s(&case), "-o", s(&dir.path().join("o")), "--quiet"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{body}");
+        assert!(err.contains("body[0]") && err.contains(what), "'{err}' should name the body and say {what}");
+        assert!(!dir.path().join("o/summary.json").exists());
+    }
+}
