@@ -281,6 +281,17 @@ pub fn check(a: CheckArgs) -> Result<()> {
     let n = particles.len();
     let sim = Simulation::new(case.params, particles, gates, bodies)?;
     let bytes = sim.bytes_per_particle();
+    let steps = (case.end_time / p.dt).round() as u64;
+    println!("{}: valid", a.case.display());
+    println!("  particles: {} fluid, {} wall, {} dummy, {} rigid ({} in all)", c[0], c[1], c[2], c[3], n);
+    if report.fluid_overlap_removed > 0 {
+        println!("  fluid cells left out where walls, gates or obstacles are: {}", report.fluid_overlap_removed);
+    }
+    println!("  l0 = {} m, re = {} l0, rho0 = {} kg/m^3, nu = {} m^2/s", p.spacing, p.effective_radius, p.density, p.viscosity);
+    println!("  u_max = {:.4} m/s, c = {:.4} m/s, dt = {:.4e} s", p.max_speed, p.sound_speed, p.dt);
+    println!("  Courant numbers: acoustic c dt / l0 = {:.3}, velocity u_max dt / l0 = {:.3}", p.acoustic_courant(), p.velocity_courant());
+    println!("  {} steps to t = {} s, {:.3e} particle-steps", steps, case.end_time, steps as f64 * n as f64);
+    println!("  memory: about {:.0} MB for the solver ({bytes:.0} bytes per particle)", n as f64 * bytes / 1e6);
     for b in &case.body_info {
         println!(
             "  body '{}': {} particles, voxel volume {:.4e} m^3 against CAD volume {:.4e} m^3 ({:+.1}%), mass {:.4} kg from the {}",
@@ -293,17 +304,6 @@ pub fn check(a: CheckArgs) -> Result<()> {
             if b.mass_from == "cad" { "CAD solid" } else { "particles" }
         );
     }
-    let steps = (case.end_time / p.dt).round() as u64;
-    println!("{}: valid", a.case.display());
-    println!("  particles: {} fluid, {} wall, {} dummy, {} rigid ({} in all)", c[0], c[1], c[2], c[3], n);
-    if report.fluid_overlap_removed > 0 {
-        println!("  fluid cells left out where walls, gates or obstacles are: {}", report.fluid_overlap_removed);
-    }
-    println!("  l0 = {} m, re = {} l0, rho0 = {} kg/m^3, nu = {} m^2/s", p.spacing, p.effective_radius, p.density, p.viscosity);
-    println!("  u_max = {:.4} m/s, c = {:.4} m/s, dt = {:.4e} s", p.max_speed, p.sound_speed, p.dt);
-    println!("  Courant numbers: acoustic c dt / l0 = {:.3}, velocity u_max dt / l0 = {:.3}", p.acoustic_courant(), p.velocity_courant());
-    println!("  {} steps to t = {} s, {:.3e} particle-steps", steps, case.end_time, steps as f64 * n as f64);
-    println!("  memory: about {:.0} MB for the solver ({bytes:.0} bytes per particle)", n as f64 * bytes / 1e6);
     for w in p.warnings() {
         println!("  warning: {w}");
     }
