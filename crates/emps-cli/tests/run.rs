@@ -231,3 +231,33 @@ fn bad_bodies_are_refused_before_any_step() {
         assert!(!dir.path().join("o/summary.json").exists());
     }
 }
+
+#[test]
+fn an_stl_obstacle_becomes_wall_and_dummy_layers_on_the_lattice() {
+    let dir = tempfile::tempdir().unwrap();
+    // The body case's 4 cm box, as a fixed obstacle of 4 x 4 x 4 cells with 1 wall and 1 dummy layer.
+    let case = body_case(dir.path(), "file = \"box.stl\"\ntranslate = [0.02, 0.03, 0.02]\ndensity = 500.0");
+    let text = std::fs::read_to_string(&case)
+        .unwrap()
+        .replace("[[body]]", "[[obstacle]]")
+        .replace("density = 500.0", "wall_layers = 1\ndummy_layers = 1");
+    std::fs::write(&case, text).unwrap();
+    let out = ok(emps(&["check", s(&case)]));
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let plain = body_case(dir.path(), "file = \"box.stl\"\ntranslate = [0.1, 0.03, 0.02]\ndensity = 500.0");
+    let body_text = std::fs::read_to_string(&plain).unwrap();
+    let without = body_text.split("[[body]]").next().unwrap().to_string();
+    std::fs::write(&plain, without).unwrap();
+    let base = String::from_utf8_lossy(&ok(emps(&["check", s(&plain)])).stdout).to_string();
+    let count = |t: &str, what: &str| -> usize {
+        let line = t.lines().find(|l| l.contains("particles:")).unwrap();
+        let words: Vec<&str> = line.split([' ', ',']).filter(|w| !w.is_empty()).collect();
+        words[words.iter().position(|w| *w == what).unwrap() - 1].parse().unwrap()
+    };
+    // One layer of walls (64 - 8 = 56 cells) and one of dummies (the 8 inner cells); the water
+    // there (4 x 4 x 4 cells, all below the surface at 8 cm) is left out.
+    assert_eq!(count(&text, "wall") - count(&base, "wall"), 56, "{text}\n{base}");
+    assert_eq!(count(&text, "dummy") - count(&base, "dummy"), 8);
+    assert_eq!(count(&base, "fluid") - count(&text, "fluid"), 64);
+    assert!(text.contains("fluid cells left out where walls, gates or obstacles are: 64"), "{text}");
+}
