@@ -252,13 +252,17 @@ impl CellGrid {
         let lim = (loose * loose * (1.0 + 1e-6)) as f32;
         let c = self.cell[i] as isize;
         let span = 2 * self.per_reach + 1;
-        let mut exact = |j: usize| {
-            let d = pos[j] - pi;
-            let r2 = d.x * d.x + d.y * d.y + d.z * d.z;
-            if r2 < r2max && j != i {
-                f(j, d, r2);
-            }
-        };
+        // A macro, not a closure: it must be inlined at both call sites.
+        macro_rules! exact {
+            ($j:expr) => {{
+                let j = $j;
+                let d = pos[j] - pi;
+                let r2 = d.x * d.x + d.y * d.y + d.z * d.z;
+                if r2 < r2max && j != i {
+                    f(j, d, r2);
+                }
+            }};
+        }
         for &row in &self.rows {
             let first = (c + row) as usize;
             let (a, b) = (self.start[first] as usize, self.start[first + span] as usize);
@@ -282,7 +286,7 @@ impl CellGrid {
                         while mask != 0 {
                             let t = mask.trailing_zeros() as usize;
                             mask &= mask - 1;
-                            exact(a + k + t);
+                            exact!(a + k + t);
                         }
                         k += 4;
                     }
@@ -291,7 +295,7 @@ impl CellGrid {
             while k < n {
                 let (dx, dy, dz) = (xs[k] - px, ys[k] - py, zs[k] - pz);
                 if dx * dx + dy * dy + dz * dz < lim {
-                    exact(a + k);
+                    exact!(a + k);
                 }
                 k += 1;
             }
