@@ -109,12 +109,12 @@ pub fn prepare_mesh(
     rotate: [f64; 3],
     translate: [f64; 3],
 ) -> Result<(Mesh, MeshReport)> {
-    let factor = match unit.unwrap_or("m") {
-        "mm" => 1e-3,
-        "cm" => 1e-2,
-        "m" => 1.0,
-        "in" => 0.0254,
-        other => bail!("unit '{other}' is not one of mm, cm, m, in"),
+    let factor = match unit {
+        None => 1.0,
+        Some(u) => match Unit::from_str(u, false) {
+            Ok(u) => u.metres(),
+            Err(_) => bail!("unit '{u}' is not one of mm, cm, m, in"),
+        },
     };
     if !(scale.is_finite() && scale > 0.0) {
         bail!("scale must be a positive number, got {scale}");

@@ -123,19 +123,11 @@ impl RigidBody {
     }
 }
 
-/// Mass, centre of mass and inertia about it of cubic particles of one density.
+/// Mass, centre of mass and inertia about it of cubic particles of one density (the particle-set
+/// mass properties of the pre-processor, times the density).
 pub fn particle_mass_properties(positions: &[DVec3], spacing: f64, density: f64) -> (f64, DVec3, DMat3) {
-    let m = density * spacing.powi(3);
-    let n = positions.len() as f64;
-    let com = positions.iter().copied().sum::<DVec3>() / n.max(1.0);
-    let mut inertia = DMat3::ZERO;
-    for p in positions {
-        let q = *p - com;
-        inertia += m * (DMat3::from_diagonal(DVec3::splat(q.length_squared())) - DMat3::from_cols(q * q.x, q * q.y, q * q.z));
-    }
-    // Each particle is a cube: its own inertia m l0^2 / 6 about every axis.
-    inertia += DMat3::from_diagonal(DVec3::splat(n * m * spacing * spacing / 6.0));
-    (n * m, com, inertia)
+    let m = emps_geometry::particle_mass_properties(positions, spacing);
+    (m.volume * density, m.centre_of_mass, m.inertia_matrix() * density)
 }
 
 /// Contact parameters, sized from the body's mass and the time step (see [`contact_force`]).
