@@ -13,8 +13,15 @@
 pub fn weights_from_r2(r2: f64, re: f64, inv_re: f64) -> (f64, f64, f64) {
     let r = r2.sqrt();
     let inv_r = 1.0 / r;
+    let (w, w_grad) = weights(r, inv_r, re, inv_re);
+    (w, w_grad, inv_r)
+}
+
+/// Both weights from r and 1 / r (r < re): `(w(r), w_grad(r))`.
+#[inline(always)]
+pub fn weights(r: f64, inv_r: f64, re: f64, inv_re: f64) -> (f64, f64) {
     let (a, b) = (re * inv_r, r * inv_re);
-    (a + b - 2.0, a - b, inv_r)
+    (a + b - 2.0, a - b)
 }
 
 /// Weight of the number density and the Laplacian.

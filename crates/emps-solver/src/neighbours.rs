@@ -37,10 +37,54 @@ pub struct CellGrid {
     filter_slack: f64,
     /// Offsets, from a particle's cell, of the first cell of each row.
     rows: Vec<isize>,
+    /// Whether the candidate filter uses AVX-512 (16 candidates per compare, masked loads so a
+    /// short row needs no scalar remainder). Detected at run time; both filters pass exactly the
+    /// same candidates in the same order, so results do not depend on it.
+    wide: bool,
+}
+
+/// Whether this CPU runs the AVX-512 filter (and `EMPS_NO_AVX512` is not set).
+fn wide_filter_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::env::var_os("EMPS_NO_AVX512").is_none()
+            && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("popcnt")
+            && std::arch::is_x86_feature_detected!("bmi1")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Runs `f` compiled for AVX-512, so that the intrinsics of the wide filter inline into it.
+///
+/// # Safety
+/// The CPU must support what [`wide_filter_available`] checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,popcnt,bmi1")]
+unsafe fn run_avx512<R>(f: impl FnOnce() -> R) -> R {
+    f()
 }
 
 /// Marks a particle outside the grid.
 pub const OUTSIDE: u32 = u32::MAX;
+
+/// A neighbour j of particle i, with the distance terms every weight function needs.
+#[derive(Clone, Copy, Debug)]
+pub struct Pair {
+    pub j: usize,
+    /// r_j - r_i.
+    pub d: DVec3,
+    /// |d|^2.
+    pub r2: f64,
+    /// |d| (the square root of r2).
+    pub r: f64,
+    /// 1 / |d| (infinite for coincident particles).
+    pub inv_r: f64,
+}
 
 /// Edge of a block, in cells (for skipping walls with no fluid nearby).
 const BLOCK: usize = 4;
@@ -77,7 +121,31 @@ impl CellGrid {
             zs: Vec::new(),
             filter_slack: 0.0,
             rows,
+            wide: wide_filter_available(),
         }
+    }
+
+    /// Whether the AVX-512 candidate filter is in use.
+    pub fn wide_filter(&self) -> bool {
+        self.wide
+    }
+
+    /// Uses the AVX-512 filter where the CPU has it (`true`), or the SSE2 one (`false`).
+    pub fn set_wide_filter(&mut self, on: bool) {
+        self.wide = on && wide_filter_available();
+    }
+
+    /// Runs a neighbour pass's body `f`: compiled for AVX-512 when the wide filter is on. Every
+    /// pass that calls [`for_each_neighbour`](Self::for_each_neighbour) wraps its per-chunk work
+    /// in this.
+    #[inline(always)]
+    pub fn run<R>(&self, f: impl FnOnce() -> R) -> R {
+        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            // SAFETY: `wide` is only set when the CPU reports AVX-512F.
+            return unsafe { run_avx512(f) };
+        }
+        f()
     }
 
     /// Bytes the grid holds on the heap.
@@ -263,6 +331,36 @@ impl CellGrid {
                 }
             }};
         }
+        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            use std::arch::x86_64::*;
+            // SAFETY: `wide` is only set when the CPU has AVX-512F, and `run` has compiled the
+            // caller for it. Masked loads read only lanes below the row's end (no fault on the
+            // others).
+            unsafe {
+                let (vx, vy, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(py), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
+                for &row in &self.rows {
+                    let first = (c + row) as usize;
+                    let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
+                    while a < b {
+                        let left = b - a;
+                        let lanes: u16 = if left >= 16 { u16::MAX } else { (1u16 << left) - 1 };
+                        let dx = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.xs.as_ptr().add(a)), vx);
+                        let dy = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.ys.as_ptr().add(a)), vy);
+                        let dz = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.zs.as_ptr().add(a)), vz);
+                        let r2 = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
+                        let mut mask = _mm512_mask_cmplt_ps_mask(lanes, r2, vl) as u32;
+                        while mask != 0 {
+                            let t = mask.trailing_zeros() as usize;
+                            mask &= mask - 1;
+                            exact!(a + t);
+                        }
+                        a += 16;
+                    }
+                }
+            }
+            return;
+        }
         for &row in &self.rows {
             let first = (c + row) as usize;
             let (a, b) = (self.start[first] as usize, self.start[first + span] as usize);
@@ -303,6 +401,117 @@ impl CellGrid {
     }
 }
 
+impl CellGrid {
+    /// Calls `f` for every particle j != i closer than `sqrt(r2max)` to particle i, in the order
+    /// of [`for_each_neighbour`](Self::for_each_neighbour), with `r` and `1 / r` as well.
+    ///
+    /// With the wide filter, the candidates that pass the single-precision filter are packed and
+    /// their exact distances, square roots and reciprocals computed eight at a time in double
+    /// precision; IEEE square root and division are correctly rounded in both forms, so the values
+    /// are bitwise those of the scalar path.
+    #[inline(always)]
+    pub fn for_each_pair(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(&Pair)) {
+        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            // SAFETY: `wide` is only set when the CPU has AVX-512F, and `run` has compiled the
+            // caller for it.
+            unsafe { self.for_each_pair_avx512(i, pos, r2max, &mut f) };
+            return;
+        }
+        self.for_each_neighbour(i, pos, r2max, |j, d, r2| {
+            let r = r2.sqrt();
+            f(&Pair { j, d, r2, r, inv_r: 1.0 / r });
+        });
+    }
+
+    /// # Safety
+    /// The CPU must support what [`wide_filter_available`] checks.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn for_each_pair_avx512(&self, i: usize, pos: &[DVec3], r2max: f64, f: &mut impl FnMut(&Pair)) {
+        use std::arch::x86_64::*;
+        /// Packed candidates are processed once more than this many are waiting.
+        const FLUSH: usize = 64;
+        /// Room for FLUSH + 16 packed entries plus the 8 a last group may touch beyond them.
+        const ROOM: usize = FLUSH + 16 + 8;
+        let pi = pos[i];
+        let (px, py, pz) = (self.xs[i], self.ys[i], self.zs[i]);
+        let loose = r2max.sqrt() + 2.0 * self.filter_slack;
+        let lim = (loose * loose * (1.0 + 1e-6)) as f32;
+        let c = self.cell[i] as isize;
+        let span = 2 * self.per_reach + 1;
+        let mut packed = [0u32; ROOM];
+        let mut len = 0usize;
+        // The exact stage's results, packed: j, dx, dy, dz, r2, r, 1 / r.
+        let mut js = [0u32; ROOM];
+        let mut t = [[0.0f64; ROOM]; 6];
+        let base = pos.as_ptr() as *const f64;
+        let (qx, qy, qz, vr2) = (_mm512_set1_pd(pi.x), _mm512_set1_pd(pi.y), _mm512_set1_pd(pi.z), _mm512_set1_pd(r2max));
+        let (one, me, unit) = (_mm256_set1_epi32(1), _mm256_set1_epi32(i as i32), _mm512_set1_pd(1.0));
+        // A macro, not a closure, so that it inlines into the AVX-512 caller. First every group
+        // of eight is computed and its survivors packed (no data-dependent branch, so groups
+        // overlap in the pipeline), then `f` runs over the survivors in order.
+        macro_rules! flush {
+            () => {{
+                let mut kept = 0usize;
+                let mut g = 0;
+                while g < len {
+                    let lanes: u8 = if len - g >= 8 { u8::MAX } else { (1u8 << (len - g)) - 1 };
+                    let idx = _mm256_loadu_si256(packed.as_ptr().add(g) as *const __m256i);
+                    // Offsets of x, y, z in units of f64 (a DVec3 is three f64s).
+                    let ox = _mm256_add_epi32(_mm256_slli_epi32(idx, 1), idx);
+                    let oy = _mm256_add_epi32(ox, one);
+                    let oz = _mm256_add_epi32(oy, one);
+                    let zero = _mm512_setzero_pd();
+                    let dx = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, ox, base), qx);
+                    let dy = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, oy, base), qy);
+                    let dz = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, oz, base), qz);
+                    // The order of operations of the scalar `d.x * d.x + d.y * d.y + d.z * d.z`.
+                    let r2 = _mm512_add_pd(_mm512_add_pd(_mm512_mul_pd(dx, dx), _mm512_mul_pd(dy, dy)), _mm512_mul_pd(dz, dz));
+                    let keep = _mm512_mask_cmplt_pd_mask(lanes, r2, vr2) & _mm256_cmpneq_epi32_mask(idx, me);
+                    let r = _mm512_sqrt_pd(r2);
+                    let inv_r = _mm512_div_pd(unit, r);
+                    // Full-width stores of the compressed vectors: the lanes past the survivors
+                    // are overwritten by the next group or never read.
+                    _mm256_storeu_si256(js.as_mut_ptr().add(kept) as *mut __m256i, _mm256_maskz_compress_epi32(keep, idx));
+                    for (q, v) in [dx, dy, dz, r2, r, inv_r].into_iter().enumerate() {
+                        _mm512_storeu_pd(t[q].as_mut_ptr().add(kept), _mm512_maskz_compress_pd(keep, v));
+                    }
+                    kept += keep.count_ones() as usize;
+                    g += 8;
+                }
+                for k in 0..kept {
+                    f(&Pair { j: js[k] as usize, d: DVec3::new(t[0][k], t[1][k], t[2][k]), r2: t[3][k], r: t[4][k], inv_r: t[5][k] });
+                }
+            }};
+        }
+        let (vx, vy, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(py), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
+        let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        for &row in &self.rows {
+            let first = (c + row) as usize;
+            let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
+            while a < b {
+                let left = b - a;
+                let lanes: u16 = if left >= 16 { u16::MAX } else { (1u16 << left) - 1 };
+                let dx = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.xs.as_ptr().add(a)), vx);
+                let dy = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.ys.as_ptr().add(a)), vy);
+                let dz = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.zs.as_ptr().add(a)), vz);
+                let r2 = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
+                let mask = _mm512_mask_cmplt_ps_mask(lanes, r2, vl);
+                let idx = _mm512_add_epi32(_mm512_set1_epi32(a as i32), iota);
+                _mm512_storeu_si512(packed.as_mut_ptr().add(len) as *mut __m512i, _mm512_maskz_compress_epi32(mask, idx));
+                len += mask.count_ones() as usize;
+                if len > FLUSH {
+                    flush!();
+                    len = 0;
+                }
+                a += 16;
+            }
+        }
+        flush!();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -318,7 +527,10 @@ mod tests {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (state >> 11) as f64 / (1u64 << 53) as f64
         };
-        let pts: Vec<DVec3> = (0..3000).map(|_| DVec3::new(rnd() * 0.2, rnd() * 0.1, rnd() * 0.15)).collect();
+        let mut pts: Vec<DVec3> = (0..3000).map(|_| DVec3::new(rnd() * 0.2, rnd() * 0.1, rnd() * 0.15)).collect();
+        // A dense cluster: hundreds of neighbours and rows longer than one 16-wide compare, so
+        // the packed path flushes more than once per particle.
+        pts.extend((0..400).map(|_| DVec3::new(0.1, 0.05, 0.07) + 0.01 * DVec3::new(rnd(), rnd(), rnd())));
         for per_reach in [1, 2, 3] {
             let mut grid = CellGrid::new(DVec3::ZERO, DVec3::new(0.2, 0.1, 0.15), re + 2.0 * skin, per_reach);
             let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
@@ -347,6 +559,22 @@ mod tests {
                     assert!((d - (moved[j] - moved[i])).length() == 0.0 && r2 < re * re);
                     filtered.push(j);
                 });
+                // The pair form gives the same neighbours in the same order with either filter,
+                // and r, 1 / r bitwise equal to the scalar square root and division.
+                for wide in [false, true] {
+                    grid.set_wide_filter(wide);
+                    let mut pairs = Vec::new();
+                    grid.run(|| {
+                        grid.for_each_pair(i, &moved, re * re, |p| {
+                            assert_eq!(p.d, moved[p.j] - moved[i]);
+                            assert_eq!(p.r2, p.d.x * p.d.x + p.d.y * p.d.y + p.d.z * p.d.z);
+                            assert_eq!(p.r, p.r2.sqrt());
+                            assert_eq!(p.inv_r, 1.0 / p.r);
+                            pairs.push(p.j);
+                        })
+                    });
+                    assert_eq!(pairs, filtered, "particle {i}, wide filter {wide}");
+                }
                 filtered.sort();
                 assert_eq!(filtered, brute, "particle {i}");
                 let close = 0.5 * grid.cell_size - 2.0 * skin;

@@ -12,8 +12,8 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::kernel::weights_from_r2;
-use crate::neighbours::CellGrid;
+use crate::kernel::weights;
+use crate::neighbours::{CellGrid, Pair};
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
 
@@ -34,21 +34,23 @@ pub(crate) fn number_density_and_pressure(
     let inv_re = 1.0 / re;
     let c2 = sound_speed * sound_speed;
     n.par_chunks_mut(CHUNK).zip(pressure.par_chunks_mut(CHUNK)).enumerate().for_each(|(c, (nc, pc))| {
-        for k in 0..nc.len() {
-            let i = c * CHUNK + k;
-            // Dummies get no pressure, and a wall with no fluid near gives its pressure to nobody.
-            if kind[i] == Kind::Dummy || (kind[i] == Kind::Wall && !grid.near_busy(i)) {
-                nc[k] = 0.0;
-                pc[k] = 0.0;
-                continue;
+        grid.run(|| {
+            for k in 0..nc.len() {
+                let i = c * CHUNK + k;
+                // Dummies get no pressure, and a wall with no fluid near gives its pressure to nobody.
+                if kind[i] == Kind::Dummy || (kind[i] == Kind::Wall && !grid.near_busy(i)) {
+                    nc[k] = 0.0;
+                    pc[k] = 0.0;
+                    continue;
+                }
+                let mut sum = 0.0;
+                grid.for_each_pair(i, pos, re2, |&Pair { r, inv_r, .. }| {
+                    sum += weights(r, inv_r, re, inv_re).0;
+                });
+                nc[k] = sum;
+                pc[k] = equation_of_state(sum, n0, rho0, c2);
             }
-            let mut sum = 0.0;
-            grid.for_each_neighbour(i, pos, re2, |_, _, r2| {
-                sum += weights_from_r2(r2, re, inv_re).0;
-            });
-            nc[k] = sum;
-            pc[k] = equation_of_state(sum, n0, rho0, c2);
-        }
+        });
     });
 }
 

@@ -10,8 +10,8 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::kernel::weights_from_r2;
-use crate::neighbours::CellGrid;
+use crate::kernel::weights;
+use crate::neighbours::{CellGrid, Pair};
 use crate::params::GradientForm;
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
@@ -36,30 +36,32 @@ pub(crate) fn correct_velocity(
     let inv_re = 1.0 / re;
     const D: f64 = 3.0;
     out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
-        for (k, o) in chunk.iter_mut().enumerate() {
-            let i = c * CHUNK + k;
-            if !kind[i].moves_freely() {
-                *o = vel[i];
-                continue;
-            }
-            let p_i = pressure[i];
-            // A rigid particle feels what is outside its body; forces inside a body cancel.
-            let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
-            let mut sum = DVec3::ZERO;
-            let mut weights = 0.0;
-            grid.for_each_neighbour(i, pos, re2, |j, d, r2| {
-                if r2 > 0.0 && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
-                    let (_, w, inv_r) = weights_from_r2(r2, re, inv_re);
-                    sum += (pressure[j] + p_i) * (inv_r * inv_r * w) * d;
-                    weights += w;
+        grid.run(|| {
+            for (k, o) in chunk.iter_mut().enumerate() {
+                let i = c * CHUNK + k;
+                if !kind[i].moves_freely() {
+                    *o = vel[i];
+                    continue;
                 }
-            });
-            let norm = match form {
-                GradientForm::Study => n0_grad,
-                GradientForm::Corrected => weights.max(n0_grad),
-            };
-            let grad = D / norm * sum;
-            *o = vel[i] - grad / density(i) * dt;
-        }
+                let p_i = pressure[i];
+                // A rigid particle feels what is outside its body; forces inside a body cancel.
+                let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
+                let mut sum = DVec3::ZERO;
+                let mut weight_sum = 0.0;
+                grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
+                    if r2 > 0.0 && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
+                        let (_, w) = weights(r, inv_r, re, inv_re);
+                        sum += (pressure[j] + p_i) * (inv_r * inv_r * w) * d;
+                        weight_sum += w;
+                    }
+                });
+                let norm = match form {
+                    GradientForm::Study => n0_grad,
+                    GradientForm::Corrected => weight_sum.max(n0_grad),
+                };
+                let grad = D / norm * sum;
+                *o = vel[i] - grad / density(i) * dt;
+            }
+        });
     });
 }

@@ -205,6 +205,17 @@ impl Simulation {
         Ok(sim)
     }
 
+    /// Uses the AVX-512 neighbour filter where the CPU has it (the default), or the SSE2 one.
+    /// Results are bitwise the same either way; this exists to check that.
+    pub fn set_wide_filter(&mut self, on: bool) {
+        self.grid.set_wide_filter(on);
+    }
+
+    /// Whether the AVX-512 neighbour filter is in use.
+    pub fn wide_filter(&self) -> bool {
+        self.grid.wide_filter()
+    }
+
     /// Simulated time (s): steps times dt, so it never drifts.
     pub fn time(&self) -> f64 {
         self.step as f64 * self.params.dt

@@ -8,8 +8,8 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::kernel::weights_from_r2;
-use crate::neighbours::CellGrid;
+use crate::kernel::weights;
+use crate::neighbours::{CellGrid, Pair};
 use crate::particles::Kind;
 
 pub(crate) const CHUNK: usize = 512;
@@ -35,24 +35,26 @@ pub(crate) fn predict_velocity(
     let re2 = re * re;
     let inv_re = 1.0 / re;
     out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
-        for (k, o) in chunk.iter_mut().enumerate() {
-            let i = c * CHUNK + k;
-            if !kind[i].moves_freely() {
-                *o = vel[i];
-                continue;
+        grid.run(|| {
+            for (k, o) in chunk.iter_mut().enumerate() {
+                let i = c * CHUNK + k;
+                if !kind[i].moves_freely() {
+                    *o = vel[i];
+                    continue;
+                }
+                let ui = vel[i];
+                let mut lap = DVec3::ZERO;
+                // A rigid body has no internal viscous stress: its own particles are left out.
+                let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
+                if viscosity > 0.0 {
+                    grid.for_each_pair(i, pos, re2, |&Pair { j, r, inv_r, .. }| {
+                        if kind[j] != Kind::Dummy && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
+                            lap += (vel[j] - ui) * weights(r, inv_r, re, inv_re).0;
+                        }
+                    });
+                }
+                *o = ui + (gravity + viscosity_scale(i) * viscosity * laplacian_coefficient * lap) * dt;
             }
-            let ui = vel[i];
-            let mut lap = DVec3::ZERO;
-            // A rigid body has no internal viscous stress: its own particles are left out.
-            let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
-            if viscosity > 0.0 {
-                grid.for_each_neighbour(i, pos, re2, |j, _, r2| {
-                    if kind[j] != Kind::Dummy && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
-                        lap += (vel[j] - ui) * weights_from_r2(r2, re, inv_re).0;
-                    }
-                });
-            }
-            *o = ui + (gravity + viscosity_scale(i) * viscosity * laplacian_coefficient * lap) * dt;
-        }
+        });
     });
 }

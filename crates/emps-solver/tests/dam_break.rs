@@ -122,3 +122,45 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
         }
     }
 }
+
+/// The AVX-512 and SSE2 neighbour filters give bitwise the same run (where the CPU has AVX-512;
+/// elsewhere both runs use SSE2 and the test says so).
+#[test]
+fn wide_and_narrow_filters_give_the_same_bits() {
+    let a = 0.05;
+    let l0 = a / 10.0;
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(3.0 * a, 4.0 * l0, 2.2 * a) };
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(a, 4.0 * l0, 2.0 * a) }],
+        gates: vec![],
+        solids: vec![],
+        bodies: vec![],
+    };
+    let run = |wide: bool| {
+        let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+        let margin = DVec3::splat(6.0 * l0);
+        let params = Parameters::new(l0, (2.0 * 9.81 * 2.0 * a).sqrt(), interior.min - margin, interior.max + margin);
+        let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+        sim.set_wide_filter(wide);
+        let used = sim.wide_filter();
+        for _ in 0..150 {
+            sim.advance().unwrap();
+        }
+        (sim.particles, used)
+    };
+    let (narrow, used_narrow) = run(false);
+    let (wide, used_wide) = run(true);
+    assert!(!used_narrow);
+    if !used_wide {
+        eprintln!("no AVX-512 on this CPU: both runs used the SSE2 filter");
+    }
+    assert!(narrow.pos.iter().zip(&wide.pos).all(|(a, b)| a.to_array().map(f64::to_bits) == b.to_array().map(f64::to_bits)));
+    assert!(narrow.vel.iter().zip(&wide.vel).all(|(a, b)| a.to_array().map(f64::to_bits) == b.to_array().map(f64::to_bits)));
+    assert!(narrow.pressure.iter().zip(&wide.pressure).all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert_eq!(narrow.id, wide.id);
+    // The water has moved: the comparison is not between two states at rest.
+    assert!(wide.vel.iter().any(|v| v.length() > 0.1));
+}
