@@ -52,6 +52,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         sim.advance()?;
     }
     sim.timers = Default::default();
+    (sim.sorts, sim.extra_sorts) = (0, 0);
     let n = sim.particles.len();
     let t = Instant::now();
     for _ in 0..a.steps {
@@ -67,17 +68,20 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "particles": n, "fluid": counts[Kind::Fluid as usize], "wall": counts[Kind::Wall as usize], "dummy": counts[Kind::Dummy as usize],
             "steps": a.steps, "seconds": wall, "particle_steps_per_second": rate, "threads": rayon::current_num_threads(),
             "bytes_per_particle": sim.bytes_per_particle(), "ms_per_step": stages.iter().map(|(k, v)| (k.clone(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>(),
-            "extra_sorts": sim.extra_sorts,
+            "grid_rebuilds_at_step_start": sim.sorts,
+            "grid_rebuilds_within_steps": sim.extra_sorts,
+            "wide_filter": sim.wide_filter(),
         });
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
         println!(
-            "3D dam break, l0 = {} m: {n} particles ({} fluid, {} wall, {} dummy), {} threads",
+            "3D dam break, l0 = {} m: {n} particles ({} fluid, {} wall, {} dummy), {} threads, {} neighbour filter",
             a.spacing,
             counts[0],
             counts[1],
             counts[2],
-            rayon::current_num_threads()
+            rayon::current_num_threads(),
+            if sim.wide_filter() { "AVX-512" } else { "SSE2" }
         );
         println!(
             "{} steps in {wall:.3} s: {:.3} million particle-steps/s, {:.1} bytes per particle",
@@ -86,7 +90,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             sim.bytes_per_particle()
         );
         let per: Vec<String> = stages.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
-        println!("ms per step: {} (extra grid rebuilds: {})", per.join(", "), sim.extra_sorts);
+        println!("ms per step: {} (grid rebuilds: {} at step start, {} within steps)", per.join(", "), sim.sorts, sim.extra_sorts);
     }
     Ok(())
 }

@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use emps_io::checkpoint::{read_checkpoint, write_checkpoint, Header};
 use emps_io::{write_atomic, write_points, write_pvd, Field, PointCloud};
-use emps_solver::{Particles, Simulation};
+use emps_solver::{Particles, RigidBody, Simulation};
 use serde_json::json;
 
 use crate::case::Case;
@@ -266,6 +266,7 @@ fn header(sim: &Simulation, outputs: &Outputs) -> Header {
         gates: sim.gates.clone(),
         bodies: sim.bodies.clone(),
         extra: outputs.state(),
+        grid_drift: None,
     }
 }
 
@@ -324,7 +325,7 @@ pub fn run(a: RunArgs) -> Result<()> {
 
     let (mut sim, mut outputs, initial_counts, overlap, initial_bodies) = if let Some(rdir) = &a.resume {
         let path = rdir.join("checkpoint.bin");
-        let (h, particles) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
+        let (h, particles, grid) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
         if h.params != case.params {
             bail!(
                 "{}: the case's parameters differ from the checkpoint's in {}; resume with the case file the run started from",
@@ -332,7 +333,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                 path.display()
             );
         }
-        let mut sim = Simulation::new(h.params, particles, h.gates, h.bodies)?;
+        let mut sim = Simulation::resume(h.params, particles, h.gates, h.bodies, grid)?;
         sim.tank = case.spec.tank.map(|t| t.interior);
         sim.step = h.step;
         sim.removed = h.removed;
@@ -375,7 +376,8 @@ pub fn run(a: RunArgs) -> Result<()> {
     let first = sim.step;
     let started = Instant::now();
     let mut progress = Progress::new(a.quiet, end_step, first);
-    let mut last_good: Option<(u64, Particles, [u64; 4])> = Some((sim.step, sim.particles.clone(), sim.removed));
+    let mut last_good: Option<(u64, Particles, [u64; 4], Vec<RigidBody>)> =
+        Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone()));
     let mut failure = None;
     while sim.step < end_step {
         if let Err(e) = sim.advance() {
@@ -385,12 +387,12 @@ pub fn run(a: RunArgs) -> Result<()> {
         progress.update(a.quiet, &sim, end_step, first);
         if sim.step % every == 0 || sim.step == end_step {
             outputs.record(&sim, snapshots)?;
-            last_good = Some((sim.step, sim.particles.clone(), sim.removed));
+            last_good = Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone()));
         }
         if sim.step % checkpoint_every == 0 || sim.step == end_step {
             let mut h = header(&sim, &outputs);
             h.extra = extra_state(&outputs);
-            write_checkpoint(&dir.join("checkpoint.bin"), &h, &sim.particles)?;
+            write_checkpoint(&dir.join("checkpoint.bin"), &h, &sim.particles, Some(&sim.grid_state()))?;
         }
     }
     progress.finish();
@@ -442,14 +444,15 @@ pub fn run(a: RunArgs) -> Result<()> {
     });
     if let Some(e) = &failure {
         summary["error"] = json!(e.to_string());
-        if let Some((step, particles, removed)) = &last_good {
+        if let Some((step, particles, removed, bodies)) = &last_good {
             write_snapshot(&dir.join("snapshots/last_good.vtu"), particles, Selection::All)?;
             let mut h = header(&sim, &outputs);
             h.step = *step;
             h.removed = *removed;
             h.particles = particles.len();
+            h.bodies = bodies.clone();
             h.extra = extra_state(&outputs);
-            write_checkpoint(&dir.join("checkpoint_last_good.bin"), &h, particles)?;
+            write_checkpoint(&dir.join("checkpoint_last_good.bin"), &h, particles, None)?;
             summary["last_good_step"] = json!(step);
         }
     }

@@ -3,12 +3,13 @@
 //!
 //! Layout: the 8 bytes `EMPSCKP1`, a little-endian u64 header length, a JSON header
 //! ([`Header`]), then the particle arrays in order, little-endian: positions and velocities
-//! (3 x f64 each), kinds (u8), groups (u16), ids (u32).
+//! (3 x f64 each), kinds (u8), groups (u16), ids (u32), and, where the header has a
+//! `grid_drift`, the neighbour-grid cell of each particle (u32).
 
 use std::io::Write;
 use std::path::Path;
 
-use emps_solver::{Gate, Kind, Parameters, Particles, RigidBody};
+use emps_solver::{Gate, GridState, Kind, Parameters, Particles, RigidBody};
 use glam::DVec3;
 use thiserror::Error;
 
@@ -27,6 +28,10 @@ pub struct Header {
     pub bodies: Vec<RigidBody>,
     /// Free-form state of the driver (output counters, rigid bodies' poses...), as JSON.
     pub extra: serde_json::Value,
+    /// The neighbour grid's drift bound when its cells follow the particle arrays (older
+    /// checkpoints and last-good states have none: the grid is rebuilt on reading).
+    #[serde(default)]
+    pub grid_drift: Option<f64>,
 }
 
 #[non_exhaustive]
@@ -42,10 +47,13 @@ pub enum CheckpointError {
     Write(#[from] IoError),
 }
 
-/// Writes a checkpoint atomically.
-pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles) -> Result<(), CheckpointError> {
+/// Writes a checkpoint atomically, with the grid state where given (so that a resumed run
+/// continues bitwise).
+pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles, grid: Option<&GridState>) -> Result<(), CheckpointError> {
+    let mut header = header.clone();
+    header.grid_drift = grid.map(|g| g.drift);
     let json =
-        serde_json::to_vec(header).map_err(|e| CheckpointError::Damaged { path: path.display().to_string(), what: e.to_string() })?;
+        serde_json::to_vec(&header).map_err(|e| CheckpointError::Damaged { path: path.display().to_string(), what: e.to_string() })?;
     write_atomic(path, |w| {
         w.write_all(MAGIC)?;
         w.write_all(&(json.len() as u64).to_le_bytes())?;
@@ -62,13 +70,18 @@ pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles) -> Result<(
         for id in &p.id {
             w.write_all(&id.to_le_bytes())?;
         }
+        if let Some(g) = grid {
+            for c in &g.cells {
+                w.write_all(&c.to_le_bytes())?;
+            }
+        }
         Ok(())
     })?;
     Ok(())
 }
 
 /// Reads a checkpoint, checking every length before it allocates.
-pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles), CheckpointError> {
+pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles, Option<GridState>), CheckpointError> {
     let name = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: name.clone(), source })?;
     let damaged = |what: &str| CheckpointError::Damaged { path: name.clone(), what: what.to_string() };
@@ -82,7 +95,8 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles), CheckpointErr
     let header: Header = serde_json::from_slice(&bytes[16..16 + hlen]).map_err(|e| damaged(&e.to_string()))?;
     let n = header.particles;
     let body = &bytes[16 + hlen..];
-    if (body.len() as u128) != (n as u128) * (24 + 24 + 1 + 2 + 4) {
+    let per = 24 + 24 + 1 + 2 + 4 + if header.grid_drift.is_some() { 4 } else { 0 };
+    if (body.len() as u128) != (n as u128) * per {
         return Err(damaged(&format!("{} bytes of particle data for {n} particles", body.len())));
     }
     let f = |o: usize| f64::from_le_bytes(body[o..o + 8].try_into().unwrap());
@@ -107,5 +121,58 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles), CheckpointErr
     p.id = (0..n).map(|i| u32::from_le_bytes(body[i0 + 4 * i..i0 + 4 * i + 4].try_into().unwrap())).collect();
     p.pressure = vec![0.0; n];
     p.number_density = vec![0.0; n];
-    Ok((header, p))
+    let c0 = i0 + 4 * n;
+    let grid = header.grid_drift.map(|drift| GridState {
+        cells: (0..n).map(|i| u32::from_le_bytes(body[c0 + 4 * i..c0 + 4 * i + 4].try_into().unwrap())).collect(),
+        drift,
+    });
+    Ok((header, p, grid))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> (Header, Particles) {
+        let mut p = Particles::default();
+        for (i, k) in Kind::ALL.iter().enumerate() {
+            p.push(DVec3::new(i as f64 * 0.1, 1.0 / 3.0, -2.5e-7), *k, i as u16);
+            p.vel[i] = DVec3::new(0.1, -f64::MIN_POSITIVE, 7.0);
+        }
+        let params = Parameters::new(0.01, 1.0, DVec3::ZERO, DVec3::ONE);
+        let header = Header {
+            step: 42,
+            removed: [1, 2, 3, 4],
+            particles: p.len(),
+            params,
+            gates: vec![],
+            bodies: vec![],
+            extra: serde_json::json!({ "a": 1 }),
+            grid_drift: None,
+        };
+        (header, p)
+    }
+
+    #[test]
+    fn a_checkpoint_reads_back_what_was_written_with_or_without_the_grid() {
+        let dir = tempfile::tempdir().unwrap();
+        let (header, p) = sample();
+        let grid = GridState { cells: vec![3, 3, 9, 12], drift: 1.25e-4 };
+        for g in [None, Some(&grid)] {
+            let path = dir.path().join("c.bin");
+            write_checkpoint(&path, &header, &p, g).unwrap();
+            let (h, q, back) = read_checkpoint(&path).unwrap();
+            assert_eq!(back.as_ref(), g);
+            assert_eq!(h.grid_drift, g.map(|g| g.drift));
+            assert_eq!((h.step, h.removed, h.particles, h.extra), (42, [1, 2, 3, 4], 4, header.extra.clone()));
+            assert_eq!(
+                (q.pos, q.vel, q.kind, q.group, q.id),
+                (p.pos.clone(), p.vel.clone(), p.kind.clone(), p.group.clone(), p.id.clone())
+            );
+            // A file cut short is refused, not misread.
+            let bytes = std::fs::read(&path).unwrap();
+            std::fs::write(&path, &bytes[..bytes.len() - 4]).unwrap();
+            assert!(matches!(read_checkpoint(&path), Err(CheckpointError::Damaged { .. })));
+        }
+    }
 }

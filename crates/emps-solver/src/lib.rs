@@ -31,4 +31,4 @@ pub use params::{GradientForm, ParameterError, Parameters};
 pub use particles::{Kind, Particles};
 pub use rigid_body::{ContactModel, RigidBody};
 pub use scene::{build_scene, BodySpec, Box3, GateSpec, SceneError, SceneReport, SceneSpec, SolidSpec, TankSpec};
-pub use simulation::{Diagnostics, SetupError, Simulation, StageTimers, StepError};
+pub use simulation::{Diagnostics, GridState, SetupError, Simulation, StageTimers, StepError};

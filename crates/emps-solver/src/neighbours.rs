@@ -211,6 +211,26 @@ impl CellGrid {
         }
     }
 
+    /// Rebuilds `start` from the cells of particles already in cell order (a grid saved with
+    /// [`cell`](Self::cell)). Returns false, changing nothing, when `cells` is not such a list.
+    pub fn restore(&mut self, cells: &[u32]) -> bool {
+        let nc = self.cell_count();
+        if cells.windows(2).any(|w| w[0] > w[1]) || cells.last().is_some_and(|&c| c as usize >= nc) {
+            return false;
+        }
+        self.start.clear();
+        self.start.resize(nc + 1, 0);
+        for &c in cells {
+            self.start[c as usize + 1] += 1;
+        }
+        for c in 0..nc {
+            self.start[c + 1] += self.start[c];
+        }
+        self.cell.clear();
+        self.cell.extend_from_slice(cells);
+        true
+    }
+
     /// Calls `f(j)` for every particle j in the cells around particle i's cell (i itself
     /// included), in a fixed order.
     #[inline(always)]

@@ -93,6 +93,17 @@ pub struct Diagnostics {
     pub particles_out: u64,
 }
 
+/// The neighbour grid as last built: with the particle arrays, what a restarted run needs to
+/// continue bitwise (the grid is rebuilt only when particles may have moved farther than the
+/// skin, so the particle order depends on when it last was).
+#[derive(Clone, Debug, PartialEq)]
+pub struct GridState {
+    /// The cell of each particle when the grid was built (in particle order, non-decreasing).
+    pub cells: Vec<u32>,
+    /// Bound on how far any particle has moved since (m).
+    pub drift: f64,
+}
+
 /// The state and the stepping machinery.
 pub struct Simulation {
     pub params: Parameters,
@@ -111,8 +122,12 @@ pub struct Simulation {
     /// Particles taken out of the computation, by kind.
     pub removed: [u64; 4],
     pub timers: StageTimers,
-    /// Grid rebuilds beyond the one at the start of each step.
+    /// Grid rebuilds (sorts by cell) within a step, after the predictor or the collision moved
+    /// particles past the skin.
     pub extra_sorts: u64,
+    /// Grid rebuilds at the start of a step. The grid is rebuilt only when some particle may
+    /// have moved farther than the skin since the last rebuild, not every step.
+    pub sorts: u64,
     grid: CellGrid,
     next_vel: Vec<DVec3>,
     cells: Vec<u32>,
@@ -126,6 +141,18 @@ pub struct Simulation {
 
 impl Simulation {
     pub fn new(params: Parameters, particles: Particles, gates: Vec<Gate>, bodies: Vec<RigidBody>) -> Result<Simulation, SetupError> {
+        Simulation::resume(params, particles, gates, bodies, None)
+    }
+
+    /// Like [`new`](Self::new), continuing with a saved grid (from [`grid_state`](Self::grid_state)
+    /// of the run that saved `particles`); a grid that does not fit the particles is rebuilt.
+    pub fn resume(
+        params: Parameters,
+        particles: Particles,
+        gates: Vec<Gate>,
+        bodies: Vec<RigidBody>,
+        saved_grid: Option<GridState>,
+    ) -> Result<Simulation, SetupError> {
         let body_density: Vec<f64> = bodies.iter().map(|b| b.density).collect();
         params.validate()?;
         let n = particles.len();
@@ -190,6 +217,7 @@ impl Simulation {
             removed: [0; 4],
             timers: StageTimers::default(),
             extra_sorts: 0,
+            sorts: 0,
             grid,
             next_vel: Vec::new(),
             cells: Vec::new(),
@@ -199,7 +227,15 @@ impl Simulation {
             scratch_u32: Vec::new(),
             drift: f64::INFINITY,
         };
-        sim.sort();
+        match saved_grid {
+            Some(g) if g.cells.len() == sim.particles.len() && g.drift.is_finite() && sim.grid.restore(&g.cells) => {
+                let kind = &sim.particles.kind;
+                sim.grid.mark_blocks(|i| kind[i].moves_freely());
+                sim.next_vel.resize(sim.particles.len(), DVec3::ZERO);
+                sim.drift = g.drift;
+            }
+            _ => sim.sort(),
+        }
         sim.grid.refresh_positions(&sim.particles.pos);
         sim.update_pressure();
         Ok(sim)
@@ -214,6 +250,11 @@ impl Simulation {
     /// Whether the AVX-512 neighbour filter is in use.
     pub fn wide_filter(&self) -> bool {
         self.grid.wide_filter()
+    }
+
+    /// The neighbour grid's state, for a checkpoint.
+    pub fn grid_state(&self) -> GridState {
+        GridState { cells: self.grid.cell.clone(), drift: self.drift }
     }
 
     /// Simulated time (s): steps times dt, so it never drifts.
@@ -332,9 +373,13 @@ impl Simulation {
         let dt = self.params.dt;
         let t_start = self.time();
 
-        // Sort by cell at r^n (and drop particles that left the domain).
+        // Sort by cell at r^n (and drop particles that left the domain) when some particle may
+        // have moved farther than the skin since the last sort; the search reach covers the rest.
         let t = Instant::now();
-        self.sort();
+        if self.drift > self.params.skin * self.params.spacing {
+            self.sort();
+            self.sorts += 1;
+        }
         self.timers.sort += t.elapsed();
 
         // Prescribed wall velocities: gates move, other walls rest.

@@ -123,10 +123,9 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
     }
 }
 
-/// The AVX-512 and SSE2 neighbour filters give bitwise the same run (where the CPU has AVX-512;
-/// elsewhere both runs use SSE2 and the test says so).
-#[test]
-fn wide_and_narrow_filters_give_the_same_bits() {
+/// A narrow 3D dam break (column 0.05 m x 0.1 m, four particles thick) at rest, for the
+/// bitwise tests.
+fn small_dam_break() -> (Parameters, Particles, Vec<Gate>, Vec<RigidBody>) {
     let a = 0.05;
     let l0 = a / 10.0;
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(3.0 * a, 4.0 * l0, 2.2 * a) };
@@ -139,10 +138,23 @@ fn wide_and_narrow_filters_give_the_same_bits() {
         solids: vec![],
         bodies: vec![],
     };
+    let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let margin = DVec3::splat(6.0 * l0);
+    let params = Parameters::new(l0, (2.0 * 9.81 * 2.0 * a).sqrt(), interior.min - margin, interior.max + margin);
+    (params, particles, gates, bodies)
+}
+
+fn same_bits(a: &Particles, b: &Particles) -> bool {
+    let v = |x: &[DVec3], y: &[DVec3]| x.iter().zip(y).all(|(p, q)| p.to_array().map(f64::to_bits) == q.to_array().map(f64::to_bits));
+    a.len() == b.len() && a.id == b.id && v(&a.pos, &b.pos) && v(&a.vel, &b.vel)
+}
+
+/// The AVX-512 and SSE2 neighbour filters give bitwise the same run (where the CPU has AVX-512;
+/// elsewhere both runs use SSE2 and the test says so).
+#[test]
+fn wide_and_narrow_filters_give_the_same_bits() {
     let run = |wide: bool| {
-        let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
-        let margin = DVec3::splat(6.0 * l0);
-        let params = Parameters::new(l0, (2.0 * 9.81 * 2.0 * a).sqrt(), interior.min - margin, interior.max + margin);
+        let (params, particles, gates, bodies) = small_dam_break();
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
         sim.set_wide_filter(wide);
         let used = sim.wide_filter();
@@ -157,10 +169,35 @@ fn wide_and_narrow_filters_give_the_same_bits() {
     if !used_wide {
         eprintln!("no AVX-512 on this CPU: both runs used the SSE2 filter");
     }
-    assert!(narrow.pos.iter().zip(&wide.pos).all(|(a, b)| a.to_array().map(f64::to_bits) == b.to_array().map(f64::to_bits)));
-    assert!(narrow.vel.iter().zip(&wide.vel).all(|(a, b)| a.to_array().map(f64::to_bits) == b.to_array().map(f64::to_bits)));
+    assert!(same_bits(&narrow, &wide));
     assert!(narrow.pressure.iter().zip(&wide.pressure).all(|(a, b)| a.to_bits() == b.to_bits()));
-    assert_eq!(narrow.id, wide.id);
     // The water has moved: the comparison is not between two states at rest.
     assert!(wide.vel.iter().any(|v| v.length() > 0.1));
+}
+
+/// The grid is rebuilt only when particles may have left the skin, so the particle order depends
+/// on when it last was: a run restarted from its particles and `grid_state` continues bitwise,
+/// and one restarted without it (grid rebuilt at the restart) does not.
+#[test]
+fn a_restart_with_the_grid_state_continues_bitwise() {
+    let (params, particles, gates, bodies) = small_dam_break();
+    let mut whole = Simulation::new(params, particles, gates.clone(), bodies.clone()).unwrap();
+    for _ in 0..300 {
+        whole.advance().unwrap();
+    }
+    let saved = (whole.particles.clone(), whole.grid_state(), whole.step);
+    assert!(saved.1.drift > 0.0, "the restart must fall between two grid rebuilds");
+    for _ in 0..300 {
+        whole.advance().unwrap();
+    }
+    let restart = |grid| {
+        let mut sim = Simulation::resume(params, saved.0.clone(), gates.clone(), bodies.clone(), grid).unwrap();
+        sim.step = saved.2;
+        for _ in 0..300 {
+            sim.advance().unwrap();
+        }
+        sim.particles
+    };
+    assert!(same_bits(&restart(Some(saved.1.clone())), &whole.particles));
+    assert!(!same_bits(&restart(None), &whole.particles), "the test cannot tell a restored grid from a rebuilt one");
 }
