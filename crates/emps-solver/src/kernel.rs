@@ -17,6 +17,19 @@ pub fn weights_from_r2(r2: f64, re: f64, inv_re: f64) -> (f64, f64, f64) {
     (w, w_grad, inv_r)
 }
 
+/// `1 / sqrt(r2)` to within about one ulp of double precision, without a double-precision
+/// square root or division (the slowest instructions of a neighbour pass): a single-precision
+/// seed, correctly rounded, then two Newton steps in double precision. Every operation is IEEE,
+/// so the vectorised neighbour pass computes bitwise the same value, eight at a time.
+/// Needs `r2` in the normal range of f32 (about 1e-38 to 3e38).
+#[inline(always)]
+pub fn inverse_sqrt(r2: f64) -> f64 {
+    let seed = (1.0f32 / (r2 as f32).sqrt()) as f64;
+    let half = 0.5 * r2;
+    let y = seed * (1.5 - half * seed * seed);
+    y * (1.5 - half * y * y)
+}
+
 /// Both weights from r and 1 / r (r < re): `(w(r), w_grad(r))`.
 #[inline(always)]
 pub fn weights(r: f64, inv_r: f64, re: f64, inv_re: f64) -> (f64, f64) {
@@ -85,6 +98,24 @@ impl ReferenceValues {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The fast inverse square root is within two ulps of the correctly rounded one over the
+    /// range a neighbour pass meets (and far beyond it).
+    #[test]
+    fn inverse_sqrt_is_within_two_ulps() {
+        let mut worst: f64 = 0.0;
+        let mut r2 = 1e-30;
+        while r2 < 1e30 {
+            for k in 0..50 {
+                let x = r2 * (1.0 + k as f64 * 0.0173);
+                let exact = 1.0 / x.sqrt();
+                let ulps = (inverse_sqrt(x) - exact).abs() / (exact * f64::EPSILON);
+                worst = worst.max(ulps);
+            }
+            r2 *= 1.37;
+        }
+        assert!(worst <= 2.0, "{worst} ulps");
+    }
 
     /// The check values of METHOD.md section 3.
     #[test]

@@ -12,6 +12,8 @@
 
 use glam::DVec3;
 
+use crate::kernel::inverse_sqrt;
+
 /// The grid and the cell of every (sorted) particle.
 #[derive(Clone, Debug, Default)]
 pub struct CellGrid {
@@ -59,15 +61,30 @@ fn wide_filter_available() -> bool {
     }
 }
 
-/// Runs `f` compiled for AVX-512, so that the intrinsics of the wide filter inline into it.
-///
-/// # Safety
-/// The CPU must support what [`wide_filter_available`] checks.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx2,popcnt,bmi1")]
-unsafe fn run_avx512<R>(f: impl FnOnce() -> R) -> R {
-    f()
+/// Defines a neighbour pass `fn NAME(grid: &CellGrid, ...)` compiled twice: as written, and for
+/// AVX-512, the copy called when `grid` uses the wide filter. Everything lexically inside the
+/// AVX-512 copy (the closures handed to rayon and to the neighbour loops included) inherits its
+/// target features, so the wide filter's intrinsics inline into the pass.
+macro_rules! neighbour_pass {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($grid:ident: &CellGrid $(, $arg:ident: $ty:ty)* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512vl,avx2,popcnt,bmi1")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn wide($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? $body
+            #[allow(clippy::too_many_arguments)]
+            fn narrow($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            if $grid.wide_filter() {
+                // SAFETY: the grid uses the wide filter only where the CPU has what it needs.
+                return unsafe { wide($grid $(, $arg)*) };
+            }
+            narrow($grid $(, $arg)*)
+        }
+    };
 }
+pub(crate) use neighbour_pass;
 
 /// Marks a particle outside the grid.
 pub const OUTSIDE: u32 = u32::MAX;
@@ -80,9 +97,9 @@ pub struct Pair {
     pub d: DVec3,
     /// |d|^2.
     pub r2: f64,
-    /// |d| (the square root of r2).
+    /// |d|, as `r2 * inv_r` (within two ulps of the square root of r2).
     pub r: f64,
-    /// 1 / |d| (infinite for coincident particles).
+    /// 1 / |d|, as [`inverse_sqrt`]`(r2)` (not finite for coincident particles).
     pub inv_r: f64,
 }
 
@@ -133,19 +150,6 @@ impl CellGrid {
     /// Uses the AVX-512 filter where the CPU has it (`true`), or the SSE2 one (`false`).
     pub fn set_wide_filter(&mut self, on: bool) {
         self.wide = on && wide_filter_available();
-    }
-
-    /// Runs a neighbour pass's body `f`: compiled for AVX-512 when the wide filter is on. Every
-    /// pass that calls [`for_each_neighbour`](Self::for_each_neighbour) wraps its per-chunk work
-    /// in this.
-    #[inline(always)]
-    pub fn run<R>(&self, f: impl FnOnce() -> R) -> R {
-        #[cfg(target_arch = "x86_64")]
-        if self.wide {
-            // SAFETY: `wide` is only set when the CPU reports AVX-512F.
-            return unsafe { run_avx512(f) };
-        }
-        f()
     }
 
     /// Bytes the grid holds on the heap.
@@ -354,8 +358,8 @@ impl CellGrid {
         #[cfg(target_arch = "x86_64")]
         if self.wide {
             use std::arch::x86_64::*;
-            // SAFETY: `wide` is only set when the CPU has AVX-512F, and `run` has compiled the
-            // caller for it. Masked loads read only lanes below the row's end (no fault on the
+            // SAFETY: `wide` is only set when the CPU has what the wide filter needs; callers
+            // compiled for it by `neighbour_pass!` inline it. Masked loads read only lanes below the row's end (no fault on the
             // others).
             unsafe {
                 let (vx, vy, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(py), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
@@ -425,22 +429,23 @@ impl CellGrid {
     /// Calls `f` for every particle j != i closer than `sqrt(r2max)` to particle i, in the order
     /// of [`for_each_neighbour`](Self::for_each_neighbour), with `r` and `1 / r` as well.
     ///
-    /// With the wide filter, the candidates that pass the single-precision filter are packed and
-    /// their exact distances, square roots and reciprocals computed eight at a time in double
-    /// precision; IEEE square root and division are correctly rounded in both forms, so the values
-    /// are bitwise those of the scalar path.
+    /// `inv_r` is [`inverse_sqrt`]`(r2)` and `r` is `r2 * inv_r` (both within about two ulps of
+    /// the correctly rounded values). With the wide filter, the candidates that pass the
+    /// single-precision filter are packed and their exact distances and these terms computed eight
+    /// at a time, with the same IEEE operations in the same order, so the values are bitwise
+    /// those of the scalar path.
     #[inline(always)]
     pub fn for_each_pair(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(&Pair)) {
         #[cfg(target_arch = "x86_64")]
         if self.wide {
-            // SAFETY: `wide` is only set when the CPU has AVX-512F, and `run` has compiled the
-            // caller for it.
+            // SAFETY: `wide` is only set when the CPU has what the wide filter needs; callers
+            // compiled for it by `neighbour_pass!` inline it.
             unsafe { self.for_each_pair_avx512(i, pos, r2max, &mut f) };
             return;
         }
         self.for_each_neighbour(i, pos, r2max, |j, d, r2| {
-            let r = r2.sqrt();
-            f(&Pair { j, d, r2, r, inv_r: 1.0 / r });
+            let inv_r = inverse_sqrt(r2);
+            f(&Pair { j, d, r2, r: r2 * inv_r, inv_r });
         });
     }
 
@@ -467,7 +472,7 @@ impl CellGrid {
         let mut t = [[0.0f64; ROOM]; 6];
         let base = pos.as_ptr() as *const f64;
         let (qx, qy, qz, vr2) = (_mm512_set1_pd(pi.x), _mm512_set1_pd(pi.y), _mm512_set1_pd(pi.z), _mm512_set1_pd(r2max));
-        let (one, me, unit) = (_mm256_set1_epi32(1), _mm256_set1_epi32(i as i32), _mm512_set1_pd(1.0));
+        let (one, me, three_halves) = (_mm256_set1_epi32(1), _mm256_set1_epi32(i as i32), _mm512_set1_pd(1.5));
         // A macro, not a closure, so that it inlines into the AVX-512 caller. First every group
         // of eight is computed and its survivors packed (no data-dependent branch, so groups
         // overlap in the pipeline), then `f` runs over the survivors in order.
@@ -489,8 +494,13 @@ impl CellGrid {
                     // The order of operations of the scalar `d.x * d.x + d.y * d.y + d.z * d.z`.
                     let r2 = _mm512_add_pd(_mm512_add_pd(_mm512_mul_pd(dx, dx), _mm512_mul_pd(dy, dy)), _mm512_mul_pd(dz, dz));
                     let keep = _mm512_mask_cmplt_pd_mask(lanes, r2, vr2) & _mm256_cmpneq_epi32_mask(idx, me);
-                    let r = _mm512_sqrt_pd(r2);
-                    let inv_r = _mm512_div_pd(unit, r);
+                    // `inverse_sqrt`, operation for operation: a correctly rounded f32 seed,
+                    // then two Newton steps in f64.
+                    let seed = _mm512_cvtps_pd(_mm256_div_ps(_mm256_set1_ps(1.0), _mm256_sqrt_ps(_mm512_cvtpd_ps(r2))));
+                    let half = _mm512_mul_pd(_mm512_set1_pd(0.5), r2);
+                    let y = _mm512_mul_pd(seed, _mm512_sub_pd(three_halves, _mm512_mul_pd(_mm512_mul_pd(half, seed), seed)));
+                    let inv_r = _mm512_mul_pd(y, _mm512_sub_pd(three_halves, _mm512_mul_pd(_mm512_mul_pd(half, y), y)));
+                    let r = _mm512_mul_pd(r2, inv_r);
                     // Full-width stores of the compressed vectors: the lanes past the survivors
                     // are overwritten by the next group or never read.
                     _mm256_storeu_si256(js.as_mut_ptr().add(kept) as *mut __m256i, _mm256_maskz_compress_epi32(keep, idx));
@@ -584,14 +594,12 @@ mod tests {
                 for wide in [false, true] {
                     grid.set_wide_filter(wide);
                     let mut pairs = Vec::new();
-                    grid.run(|| {
-                        grid.for_each_pair(i, &moved, re * re, |p| {
-                            assert_eq!(p.d, moved[p.j] - moved[i]);
-                            assert_eq!(p.r2, p.d.x * p.d.x + p.d.y * p.d.y + p.d.z * p.d.z);
-                            assert_eq!(p.r, p.r2.sqrt());
-                            assert_eq!(p.inv_r, 1.0 / p.r);
-                            pairs.push(p.j);
-                        })
+                    grid.for_each_pair(i, &moved, re * re, |p| {
+                        assert_eq!(p.d, moved[p.j] - moved[i]);
+                        assert_eq!(p.r2, p.d.x * p.d.x + p.d.y * p.d.y + p.d.z * p.d.z);
+                        assert_eq!(p.inv_r, inverse_sqrt(p.r2));
+                        assert_eq!(p.r, p.r2 * p.inv_r);
+                        pairs.push(p.j);
                     });
                     assert_eq!(pairs, filtered, "particle {i}, wide filter {wide}");
                 }

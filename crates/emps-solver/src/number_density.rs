@@ -13,28 +13,27 @@ use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::kernel::weights;
-use crate::neighbours::{CellGrid, Pair};
+use crate::neighbours::{neighbour_pass, CellGrid, Pair};
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
 
-/// Fills `n` and `pressure`.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn number_density_and_pressure(
-    grid: &CellGrid,
-    pos: &[DVec3],
-    kind: &[Kind],
-    re: f64,
-    n0: f64,
-    rho0: f64,
-    sound_speed: f64,
-    n: &mut [f64],
-    pressure: &mut [f64],
-) {
-    let re2 = re * re;
-    let inv_re = 1.0 / re;
-    let c2 = sound_speed * sound_speed;
-    n.par_chunks_mut(CHUNK).zip(pressure.par_chunks_mut(CHUNK)).enumerate().for_each(|(c, (nc, pc))| {
-        grid.run(|| {
+neighbour_pass! {
+    /// Fills `n` and `pressure`.
+    pub(crate) fn number_density_and_pressure(
+        grid: &CellGrid,
+        pos: &[DVec3],
+        kind: &[Kind],
+        re: f64,
+        n0: f64,
+        rho0: f64,
+        sound_speed: f64,
+        n: &mut [f64],
+        pressure: &mut [f64],
+    ) {
+        let re2 = re * re;
+        let inv_re = 1.0 / re;
+        let c2 = sound_speed * sound_speed;
+        n.par_chunks_mut(CHUNK).zip(pressure.par_chunks_mut(CHUNK)).enumerate().for_each(|(c, (nc, pc))| {
             for k in 0..nc.len() {
                 let i = c * CHUNK + k;
                 // Dummies get no pressure, and a wall with no fluid near gives its pressure to nobody.
@@ -51,7 +50,7 @@ pub(crate) fn number_density_and_pressure(
                 pc[k] = equation_of_state(sum, n0, rho0, c2);
             }
         });
-    });
+    }
 }
 
 /// `P = c^2 (rho - rho0)` for `rho = rho0 n / n0 > rho0`, else 0.

@@ -11,32 +11,31 @@ use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::kernel::weights;
-use crate::neighbours::{CellGrid, Pair};
+use crate::neighbours::{neighbour_pass, CellGrid, Pair};
 use crate::params::GradientForm;
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
 
-/// Writes the corrected velocity of freely moving particles into `out` (others copied).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn correct_velocity(
-    grid: &CellGrid,
-    pos: &[DVec3],
-    vel: &[DVec3],
-    kind: &[Kind],
-    group: &[u16],
-    pressure: &[f64],
-    density: &(impl Fn(usize) -> f64 + Sync),
-    re: f64,
-    n0_grad: f64,
-    form: GradientForm,
-    dt: f64,
-    out: &mut [DVec3],
-) {
-    let re2 = re * re;
-    let inv_re = 1.0 / re;
-    const D: f64 = 3.0;
-    out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
-        grid.run(|| {
+neighbour_pass! {
+    /// Writes the corrected velocity of freely moving particles into `out` (others copied).
+    pub(crate) fn correct_velocity(
+        grid: &CellGrid,
+        pos: &[DVec3],
+        vel: &[DVec3],
+        kind: &[Kind],
+        group: &[u16],
+        pressure: &[f64],
+        density: &(impl Fn(usize) -> f64 + Sync),
+        re: f64,
+        n0_grad: f64,
+        form: GradientForm,
+        dt: f64,
+        out: &mut [DVec3],
+    ) {
+        let re2 = re * re;
+        let inv_re = 1.0 / re;
+        const D: f64 = 3.0;
+        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
             for (k, o) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
                 if !kind[i].moves_freely() {
@@ -63,5 +62,5 @@ pub(crate) fn correct_velocity(
                 *o = vel[i] - grad / density(i) * dt;
             }
         });
-    });
+    }
 }

@@ -9,33 +9,32 @@ use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::kernel::weights;
-use crate::neighbours::{CellGrid, Pair};
+use crate::neighbours::{neighbour_pass, CellGrid, Pair};
 use crate::particles::Kind;
 
 pub(crate) const CHUNK: usize = 512;
 
-/// Writes u* into `out` for freely moving particles and copies the velocity of the others.
-/// `viscosity_scale(i)` is rho0 / rho_i: a rigid particle of density rho_s gets the reaction of
-/// the fluid's viscous force, not the same acceleration.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn predict_velocity(
-    grid: &CellGrid,
-    pos: &[DVec3],
-    vel: &[DVec3],
-    kind: &[Kind],
-    group: &[u16],
-    re: f64,
-    laplacian_coefficient: f64,
-    viscosity: f64,
-    gravity: DVec3,
-    dt: f64,
-    viscosity_scale: &(impl Fn(usize) -> f64 + Sync),
-    out: &mut [DVec3],
-) {
-    let re2 = re * re;
-    let inv_re = 1.0 / re;
-    out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
-        grid.run(|| {
+neighbour_pass! {
+    /// Writes u* into `out` for freely moving particles and copies the velocity of the others.
+    /// `viscosity_scale(i)` is rho0 / rho_i: a rigid particle of density rho_s gets the reaction of
+    /// the fluid's viscous force, not the same acceleration.
+    pub(crate) fn predict_velocity(
+        grid: &CellGrid,
+        pos: &[DVec3],
+        vel: &[DVec3],
+        kind: &[Kind],
+        group: &[u16],
+        re: f64,
+        laplacian_coefficient: f64,
+        viscosity: f64,
+        gravity: DVec3,
+        dt: f64,
+        viscosity_scale: &(impl Fn(usize) -> f64 + Sync),
+        out: &mut [DVec3],
+    ) {
+        let re2 = re * re;
+        let inv_re = 1.0 / re;
+        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
             for (k, o) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
                 if !kind[i].moves_freely() {
@@ -56,5 +55,5 @@ pub(crate) fn predict_velocity(
                 *o = ui + (gravity + viscosity_scale(i) * viscosity * laplacian_coefficient * lap) * dt;
             }
         });
-    });
+    }
 }
