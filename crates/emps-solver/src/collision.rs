@@ -14,50 +14,51 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::neighbours::CellGrid;
+use crate::neighbours::{neighbour_pass, CellGrid};
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
 
-/// Writes the post-collision velocity into `out`; returns the largest |du| (for the skin test).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn collide(
-    grid: &CellGrid,
-    pos: &[DVec3],
-    vel: &[DVec3],
-    kind: &[Kind],
-    mass: &(impl Fn(usize) -> f64 + Sync),
-    distance: f64,
-    restitution: f64,
-    out: &mut [DVec3],
-) -> f64 {
-    let d2 = distance * distance;
-    out.par_chunks_mut(CHUNK)
-        .enumerate()
-        .map(|(c, chunk)| {
-            let mut largest: f64 = 0.0;
-            for (k, o) in chunk.iter_mut().enumerate() {
-                let i = c * CHUNK + k;
-                let ui = vel[i];
-                if !kind[i].moves_freely() {
-                    *o = ui;
-                    continue;
-                }
-                let mi = mass(i);
-                let mut du = DVec3::ZERO;
-                grid.for_each_close_neighbour(i, pos, d2, |j, d, r2| {
-                    if r2 > 0.0 && kind[j].moves_freely() {
-                        let n = d / r2.sqrt();
-                        let vn = (vel[j] - ui).dot(n);
-                        if vn < 0.0 {
-                            let mj = mass(j);
-                            du += (1.0 + restitution) * mj / (mi + mj) * vn * n;
-                        }
+neighbour_pass! {
+    /// Writes the post-collision velocity into `out`; returns the largest |du| (for the skin test).
+    pub(crate) fn collide(
+        grid: &CellGrid,
+        pos: &[DVec3],
+        vel: &[DVec3],
+        kind: &[Kind],
+        mass: &(impl Fn(usize) -> f64 + Sync),
+        distance: f64,
+        restitution: f64,
+        out: &mut [DVec3],
+    ) -> f64 {
+        let d2 = distance * distance;
+        out.par_chunks_mut(CHUNK)
+            .enumerate()
+            .map(|(c, chunk)| {
+                let mut largest: f64 = 0.0;
+                for (k, o) in chunk.iter_mut().enumerate() {
+                    let i = c * CHUNK + k;
+                    let ui = vel[i];
+                    if !kind[i].moves_freely() {
+                        *o = ui;
+                        continue;
                     }
-                });
-                largest = largest.max(du.length());
-                *o = ui + du;
-            }
-            largest
-        })
-        .reduce(|| 0.0, f64::max)
+                    let mi = mass(i);
+                    let mut du = DVec3::ZERO;
+                    grid.for_each_close_neighbour(i, pos, d2, |j, d, r2| {
+                        if r2 > 0.0 && kind[j].moves_freely() {
+                            let n = d / r2.sqrt();
+                            let vn = (vel[j] - ui).dot(n);
+                            if vn < 0.0 {
+                                let mj = mass(j);
+                                du += (1.0 + restitution) * mj / (mi + mj) * vn * n;
+                            }
+                        }
+                    });
+                    largest = largest.max(du.length());
+                    *o = ui + du;
+                }
+                largest
+            })
+            .reduce(|| 0.0, f64::max)
+    }
 }

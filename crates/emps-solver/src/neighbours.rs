@@ -5,10 +5,18 @@
 //! re at positions r as long as no particle has moved farther than `skin` from r_b. The simulation
 //! tracks that bound and rebuilds the grid when it would be exceeded.
 //!
-//! Cells have edge `reach / m` (`m` = cells per reach, 1 or 2), and each particle's candidates are
-//! the particles of the `(2m + 1)^3` cells around its cell, scanned as `(2m + 1)^2` contiguous
-//! ranges (one per (dy, dz) row of x-cells). Smaller cells mean fewer candidates per particle. The
-//! grid has `m` empty layers of padding cells on every side, so no scan needs a bounds test.
+//! Cells have edge `reach / m_a` along axis a (`m_a` = cells per reach, 1 to 3), and each
+//! particle's candidates are the particles of the `(2 m_x + 1)(2 m_y + 1)(2 m_z + 1)` cells around
+//! its cell, scanned as `(2 m_y + 1)(2 m_z + 1)` contiguous ranges (one per (dy, dz) row of
+//! x-cells). Smaller cells mean fewer candidates per particle but more, shorter rows. The
+//! grid has `m_a` empty layers of padding cells on each side, so no scan needs a bounds test.
+//!
+//! Where the CPU has AVX-512 the filter takes 16 candidates per compare with masked loads (a row
+//! needs no scalar remainder) and computes the exact distances of the survivors eight at a time;
+//! otherwise SSE2, four at a time. Both give the same neighbours in the same order and bitwise the
+//! same distance terms.
+
+use std::mem::MaybeUninit;
 
 use glam::DVec3;
 
@@ -19,26 +27,33 @@ use crate::kernel::inverse_sqrt;
 pub struct CellGrid {
     /// Lower corner of cell (1, 1, 1) (the first cell inside the padding).
     pub origin: DVec3,
-    pub cell_size: f64,
+    /// Cell edges per axis (reach / cells per reach on that axis).
+    pub cell_size: DVec3,
     /// Cells per axis including the padding.
     pub dims: [usize; 3],
     /// `start[c]..start[c + 1]` are the particles of cell c.
     pub start: Vec<u32>,
     /// Cell of each particle, in sorted order.
     pub cell: Vec<u32>,
-    /// Cells per reach (scan half-width in cells).
-    pub per_reach: usize,
+    /// Cells per reach on each axis (scan half-width in cells).
+    pub per_reach: [usize; 3],
     /// Blocks of BLOCK^3 cells that hold at least one freely moving particle.
     block_busy: Vec<bool>,
     block_dims: [usize; 3],
+    /// Block edge in cells per axis (about two reaches).
+    block: [usize; 3],
     /// Single-precision copies of the positions (sorted order), for the candidate filter.
     xs: Vec<f32>,
     ys: Vec<f32>,
     zs: Vec<f32>,
     /// Bound on the filter's rounding error (m).
     filter_slack: f64,
+    /// The most a particle may have moved since the grid was built (m).
+    skin: f64,
     /// Offsets, from a particle's cell, of the first cell of each row.
     rows: Vec<isize>,
+    /// The same for the 3 x 3 rows of 3 cells of the close scan.
+    close_rows: Vec<isize>,
     /// Whether the candidate filter uses AVX-512 (16 candidates per compare, masked loads so a
     /// short row needs no scalar remainder). Detected at run time; both filters pass exactly the
     /// same candidates in the same order, so results do not depend on it.
@@ -68,6 +83,7 @@ fn wide_filter_available() -> bool {
 macro_rules! neighbour_pass {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($grid:ident: &CellGrid $(, $arg:ident: $ty:ty)* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$meta])*
+        #[allow(clippy::too_many_arguments)]
         $vis fn $name($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? {
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx512f,avx512vl,avx2,popcnt,bmi1")]
@@ -103,27 +119,26 @@ pub struct Pair {
     pub inv_r: f64,
 }
 
-/// Edge of a block, in cells (for skipping walls with no fluid nearby).
-const BLOCK: usize = 4;
-
 impl CellGrid {
-    /// A grid covering `[min, max]` that finds every pair closer than `reach`, with `per_reach`
-    /// cells per reach.
-    pub fn new(min: DVec3, max: DVec3, reach: f64, per_reach: usize) -> CellGrid {
-        let m = per_reach.max(1);
-        let cell_size = reach / m as f64;
+    /// A grid covering `[min, max]` that finds every pair closer than `reach`, with
+    /// `per_reach[axis]` cells per reach along each axis (1 to 3). `skin` is the most a particle
+    /// may move between rebuilds (the close scan uses it to leave out rows).
+    pub fn new(min: DVec3, max: DVec3, reach: f64, skin: f64, per_reach: [usize; 3]) -> CellGrid {
+        let m = per_reach.map(|m| m.max(1));
+        let cell_size = DVec3::new(reach / m[0] as f64, reach / m[1] as f64, reach / m[2] as f64);
         let n = ((max - min) / cell_size).ceil().max(DVec3::ONE);
-        let pad = 2 * m;
-        let dims = [n.x as usize + pad, n.y as usize + pad, n.z as usize + pad];
+        let dims = [n.x as usize + 2 * m[0], n.y as usize + 2 * m[1], n.z as usize + 2 * m[2]];
         let (gx, gxy) = (dims[0] as isize, (dims[0] * dims[1]) as isize);
-        let mi = m as isize;
+        let mi = m.map(|m| m as isize);
         let mut rows = Vec::new();
-        for dz in -mi..=mi {
-            for dy in -mi..=mi {
-                rows.push(dz * gxy + dy * gx - mi);
+        for dz in -mi[2]..=mi[2] {
+            for dy in -mi[1]..=mi[1] {
+                rows.push(dz * gxy + dy * gx - mi[0]);
             }
         }
-        let block_dims = dims.map(|d| d.div_ceil(BLOCK));
+        let close_rows = (-1..=1).flat_map(|dz| (-1..=1).map(move |dy| dz * gxy + dy * gx - 1)).collect();
+        let block = m.map(|m| 2 * m);
+        let block_dims = [0, 1, 2].map(|a| dims[a].div_ceil(block[a]));
         CellGrid {
             origin: min,
             cell_size,
@@ -133,11 +148,14 @@ impl CellGrid {
             per_reach: m,
             block_busy: vec![false; block_dims.iter().product()],
             block_dims,
+            block,
             xs: Vec::new(),
             ys: Vec::new(),
             zs: Vec::new(),
             filter_slack: 0.0,
+            skin,
             rows,
+            close_rows,
             wide: wide_filter_available(),
         }
     }
@@ -156,7 +174,7 @@ impl CellGrid {
     pub fn heap_bytes(&self) -> usize {
         4 * (self.start.capacity() + self.cell.capacity() + self.xs.capacity() + self.ys.capacity() + self.zs.capacity())
             + self.block_busy.capacity()
-            + 8 * self.rows.capacity()
+            + 8 * (self.rows.capacity() + self.close_rows.capacity())
     }
 
     pub fn cell_count(&self) -> usize {
@@ -168,18 +186,17 @@ impl CellGrid {
     pub fn cell_of(&self, p: DVec3) -> u32 {
         let q = (p - self.origin) / self.cell_size;
         let (x, y, z) = (q.x.floor(), q.y.floor(), q.z.floor());
-        let pad = 2 * self.per_reach;
+        let m = self.per_reach;
         let inside = x >= 0.0
             && y >= 0.0
             && z >= 0.0
-            && x < (self.dims[0] - pad) as f64
-            && y < (self.dims[1] - pad) as f64
-            && z < (self.dims[2] - pad) as f64;
+            && x < (self.dims[0] - 2 * m[0]) as f64
+            && y < (self.dims[1] - 2 * m[1]) as f64
+            && z < (self.dims[2] - 2 * m[2]) as f64;
         if !inside {
             return OUTSIDE;
         }
-        let m = self.per_reach;
-        let (x, y, z) = (x as usize + m, y as usize + m, z as usize + m);
+        let (x, y, z) = (x as usize + m[0], y as usize + m[1], z as usize + m[2]);
         ((z * self.dims[1] + y) * self.dims[0] + x) as u32
     }
 
@@ -240,7 +257,7 @@ impl CellGrid {
     #[inline(always)]
     pub fn for_each_candidate(&self, i: usize, mut f: impl FnMut(usize)) {
         let c = self.cell[i] as isize;
-        let span = 2 * self.per_reach + 1;
+        let span = 2 * self.per_reach[0] + 1;
         for &row in &self.rows {
             let first = (c + row) as usize;
             let (a, b) = (self.start[first] as usize, self.start[first + span] as usize);
@@ -254,7 +271,10 @@ impl CellGrid {
 impl CellGrid {
     #[inline(always)]
     fn coords(&self, c: usize) -> [usize; 3] {
-        [c % self.dims[0], (c / self.dims[0]) % self.dims[1], c / (self.dims[0] * self.dims[1])]
+        // 32-bit divisions (the grid has fewer than 2^32 cells): much cheaper than 64-bit ones.
+        let (c, gx, gy) = (c as u32, self.dims[0] as u32, self.dims[1] as u32);
+        let row = c / gx;
+        [(c - row * gx) as usize, (row % gy) as usize, (row / gy) as usize]
     }
 
     /// Records which blocks hold a particle for which `busy(i)` is true (call after `sort`).
@@ -263,7 +283,8 @@ impl CellGrid {
         for i in 0..self.cell.len() {
             if busy(i) {
                 let [x, y, z] = self.coords(self.cell[i] as usize);
-                let b = ((z / BLOCK) * self.block_dims[1] + y / BLOCK) * self.block_dims[0] + x / BLOCK;
+                let [bx, by, bz] = self.block;
+                let b = ((z / bz) * self.block_dims[1] + y / by) * self.block_dims[0] + x / bx;
                 self.block_busy[b] = true;
             }
         }
@@ -273,11 +294,12 @@ impl CellGrid {
     /// (false means certainly none).
     #[inline]
     pub fn near_busy(&self, i: usize) -> bool {
-        let m = self.per_reach;
+        let [mx, my, mz] = self.per_reach;
+        let [kx, ky, kz] = self.block;
         let [x, y, z] = self.coords(self.cell[i] as usize);
-        let (bx0, bx1) = ((x - m) / BLOCK, (x + m) / BLOCK);
-        let (by0, by1) = ((y - m) / BLOCK, (y + m) / BLOCK);
-        let (bz0, bz1) = ((z - m) / BLOCK, (z + m) / BLOCK);
+        let (bx0, bx1) = ((x - mx) / kx, (x + mx) / kx);
+        let (by0, by1) = ((y - my) / ky, (y + my) / ky);
+        let (bz0, bz1) = ((z - mz) / kz, (z + mz) / kz);
         for bz in bz0..=bz1 {
             for by in by0..=by1 {
                 for bx in bx0..=bx1 {
@@ -292,25 +314,28 @@ impl CellGrid {
 
     /// Like [`for_each_neighbour`](Self::for_each_neighbour) for a radius below one cell: scans
     /// only the 3 x 3 x 3 cells around particle i's cell. `sqrt(r2max) + 2 skin` must not exceed
-    /// the cell size.
+    /// the smallest cell edge.
     #[inline(always)]
-    pub fn for_each_close_neighbour(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(usize, DVec3, f64)) {
-        let pi = pos[i];
-        let c = self.cell[i] as usize;
-        let (gx, gxy) = (self.dims[0], self.dims[0] * self.dims[1]);
-        for dz in 0..3 {
-            for dy in 0..3 {
-                let first = c + dz * gxy + dy * gx - gxy - gx - 1;
-                let (a, b) = (self.start[first] as usize, self.start[first + 3] as usize);
-                for (k, pj) in pos[a..b].iter().enumerate() {
-                    let d = *pj - pi;
-                    let r2 = d.x * d.x + d.y * d.y + d.z * d.z;
-                    if r2 < r2max && a + k != i {
-                        f(a + k, d, r2);
-                    }
-                }
+    pub fn for_each_close_neighbour(&self, i: usize, pos: &[DVec3], r2max: f64, f: impl FnMut(usize, DVec3, f64)) {
+        // A row of cells beside particle i's cell (in y or z) can hold a neighbour only if the
+        // particle is within the radius plus one skin of that face (the neighbour may have moved
+        // by a skin since it was binned). Rows that cannot are left out; the others keep their order.
+        let [_, y, z] = self.coords(self.cell[i] as usize);
+        let reach = r2max.sqrt() + self.skin;
+        let p = pos[i];
+        let lo_y = self.origin.y + (y as f64 - self.per_reach[1] as f64) * self.cell_size.y;
+        let lo_z = self.origin.z + (z as f64 - self.per_reach[2] as f64) * self.cell_size.z;
+        let (y0, y1) = ((p.y - lo_y < reach) as usize, (lo_y + self.cell_size.y - p.y < reach) as usize);
+        let (z0, z1) = ((p.z - lo_z < reach) as usize, (lo_z + self.cell_size.z - p.z < reach) as usize);
+        let mut rows = [0isize; 9];
+        let mut n = 0;
+        for dz in 1 - z0..=1 + z1 {
+            for dy in 1 - y0..=1 + y1 {
+                rows[n] = self.close_rows[3 * dz + dy];
+                n += 1;
             }
         }
+        self.scan(i, pos, r2max, &rows[..n], 3, f);
     }
 
     /// Copies the positions into the single-precision arrays the candidate filter reads. Call
@@ -337,13 +362,19 @@ impl CellGrid {
     /// larger than the rounding error, without branches; the few that pass are tested exactly in
     /// double precision. The result is the same as testing every candidate in double precision.
     #[inline(always)]
-    pub fn for_each_neighbour(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(usize, DVec3, f64)) {
+    pub fn for_each_neighbour(&self, i: usize, pos: &[DVec3], r2max: f64, f: impl FnMut(usize, DVec3, f64)) {
+        self.scan(i, pos, r2max, &self.rows, 2 * self.per_reach[0] + 1, f);
+    }
+
+    /// The candidate filter over `rows` of `span` cells each (offsets of the first cell of each
+    /// row from particle i's cell).
+    #[inline(always)]
+    fn scan(&self, i: usize, pos: &[DVec3], r2max: f64, rows: &[isize], span: usize, mut f: impl FnMut(usize, DVec3, f64)) {
         let pi = pos[i];
         let (px, py, pz) = (self.xs[i], self.ys[i], self.zs[i]);
         let loose = r2max.sqrt() + 2.0 * self.filter_slack;
         let lim = (loose * loose * (1.0 + 1e-6)) as f32;
         let c = self.cell[i] as isize;
-        let span = 2 * self.per_reach + 1;
         // A macro, not a closure: it must be inlined at both call sites.
         macro_rules! exact {
             ($j:expr) => {{
@@ -363,7 +394,7 @@ impl CellGrid {
             // others).
             unsafe {
                 let (vx, vy, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(py), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
-                for &row in &self.rows {
+                for &row in rows {
                     let first = (c + row) as usize;
                     let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
                     while a < b {
@@ -385,7 +416,7 @@ impl CellGrid {
             }
             return;
         }
-        for &row in &self.rows {
+        for &row in rows {
             let first = (c + row) as usize;
             let (a, b) = (self.start[first] as usize, self.start[first + span] as usize);
             let (xs, ys, zs) = (&self.xs[a..b], &self.ys[a..b], &self.zs[a..b]);
@@ -464,12 +495,14 @@ impl CellGrid {
         let loose = r2max.sqrt() + 2.0 * self.filter_slack;
         let lim = (loose * loose * (1.0 + 1e-6)) as f32;
         let c = self.cell[i] as isize;
-        let span = 2 * self.per_reach + 1;
-        let mut packed = [0u32; ROOM];
+        let span = 2 * self.per_reach[0] + 1;
+        // Left uninitialised (clearing them cost more than a pass's arithmetic): every element
+        // read below was written first, and the partial group is read with a masked load.
+        let mut packed = [MaybeUninit::<u32>::uninit(); ROOM];
         let mut len = 0usize;
         // The exact stage's results, packed: j, dx, dy, dz, r2, r, 1 / r.
-        let mut js = [0u32; ROOM];
-        let mut t = [[0.0f64; ROOM]; 6];
+        let mut js = [MaybeUninit::<u32>::uninit(); ROOM];
+        let mut t = [[MaybeUninit::<f64>::uninit(); ROOM]; 6];
         let base = pos.as_ptr() as *const f64;
         let (qx, qy, qz, vr2) = (_mm512_set1_pd(pi.x), _mm512_set1_pd(pi.y), _mm512_set1_pd(pi.z), _mm512_set1_pd(r2max));
         let (one, me, three_halves) = (_mm256_set1_epi32(1), _mm256_set1_epi32(i as i32), _mm512_set1_pd(1.5));
@@ -482,7 +515,7 @@ impl CellGrid {
                 let mut g = 0;
                 while g < len {
                     let lanes: u8 = if len - g >= 8 { u8::MAX } else { (1u8 << (len - g)) - 1 };
-                    let idx = _mm256_loadu_si256(packed.as_ptr().add(g) as *const __m256i);
+                    let idx = _mm256_maskz_loadu_epi32(lanes, packed.as_ptr().add(g) as *const i32);
                     // Offsets of x, y, z in units of f64 (a DVec3 is three f64s).
                     let ox = _mm256_add_epi32(_mm256_slli_epi32(idx, 1), idx);
                     let oy = _mm256_add_epi32(ox, one);
@@ -505,13 +538,14 @@ impl CellGrid {
                     // are overwritten by the next group or never read.
                     _mm256_storeu_si256(js.as_mut_ptr().add(kept) as *mut __m256i, _mm256_maskz_compress_epi32(keep, idx));
                     for (q, v) in [dx, dy, dz, r2, r, inv_r].into_iter().enumerate() {
-                        _mm512_storeu_pd(t[q].as_mut_ptr().add(kept), _mm512_maskz_compress_pd(keep, v));
+                        _mm512_storeu_pd(t[q].as_mut_ptr().add(kept) as *mut f64, _mm512_maskz_compress_pd(keep, v));
                     }
                     kept += keep.count_ones() as usize;
                     g += 8;
                 }
                 for k in 0..kept {
-                    f(&Pair { j: js[k] as usize, d: DVec3::new(t[0][k], t[1][k], t[2][k]), r2: t[3][k], r: t[4][k], inv_r: t[5][k] });
+                    let v = |q: usize| t[q][k].assume_init();
+                    f(&Pair { j: js[k].assume_init() as usize, d: DVec3::new(v(0), v(1), v(2)), r2: v(3), r: v(4), inv_r: v(5) });
                 }
             }};
         }
@@ -561,8 +595,8 @@ mod tests {
         // A dense cluster: hundreds of neighbours and rows longer than one 16-wide compare, so
         // the packed path flushes more than once per particle.
         pts.extend((0..400).map(|_| DVec3::new(0.1, 0.05, 0.07) + 0.01 * DVec3::new(rnd(), rnd(), rnd())));
-        for per_reach in [1, 2, 3] {
-            let mut grid = CellGrid::new(DVec3::ZERO, DVec3::new(0.2, 0.1, 0.15), re + 2.0 * skin, per_reach);
+        for per_reach in [[1, 1, 1], [2, 2, 2], [3, 3, 3], [2, 1, 1], [3, 1, 2]] {
+            let mut grid = CellGrid::new(DVec3::ZERO, DVec3::new(0.2, 0.1, 0.15), re + 2.0 * skin, skin, per_reach);
             let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
             let mut perm = Vec::new();
             grid.sort(&cells, &mut perm);
@@ -605,13 +639,16 @@ mod tests {
                 }
                 filtered.sort();
                 assert_eq!(filtered, brute, "particle {i}");
-                let close = 0.5 * grid.cell_size - 2.0 * skin;
+                let close = 0.5 * grid.cell_size.min_element() - 2.0 * skin;
                 if close > 0.0 {
-                    let mut near = Vec::new();
-                    grid.for_each_close_neighbour(i, &moved, close * close, |j, _, _| near.push(j));
-                    near.sort();
-                    let brute: Vec<usize> = (0..moved.len()).filter(|&j| j != i && moved[j].distance(moved[i]) < close).collect();
-                    assert_eq!(near, brute, "particle {i}");
+                    for wide in [false, true] {
+                        grid.set_wide_filter(wide);
+                        let mut near = Vec::new();
+                        grid.for_each_close_neighbour(i, &moved, close * close, |j, _, _| near.push(j));
+                        near.sort();
+                        let brute: Vec<usize> = (0..moved.len()).filter(|&j| j != i && moved[j].distance(moved[i]) < close).collect();
+                        assert_eq!(near, brute, "particle {i}, wide filter {wide}");
+                    }
                 }
             }
         }
@@ -619,7 +656,7 @@ mod tests {
 
     #[test]
     fn particles_outside_are_dropped_and_sort_is_stable() {
-        let mut grid = CellGrid::new(DVec3::ZERO, DVec3::ONE, 0.5, 1);
+        let mut grid = CellGrid::new(DVec3::ZERO, DVec3::ONE, 0.5, 0.0, [1, 1, 1]);
         let pts = [DVec3::splat(0.1), DVec3::splat(2.0), DVec3::splat(0.2), DVec3::splat(-0.1), DVec3::splat(0.9)];
         let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
         assert_eq!(cells[1], OUTSIDE);

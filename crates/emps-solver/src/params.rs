@@ -45,8 +45,10 @@ pub struct Parameters {
     /// Neighbour-search margin as a multiple of l0 (default 0.1): the cell grid is rebuilt only
     /// when particles have moved farther than this since it was built.
     pub skin: f64,
-    /// Cells of the neighbour grid per search reach (1 or 2; default 2: fewer candidates).
-    pub cells_per_reach: usize,
+    /// Cells of the neighbour grid per search reach along x, y and z (1 to 3 each; default
+    /// [3, 1, 1]: rows along x, in which particles are contiguous in memory, are cut finely,
+    /// so few rows of about 30 candidates each are scanned, which suits the 16-wide filter).
+    pub cells_per_reach: [usize; 3],
     /// A speed above this multiple of `max_speed`, or a non-finite value, stops the run (default 10).
     pub blow_up_factor: f64,
 }
@@ -78,7 +80,7 @@ impl Parameters {
             domain_min,
             domain_max,
             skin: 0.1,
-            cells_per_reach: 2,
+            cells_per_reach: [3, 1, 1],
             blow_up_factor: 10.0,
         };
         p.dt = p.auto_dt();
@@ -160,8 +162,8 @@ impl Parameters {
                 range: "1.5 to 4 (times l0)",
             });
         }
-        if !(1..=3).contains(&self.cells_per_reach) {
-            return Err(ParameterError::OutOfRange { name: "cells_per_reach", value: self.cells_per_reach as f64, range: "1 to 3" });
+        if let Some(&m) = self.cells_per_reach.iter().find(|m| !(1..=3).contains(*m)) {
+            return Err(ParameterError::OutOfRange { name: "cells_per_reach", value: m as f64, range: "1 to 3" });
         }
         if !self.gravity.is_finite() {
             return Err(ParameterError::NotFinite { name: "gravity" });

@@ -186,11 +186,13 @@ impl Simulation {
         }
         let reach = params.re() + 2.0 * params.skin * params.spacing;
         // The collision scan covers one cell around a particle's cell.
-        if (params.collision_distance + 2.0 * params.skin) * params.spacing > reach / params.cells_per_reach as f64 {
+        let finest = *params.cells_per_reach.iter().max().unwrap_or(&1) as f64;
+        if (params.collision_distance + 2.0 * params.skin) * params.spacing > reach / finest {
             return Err(SetupError::CollisionReach);
         }
-        let cell_size = reach / params.cells_per_reach as f64;
-        let cells = ((params.domain_max - params.domain_min) / cell_size + DVec3::splat(5.0)).to_array().iter().product::<f64>();
+        let m = params.cells_per_reach.map(|m| m.max(1) as f64);
+        let cell_size = DVec3::new(reach / m[0], reach / m[1], reach / m[2]);
+        let cells = ((params.domain_max - params.domain_min) / cell_size + DVec3::splat(7.0)).to_array().iter().product::<f64>();
         if cells > 2e8 {
             return Err(SetupError::GridTooLarge { cells });
         }
@@ -204,7 +206,7 @@ impl Simulation {
         particles.kind.shrink_to_fit();
         particles.group.shrink_to_fit();
         particles.id.shrink_to_fit();
-        let grid = CellGrid::new(params.domain_min, params.domain_max, reach, params.cells_per_reach);
+        let grid = CellGrid::new(params.domain_min, params.domain_max, reach, params.skin * params.spacing, params.cells_per_reach);
         let mut sim = Simulation {
             params,
             reference,
@@ -445,6 +447,7 @@ impl Simulation {
         // 3. Collision at r*.
         self.ensure_grid();
         let t = Instant::now();
+        self.grid.refresh_positions(&self.particles.pos);
         {
             let p = &self.particles;
             let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
