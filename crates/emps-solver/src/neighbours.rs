@@ -602,7 +602,6 @@ mod tests {
             grid.sort(&cells, &mut perm);
             assert_eq!(perm.len(), pts.len());
             // Move every particle by up to `skin` after binning.
-            let mut grid = grid;
             let moved: Vec<DVec3> =
                 perm.iter().map(|&o| pts[o as usize] + skin * 0.999 * (DVec3::new(rnd(), rnd(), rnd()) * 2.0 - 1.0).normalize()).collect();
             for i in 0..moved.len() {

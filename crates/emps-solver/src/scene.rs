@@ -313,11 +313,9 @@ mod tests {
         // Interior 10 x 5 x 10 cells; walls two layers on five sides up to the top.
         let ring = |a: i64, b: i64, k: i64| (a + 2 * k) * (b + 2 * k) - (a + 2 * (k - 1)) * (b + 2 * (k - 1));
         let side_walls: i64 = (1..=2).map(|k| ring(10, 5, k) * 10).sum();
-        let floor_walls: i64 = (1..=2).map(|k| (10 + 2 * k) * (5 + 2 * k)).sum::<i64>();
-        // Floor layer k spans the ring up to layer k only; deeper rings belong to side layers.
-        let _ = floor_walls;
         let walls = r.counts[1] as i64;
-        let expected_walls = side_walls + 2 * (10 + 4) * (5 + 4) - 2 * 0;
+        // The two floor layers span the tank plus both side-wall layers.
+        let expected_walls = side_walls + 2 * (10 + 4) * (5 + 4);
         assert_eq!(walls, expected_walls, "{:?}", r.counts);
         // Every particle is on the lattice.
         for x in &p.pos {
