@@ -29,6 +29,6 @@ pub use gate::Gate;
 pub use kernel::ReferenceValues;
 pub use params::{GradientForm, ParameterError, Parameters};
 pub use particles::{Kind, Particles};
-pub use rigid_body::{ContactModel, RigidBody};
+pub use rigid_body::{ContactModel, RigidBody, TangentialSpring};
 pub use scene::{build_scene, BodySpec, Box3, GateSpec, SceneError, SceneReport, SceneSpec, SolidSpec, TankSpec};
 pub use simulation::{Diagnostics, GridState, SetupError, Simulation, StageTimers, StepError};

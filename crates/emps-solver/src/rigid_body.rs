@@ -1,6 +1,8 @@
 //! Rigid bodies made of particles: the passively moving solid model (METHOD.md section 7) with a
 //! pose kept as centre of mass and unit quaternion, and a spring-dashpot contact with Coulomb
-//! friction against walls and other bodies.
+//! friction against walls and other bodies. Friction has a tangential spring per contact (the
+//! Cundall-Strack model of DEM codes), so a block under a sideways load below the Coulomb limit
+//! sticks instead of creeping; the springs' stretches are part of the body's state.
 //!
 //! Body particles take part in steps 1 to 6 like fluid, with mass `rho_s l0^3`. After the step,
 //! the change of their momentum (less gravity) is the force the fluid exerted, F, with torque T
@@ -48,6 +50,29 @@ pub struct RigidBody {
     /// Contact force and torque of the last step.
     pub contact_force: DVec3,
     pub contact_torque: DVec3,
+    /// Tangential springs of the contacts that held at the last step, sorted by key.
+    #[serde(default)]
+    pub springs: Vec<TangentialSpring>,
+}
+
+/// The tangential spring of one contact between a body particle and something else.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TangentialSpring {
+    /// Id of the body particle.
+    pub particle: u32,
+    /// Id of the other particle, or `PLANE - k` for face k of the tank.
+    pub other: u32,
+    /// Accumulated tangential displacement of the particle relative to the other (m).
+    pub stretch: DVec3,
+}
+
+/// Contact keys of the tank's faces: `PLANE - k` for face k.
+pub const PLANE: u32 = u32::MAX;
+
+impl TangentialSpring {
+    pub fn key(&self) -> (u32, u32) {
+        (self.particle, self.other)
+    }
 }
 
 impl RigidBody {
@@ -81,7 +106,13 @@ impl RigidBody {
             fluid_torque: DVec3::ZERO,
             contact_force: DVec3::ZERO,
             contact_torque: DVec3::ZERO,
+            springs: Vec::new(),
         }
+    }
+
+    /// The stretch of the spring of contact `key` at the last step (zero for a new contact).
+    pub fn stretch(&self, key: (u32, u32)) -> DVec3 {
+        self.springs.binary_search_by_key(&key, TangentialSpring::key).map(|k| self.springs[k].stretch).unwrap_or(DVec3::ZERO)
     }
 
     pub fn inertia_body_matrix(&self) -> DMat3 {
@@ -130,12 +161,14 @@ pub fn particle_mass_properties(positions: &[DVec3], spacing: f64, density: f64)
     (m.volume * density, m.centre_of_mass, m.inertia_matrix() * density)
 }
 
-/// Contact parameters, sized from the body's mass and the time step (see [`contact_force`]).
+/// Contact parameters, sized from the body's mass and the time step (see [`spring_dashpot`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ContactModel {
     /// Normal stiffness per particle pair (N/m).
     pub stiffness: f64,
-    /// Normal damping per pair (N s/m).
+    /// Tangential stiffness per pair (N/m): 2/7 of the normal one, the ratio of DEM practice.
+    pub tangential_stiffness: f64,
+    /// Normal and tangential damping per pair (N s/m).
     pub damping: f64,
     /// Coulomb coefficient.
     pub friction: f64,
@@ -151,31 +184,43 @@ impl ContactModel {
         let k_total = mass * omega * omega;
         let stiffness = k_total / pairs.max(1) as f64;
         let damping = 2.0 * 0.5 * (k_total * mass).sqrt() / pairs.max(1) as f64;
-        ContactModel { stiffness, damping, friction, distance: spacing }
+        ContactModel { stiffness, tangential_stiffness: stiffness * 2.0 / 7.0, damping, friction, distance: spacing }
     }
 }
 
-/// Spring-dashpot force on a body particle at `d` from the other particle (d = r_other - r_k),
-/// relative velocity `v` = u_other - u_k, touching closer than `model.distance`.
+/// The contact of a body particle with another particle at `d` (d = r_other - r_k), relative
+/// velocity `v` = u_other - u_k, touching closer than `model.distance`: the force on the body
+/// particle and the new stretch of its tangential spring (`None` when they do not touch).
 #[inline]
-pub fn contact_force(model: &ContactModel, d: DVec3, v: DVec3) -> DVec3 {
+pub fn contact_force(model: &ContactModel, d: DVec3, v: DVec3, stretch: DVec3, dt: f64) -> Option<(DVec3, DVec3)> {
     let r = d.length();
     if r >= model.distance || r == 0.0 {
-        return DVec3::ZERO;
+        return None;
     }
-    spring_dashpot(model, model.distance - r, -d / r, -v)
+    Some(spring_dashpot(model, model.distance - r, -d / r, -v, stretch, dt))
 }
 
 /// Force on a body particle pressed `overlap` into something along the unit normal `n` (pointing
-/// from the contact towards the particle), with velocity `v` relative to it: a spring-dashpot
-/// normal force that never pulls, and Coulomb friction capped at `friction` times it, against
-/// the sliding velocity (viscous below the cap).
+/// from the contact towards the particle), with velocity `v` relative to it, and the new stretch
+/// of the contact's tangential spring (`stretch` is the last step's):
+///
+/// ```text
+/// F_n = max(k_n overlap - c v.n, 0) n
+/// s   = (s_old - (s_old.n) n) + v_t dt,     F_t = -k_t s - c v_t
+/// |F_t| > mu |F_n|:  F_t <- mu |F_n| F_t / |F_t|,  s <- -(F_t + c v_t) / k_t     (sliding)
+/// ```
 #[inline]
-pub fn spring_dashpot(model: &ContactModel, overlap: f64, n: DVec3, v: DVec3) -> DVec3 {
+pub fn spring_dashpot(model: &ContactModel, overlap: f64, n: DVec3, v: DVec3, stretch: DVec3, dt: f64) -> (DVec3, DVec3) {
     let vn = v.dot(n);
     let normal = (model.stiffness * overlap - model.damping * vn).max(0.0);
     let vt = v - vn * n;
-    let vt_len = vt.length();
-    let friction = if vt_len > 0.0 { -(model.damping * vt_len).min(model.friction * normal) * (vt / vt_len) } else { DVec3::ZERO };
-    normal * n + friction
+    let mut s = stretch - stretch.dot(n) * n + vt * dt;
+    let mut friction = -model.tangential_stiffness * s - model.damping * vt;
+    let limit = model.friction * normal;
+    let f = friction.length();
+    if f > limit {
+        friction *= if f > 0.0 { limit / f } else { 0.0 };
+        s = -(friction + model.damping * vt) / model.tangential_stiffness;
+    }
+    (normal * n + friction, s)
 }

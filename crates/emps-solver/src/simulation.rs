@@ -14,7 +14,7 @@ use crate::number_density::number_density_and_pressure;
 use crate::params::{ParameterError, Parameters};
 use crate::particles::{Kind, Particles};
 use crate::pressure_gradient::correct_velocity;
-use crate::rigid_body::{contact_force, spring_dashpot, ContactModel, RigidBody};
+use crate::rigid_body::{contact_force, spring_dashpot, ContactModel, RigidBody, TangentialSpring, PLANE};
 use crate::viscosity::{predict_velocity, CHUNK};
 
 /// Wall-clock time spent in each stage since the simulation was made.
@@ -511,42 +511,54 @@ impl Simulation {
     }
 
     /// Contact force and torque (about the centre of mass) on each body, from spring-dashpot
-    /// contacts of its particles with walls, dummies and other bodies' particles within l0.
-    fn body_contacts(&self) -> Vec<(DVec3, DVec3)> {
+    /// contacts of its particles with walls, dummies and other bodies' particles within l0, and
+    /// with the tank's faces; each body's tangential springs are advanced to this step.
+    fn body_contacts(&mut self) -> Vec<(DVec3, DVec3)> {
         let mut out = vec![(DVec3::ZERO, DVec3::ZERO); self.bodies.len()];
         if self.bodies.is_empty() {
             return out;
         }
         let p = &self.particles;
         let l0 = self.params.spacing;
+        let dt = self.params.dt;
         let models: Vec<ContactModel> = self
             .bodies
             .iter()
-            .map(|b| ContactModel::sized(b.mass, self.params.dt, (b.offsets.len() as f64).powf(2.0 / 3.0).ceil() as usize, b.friction, l0))
+            .map(|b| ContactModel::sized(b.mass, dt, (b.offsets.len() as f64).powf(2.0 / 3.0).ceil() as usize, b.friction, l0))
             .collect();
+        let mut springs: Vec<Vec<TangentialSpring>> = vec![Vec::new(); self.bodies.len()];
         // Fixed order: particle index order after the sort, neighbours in grid order.
         for i in 0..p.len() {
             if p.kind[i] != Kind::Rigid {
                 continue;
             }
             let b = p.group[i] as usize - 1;
-            let model = &models[b];
+            let (model, body) = (&models[b], &self.bodies[b]);
             let mut f = DVec3::ZERO;
             let in_tank_walls = |x: DVec3| self.tank.is_some_and(|t| !t.contains(x));
+            let mut touch = |other: u32, force_and_stretch: Option<(DVec3, DVec3)>| {
+                if let Some((force, stretch)) = force_and_stretch {
+                    f += force;
+                    springs[b].push(TangentialSpring { particle: p.id[i], other, stretch });
+                }
+            };
             self.grid.for_each_neighbour(i, &p.pos, l0 * l0, |j, d, _| {
                 let other_body = p.kind[j] == Kind::Rigid && p.group[j] != p.group[i];
                 let wall = matches!(p.kind[j], Kind::Wall | Kind::Dummy) && !(p.group[j] == 0 && in_tank_walls(p.pos[j]));
                 if wall || other_body {
-                    f += contact_force(model, d, p.vel[j] - p.vel[i]);
+                    let stretch = body.stretch((p.id[i], p.id[j]));
+                    touch(p.id[j], contact_force(model, d, p.vel[j] - p.vel[i], stretch, dt));
                 }
             });
             if let Some(t) = &self.tank {
                 let planes = [(t.min, DVec3::Z), (t.min, DVec3::X), (t.max, -DVec3::X), (t.min, DVec3::Y), (t.max, -DVec3::Y)];
-                for (point, normal) in planes {
+                for (k, (point, normal)) in planes.into_iter().enumerate() {
                     // A particle touches a face when its centre is closer than l0 / 2 to it.
                     let gap = (p.pos[i] - point).dot(normal);
                     if gap < 0.5 * l0 {
-                        f += spring_dashpot(model, 0.5 * l0 - gap, normal, p.vel[i]);
+                        let key = PLANE - k as u32;
+                        let stretch = body.stretch((p.id[i], key));
+                        touch(key, Some(spring_dashpot(model, 0.5 * l0 - gap, normal, p.vel[i], stretch, dt)));
                     }
                 }
             }
@@ -554,6 +566,10 @@ impl Simulation {
                 out[b].0 += f;
                 out[b].1 += (p.pos[i] - self.bodies[b].position).cross(f);
             }
+        }
+        for (body, mut s) in self.bodies.iter_mut().zip(springs) {
+            s.sort_unstable_by_key(TangentialSpring::key);
+            body.springs = s;
         }
         out
     }

@@ -172,3 +172,40 @@ fn a_light_box_floats_at_half_its_height_and_a_heavy_one_rests_on_the_floor() {
     assert!(lowest > 0.5 * l0 - 0.05 * l0 && lowest < 0.5 * l0 + 0.05 * l0, "the heavy box sits at {lowest}");
     assert!(heavy.velocity.length() < 0.01, "the heavy box still moves at {}", heavy.velocity.length());
 }
+
+/// A box on the floor under gravity tilted by theta is a block on an incline: with
+/// tan(theta) below the friction coefficient it sticks (the tangential springs hold it: no
+/// creep), above it slides with acceleration g (sin(theta) - mu cos(theta)).
+#[test]
+fn a_box_on_an_incline_sticks_below_the_friction_angle_and_slides_above_it() {
+    let mu = 0.6;
+    let run = |tan_theta: f64| {
+        let theta = tan_theta.atan();
+        let g = 9.81 * DVec3::new(theta.sin(), 0.0, -theta.cos());
+        let mut sim = vacuum(vec![body("box", block([0, 0, 0], [4, 4, 2]), 2300.0)], vec![], g, GradientForm::Corrected);
+        sim.tank = Some(Box3 { min: DVec3::new(-0.25, -0.25, 0.0), max: DVec3::new(0.25, 0.25, 0.5) });
+        let dt = sim.params.dt;
+        // Short enough that the sliding box stays clear of the far wall.
+        let settle = (0.1 / dt).round() as usize;
+        let span = (0.2 / dt).round() as usize;
+        for _ in 0..settle {
+            sim.advance().unwrap();
+        }
+        let (x0, v0, t0) = (sim.bodies[0].position.x, sim.bodies[0].velocity.x, sim.time());
+        for _ in 0..span {
+            sim.advance().unwrap();
+        }
+        let b = &sim.bodies[0];
+        (b.position.x - x0, (b.velocity.x - v0) / (sim.time() - t0), b.position.z, theta)
+    };
+    let l0 = 0.01;
+    let (moved, _, z, _) = run(0.5 * mu);
+    eprintln!("tan(theta) = {}: moved {moved:.3e} m in 0.2 s, centre at z = {z:.5} m", 0.5 * mu);
+    // Viscous friction alone would creep at g sin(theta) / omega, about 2 mm/s here.
+    assert!(moved.abs() < 0.01 * l0, "the box crept {moved} m");
+    assert!((z - l0).abs() < 0.05 * l0, "the box sank to {z}");
+    let (_, accel, _, theta) = run(1.5 * mu);
+    let exact = 9.81 * (theta.sin() - mu * theta.cos());
+    eprintln!("tan(theta) = {}: acceleration {accel:.4} m/s^2 against {exact:.4}", 1.5 * mu);
+    assert!((accel - exact).abs() < 0.02 * exact, "acceleration {accel} against {exact}");
+}
