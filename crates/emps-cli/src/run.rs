@@ -292,7 +292,15 @@ pub fn check(a: CheckArgs) -> Result<()> {
     println!("  u_max = {:.4} m/s, c = {:.4} m/s, dt = {:.4e} s", p.max_speed, p.sound_speed, p.dt);
     println!("  Courant numbers: acoustic c dt / l0 = {:.3}, velocity u_max dt / l0 = {:.3}", p.acoustic_courant(), p.velocity_courant());
     println!("  {} steps to t = {} s, {:.3e} particle-steps", steps, case.end_time, steps as f64 * n as f64);
-    println!("  memory: about {:.0} MB for the solver ({bytes:.0} bytes per particle)", n as f64 * bytes / 1e6);
+    // `emps run` also keeps a copy of the particle arrays of the last output time (the state
+    // written on a blow-up): positions, velocities, kinds, groups, ids, pressures, densities.
+    let copy = (24 + 24 + 1 + 2 + 4 + 8 + 8) as f64;
+    println!(
+        "  memory: about {:.0} MB ({:.0} MB for the solver, {bytes:.0} bytes per particle, and {:.0} MB for the copy of the last good state)",
+        n as f64 * (bytes + copy) / 1e6,
+        n as f64 * bytes / 1e6,
+        n as f64 * copy / 1e6
+    );
     for b in &case.body_info {
         println!(
             "  body '{}': {} particles, voxel volume {:.4e} m^3 against CAD volume {:.4e} m^3 ({:+.1}%), mass {:.4} kg from the {}",
