@@ -390,21 +390,14 @@ impl CellGrid {
         if self.wide {
             use std::arch::x86_64::*;
             // SAFETY: `wide` is only set when the CPU has what the wide filter needs; callers
-            // compiled for it by `neighbour_pass!` inline it. Masked loads read only lanes below the row's end (no fault on the
-            // others).
+            // compiled for it by `neighbour_pass!` inline it. Rows end within the arrays.
             unsafe {
                 let (vx, vy, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(py), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
                 for &row in rows {
                     let first = (c + row) as usize;
                     let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
                     while a < b {
-                        let left = b - a;
-                        let lanes: u16 = if left >= 16 { u16::MAX } else { (1u16 << left) - 1 };
-                        let dx = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.xs.as_ptr().add(a)), vx);
-                        let dy = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.ys.as_ptr().add(a)), vy);
-                        let dz = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.zs.as_ptr().add(a)), vz);
-                        let r2 = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
-                        let mut mask = _mm512_mask_cmplt_ps_mask(lanes, r2, vl) as u32;
+                        let mut mask = self.filter16(a, b, vx, vy, vz, vl) as u32;
                         while mask != 0 {
                             let t = mask.trailing_zeros() as usize;
                             mask &= mask - 1;
@@ -478,6 +471,32 @@ impl CellGrid {
             let inv_r = inverse_sqrt(r2);
             f(&Pair { j, d, r2, r: r2 * inv_r, inv_r });
         });
+    }
+
+    /// The wide filter on candidates `a..min(a + 16, b)`: a bit for each within the squared radius
+    /// `vl` of the point (vx, vy, vz), in single precision. Masked loads read only lanes below `b`.
+    ///
+    /// # Safety
+    /// The CPU must support what [`wide_filter_available`] checks, and `b <= xs.len()`.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn filter16(
+        &self,
+        a: usize,
+        b: usize,
+        vx: std::arch::x86_64::__m512,
+        vy: std::arch::x86_64::__m512,
+        vz: std::arch::x86_64::__m512,
+        vl: std::arch::x86_64::__m512,
+    ) -> u16 {
+        use std::arch::x86_64::*;
+        let left = b - a;
+        let lanes: u16 = if left >= 16 { u16::MAX } else { (1u16 << left) - 1 };
+        let dx = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.xs.as_ptr().add(a)), vx);
+        let dy = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.ys.as_ptr().add(a)), vy);
+        let dz = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.zs.as_ptr().add(a)), vz);
+        let r2 = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
+        _mm512_mask_cmplt_ps_mask(lanes, r2, vl)
     }
 
     /// # Safety
@@ -555,13 +574,7 @@ impl CellGrid {
             let first = (c + row) as usize;
             let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
             while a < b {
-                let left = b - a;
-                let lanes: u16 = if left >= 16 { u16::MAX } else { (1u16 << left) - 1 };
-                let dx = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.xs.as_ptr().add(a)), vx);
-                let dy = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.ys.as_ptr().add(a)), vy);
-                let dz = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, self.zs.as_ptr().add(a)), vz);
-                let r2 = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
-                let mask = _mm512_mask_cmplt_ps_mask(lanes, r2, vl);
+                let mask = self.filter16(a, b, vx, vy, vz, vl);
                 let idx = _mm512_add_epi32(_mm512_set1_epi32(a as i32), iota);
                 _mm512_storeu_si512(packed.as_mut_ptr().add(len) as *mut __m512i, _mm512_maskz_compress_epi32(mask, idx));
                 len += mask.count_ones() as usize;
