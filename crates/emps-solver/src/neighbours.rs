@@ -460,8 +460,9 @@ impl CellGrid {
     /// those of the scalar path.
     #[inline(always)]
     pub fn for_each_pair(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(&Pair)) {
+        // The gathers index f64 coordinates with 32-bit offsets (3 per particle).
         #[cfg(target_arch = "x86_64")]
-        if self.wide {
+        if self.wide && pos.len() <= (i32::MAX / 3) as usize {
             // SAFETY: `wide` is only set when the CPU has what the wide filter needs; callers
             // compiled for it by `neighbour_pass!` inline it.
             unsafe { self.for_each_pair_avx512(i, pos, r2max, &mut f) };
