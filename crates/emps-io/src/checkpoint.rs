@@ -92,7 +92,8 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles, Option<GridSta
     if hlen > bytes.len() - 16 {
         return Err(damaged("header longer than the file"));
     }
-    let header: Header = serde_json::from_slice(&bytes[16..16 + hlen]).map_err(|e| damaged(&e.to_string()))?;
+    let header: Header = serde_json::from_slice(&bytes[16..16 + hlen])
+        .map_err(|e| damaged(&format!("its header does not read as this version's (written by another version of emps?): {e}")))?;
     let n = header.particles;
     let body = &bytes[16 + hlen..];
     let per = 24 + 24 + 1 + 2 + 4 + if header.grid_drift.is_some() { 4 } else { 0 };
@@ -174,5 +175,27 @@ mod tests {
             std::fs::write(&path, &bytes[..bytes.len() - 4]).unwrap();
             assert!(matches!(read_checkpoint(&path), Err(CheckpointError::Damaged { .. })));
         }
+    }
+
+    /// A checkpoint whose header an older emps wrote (here: `cells_per_reach` a single number)
+    /// is refused with a message that says so.
+    #[test]
+    fn a_header_of_another_version_is_named_as_such() {
+        let dir = tempfile::tempdir().unwrap();
+        let (header, p) = sample();
+        let path = dir.path().join("c.bin");
+        write_checkpoint(&path, &header, &p, None).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let hlen = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
+        let json = String::from_utf8(bytes[16..16 + hlen].to_vec()).unwrap();
+        assert!(json.contains("\"cells_per_reach\":[3,1,1]"), "{json}");
+        let old = json.replace("\"cells_per_reach\":[3,1,1]", "\"cells_per_reach\":2");
+        let mut out = bytes[..8].to_vec();
+        out.extend_from_slice(&(old.len() as u64).to_le_bytes());
+        out.extend_from_slice(old.as_bytes());
+        out.extend_from_slice(&bytes[16 + hlen..]);
+        std::fs::write(&path, out).unwrap();
+        let e = read_checkpoint(&path).unwrap_err().to_string();
+        assert!(e.contains("another version of emps") && e.contains("c.bin"), "{e}");
     }
 }
