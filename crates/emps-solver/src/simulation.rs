@@ -321,12 +321,21 @@ impl Simulation {
     }
 
     /// Rebuilds the grid if particles may have moved farther than the skin since it was built.
+    /// Returns whether it did.
+    fn rebuild_grid_if_needed(&mut self) -> bool {
+        if self.drift <= self.params.skin * self.params.spacing {
+            return false;
+        }
+        let t = Instant::now();
+        self.sort();
+        self.timers.sort += t.elapsed();
+        true
+    }
+
+    /// A rebuild within a step (after the predictor or the collision moved particles).
     fn ensure_grid(&mut self) {
-        if self.drift > self.params.skin * self.params.spacing {
-            let t = Instant::now();
-            self.sort();
+        if self.rebuild_grid_if_needed() {
             self.extra_sorts += 1;
-            self.timers.sort += t.elapsed();
         }
     }
 
@@ -377,12 +386,9 @@ impl Simulation {
 
         // Sort by cell at r^n (and drop particles that left the domain) when some particle may
         // have moved farther than the skin since the last sort; the search reach covers the rest.
-        let t = Instant::now();
-        if self.drift > self.params.skin * self.params.spacing {
-            self.sort();
+        if self.rebuild_grid_if_needed() {
             self.sorts += 1;
         }
-        self.timers.sort += t.elapsed();
 
         // Prescribed wall velocities: gates move, other walls rest.
         for (g, gate) in self.gates.iter().enumerate() {
