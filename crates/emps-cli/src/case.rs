@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use emps_geometry::DVec3;
 use emps_solver::{
     build_scene, BodySpec, Box3, Gate, GateSpec, GradientForm, Parameters, Particles, RigidBody, SceneReport, SceneSpec, SolidSpec,
-    TankSpec,
+    TankSpec, WallPressure,
 };
 use serde::Deserialize;
 
@@ -59,6 +59,71 @@ pub struct CaseFile {
     pub obstacle: Vec<ObstacleSection>,
     #[serde(default)]
     pub body: Vec<BodySection>,
+    #[serde(default)]
+    pub gauge: Vec<GaugeSection>,
+    #[serde(default)]
+    pub pressure_sensor: Vec<SensorSection>,
+    #[serde(default)]
+    pub probe: Vec<ProbeSection>,
+    #[serde(default)]
+    pub load: Vec<LoadSection>,
+}
+
+/// `[[gauge]]`: water level at (x, y).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GaugeSection {
+    pub name: Option<String>,
+    /// (x, y) of the gauge (m).
+    pub position: [f64; 2],
+    /// Horizontal radius of the column (m; default 1.5 l0).
+    pub radius: Option<f64>,
+    /// Seconds between samples (default: every step).
+    pub interval: Option<f64>,
+}
+
+/// `[[pressure_sensor]]`: pressure at a point of a surface.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorSection {
+    pub name: Option<String>,
+    /// The point on the surface at t = 0 (m).
+    pub position: [f64; 3],
+    /// Face diameter (m; default l0).
+    pub diameter: Option<f64>,
+    pub interval: Option<f64>,
+    /// Carried by this body (its name) ...
+    pub body: Option<String>,
+    /// ... or by this gate (index from 0).
+    pub gate: Option<usize>,
+}
+
+/// `[[probe]]`: pressure and velocity at a point in the water.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProbeSection {
+    pub name: Option<String>,
+    pub position: [f64; 3],
+    /// Reach of the average (m; default re).
+    pub radius: Option<f64>,
+    pub interval: Option<f64>,
+}
+
+/// `[[load]]`: force and moment of the fluid on one part.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoadSection {
+    pub name: Option<String>,
+    /// A tank face: "floor", "x_min", "x_max", "y_min", "y_max" ...
+    pub face: Option<String>,
+    /// ... or a gate (index from 0), an obstacle (index from 0), or a body (its name).
+    pub gate: Option<usize>,
+    pub obstacle: Option<usize>,
+    pub body: Option<String>,
+    /// Point the moment is taken about (m; default: the part's centre at t = 0; bodies: their
+    /// centre of mass, always).
+    pub about: Option<[f64; 3]>,
+    pub interval: Option<f64>,
 }
 
 fn default_friction() -> f64 {
@@ -144,6 +209,12 @@ pub struct SimulationSection {
     pub restitution: f64,
     #[serde(default = "default_gradient")]
     pub gradient: GradientForm,
+    #[serde(default = "default_wall_pressure")]
+    pub wall_pressure: WallPressure,
+}
+
+fn default_wall_pressure() -> WallPressure {
+    WallPressure::Extrapolated
 }
 
 #[derive(Debug, Deserialize)]
@@ -156,11 +227,15 @@ pub struct OutputSection {
     /// Write VTU snapshots (default true).
     #[serde(default = "default_true")]
     pub snapshots: bool,
+    /// Write the wall, dummy and obstacle particles (with their pressure) in every snapshot,
+    /// not only once in `boundary.vtu` (default false).
+    #[serde(default)]
+    pub wall_pressure: bool,
 }
 
 impl Default for OutputSection {
     fn default() -> Self {
-        OutputSection { interval: None, checkpoint_interval: None, snapshots: true }
+        OutputSection { interval: None, checkpoint_interval: None, snapshots: true, wall_pressure: false }
     }
 }
 
@@ -268,6 +343,8 @@ pub fn locate(text: &str, section: &str, index: usize, key: Option<&str>) -> Opt
 /// A validated case, ready to build.
 pub struct Case {
     pub file: PathBuf,
+    /// The case file's text (for the lines of errors found after building).
+    pub text: String,
     pub body_info: Vec<BodyInfo>,
     pub parsed: CaseFile,
     pub params: Parameters,
@@ -508,6 +585,7 @@ impl Case {
         params.collision_distance = s.collision_distance;
         params.restitution = s.restitution;
         params.gradient = s.gradient;
+        params.wall_pressure = s.wall_pressure;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| err(at("simulation", 0, "spacing"), "simulation", e.to_string()))?;
 
@@ -532,11 +610,256 @@ impl Case {
             solids,
             bodies,
         };
-        Ok(Case { file: file.to_path_buf(), body_info, parsed, params, spec, end_time, output_interval, checkpoint_interval })
+        Ok(Case {
+            file: file.to_path_buf(),
+            text: text.clone(),
+            body_info,
+            parsed,
+            params,
+            spec,
+            end_time,
+            output_interval,
+            checkpoint_interval,
+        })
     }
 
     /// Builds the particles.
     pub fn build(&self) -> anyhow::Result<(Particles, Vec<Gate>, Vec<RigidBody>, SceneReport)> {
         Ok(build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?)
+    }
+}
+
+/// The case's instruments, checked against the built scene, with their definitions for the
+/// summary (see docs/case-file.md).
+pub struct Instruments {
+    pub list: Vec<emps_io::instruments::Instrument>,
+    pub definitions: Vec<serde_json::Value>,
+}
+
+impl Case {
+    fn error_at(&self, section: &str, index: usize, key: &str, message: String) -> CaseError {
+        CaseError {
+            file: self.file.display().to_string(),
+            line: locate(&self.text, section, index, Some(key)),
+            path: format!("{section}[{index}].{key}"),
+            message,
+        }
+    }
+
+    /// Validates the instruments against the scene built from this case (before any step).
+    pub fn instruments(&self, particles: &Particles, report: &SceneReport, bodies: &[RigidBody]) -> Result<Instruments, CaseError> {
+        use emps_io::instruments::{Face, Instrument, Measure, Mount, Part};
+        use emps_solver::Kind;
+        use serde_json::json;
+        let c = &self.parsed;
+        let l0 = self.params.spacing;
+        let re = self.params.re();
+        let dt = self.params.dt;
+        let interior = self.spec.tank.map(|t| t.interior).unwrap_or(Box3 { min: DVec3::ZERO, max: DVec3::ZERO });
+        let mut list = Vec::new();
+        let mut definitions = Vec::new();
+        let mut names = std::collections::HashSet::new();
+        let every = |section: &str, i: usize, interval: Option<f64>| -> Result<u64, CaseError> {
+            match interval {
+                None => Ok(1),
+                Some(v) if v.is_finite() && v > 0.0 => Ok(((v / dt).round() as u64).max(1)),
+                Some(v) => Err(self.error_at(section, i, "interval", format!("must be a positive number of seconds, got {v}"))),
+            }
+        };
+        let mut name_of = |section: &str, i: usize, name: &Option<String>, default: String| -> Result<String, CaseError> {
+            let n = name.clone().unwrap_or(default);
+            if n.is_empty() || !n.chars().all(|ch| ch.is_ascii_alphanumeric() || "_-.".contains(ch)) || n.starts_with('.') {
+                return Err(self.error_at(
+                    section,
+                    i,
+                    "name",
+                    format!("'{n}' must be letters, digits, '_', '-' or '.' (it names the file instruments/NAME.csv)"),
+                ));
+            }
+            if !names.insert(n.clone()) {
+                return Err(self.error_at(section, i, "name", format!("'{n}' names another instrument already")));
+            }
+            Ok(n)
+        };
+        let positive = |section: &str, i: usize, key: &str, v: Option<f64>, default: f64| -> Result<f64, CaseError> {
+            match v {
+                None => Ok(default),
+                Some(v) if v.is_finite() && v > 0.0 => Ok(v),
+                Some(v) => Err(self.error_at(section, i, key, format!("must be a positive number in metres, got {v}"))),
+            }
+        };
+        let body_index = |section: &str, i: usize, name: &str| -> Result<usize, CaseError> {
+            bodies.iter().position(|b| b.name == name).ok_or_else(|| {
+                let known: Vec<&str> = bodies.iter().map(|b| b.name.as_str()).collect();
+                self.error_at(section, i, "body", format!("no body is named '{name}' (the case has {known:?})"))
+            })
+        };
+        let nearest = |x: DVec3, keep: &dyn Fn(usize) -> bool| -> f64 {
+            (0..particles.len()).filter(|&k| keep(k)).map(|k| particles.pos[k].distance(x)).fold(f64::INFINITY, f64::min)
+        };
+        let inside = |x: DVec3, tol: f64| x.is_finite() && interior.contains_box(&Box3 { min: x, max: x }, tol);
+
+        for (i, g) in c.gauge.iter().enumerate() {
+            let name = name_of("gauge", i, &g.name, format!("gauge_{i}"))?;
+            let [x, y] = g.position;
+            if !inside(DVec3::new(x, y, interior.min.z), 1e-9) {
+                return Err(self.error_at(
+                    "gauge",
+                    i,
+                    "position",
+                    format!("({x}, {y}) is not over the tank's floor ({:?} to {:?})", interior.min.to_array(), interior.max.to_array()),
+                ));
+            }
+            let radius = positive("gauge", i, "radius", g.radius, 1.5 * l0)?;
+            let every = every("gauge", i, g.interval)?;
+            definitions.push(json!({ "name": name, "kind": "gauge", "position": [x, y], "radius": radius, "every_steps": every,
+                "columns": "level: free surface above the tank floor (m); depth: water over the bed under the gauge (m)" }));
+            list.push(Instrument { name, measure: Measure::Gauge { x, y, radius, floor: interior.min.z }, every });
+        }
+        for (i, s) in c.pressure_sensor.iter().enumerate() {
+            let name = name_of("pressure_sensor", i, &s.name, format!("sensor_{i}"))?;
+            let x = DVec3::from_array(s.position);
+            if !inside(x, 0.5 * l0) {
+                return Err(self.error_at("pressure_sensor", i, "position", format!("{:?} is outside the tank", s.position)));
+            }
+            let diameter = positive("pressure_sensor", i, "diameter", s.diameter, l0)?;
+            let every = every("pressure_sensor", i, s.interval)?;
+            let (mount, on) = match (&s.body, s.gate) {
+                (Some(_), Some(_)) => return Err(self.error_at("pressure_sensor", i, "gate", "give body or gate, not both".into())),
+                (Some(b), None) => {
+                    let k = body_index("pressure_sensor", i, b)?;
+                    let group = (k + 1) as u16;
+                    let d = nearest(x, &|j| particles.kind[j] == Kind::Rigid && particles.group[j] == group);
+                    if d > l0 {
+                        return Err(self.error_at(
+                            "pressure_sensor",
+                            i,
+                            "position",
+                            format!(
+                                "{:?} is not on the surface of body '{b}' (its nearest particle is {d:.4} m away; at most l0 = {l0} m)",
+                                s.position
+                            ),
+                        ));
+                    }
+                    let body = &bodies[k];
+                    (Mount::Body(k, body.orientation.inverse() * (x - body.position)), format!("body '{b}'"))
+                }
+                (None, Some(g)) => {
+                    if g >= self.spec.gates.len() {
+                        return Err(self.error_at(
+                            "pressure_sensor",
+                            i,
+                            "gate",
+                            format!("the case has {} gates (numbered from 0)", self.spec.gates.len()),
+                        ));
+                    }
+                    let group = (g + 1) as u16;
+                    let d = nearest(x, &|j| !particles.kind[j].moves_freely() && particles.group[j] == group);
+                    if d > l0 {
+                        return Err(self.error_at(
+                            "pressure_sensor",
+                            i,
+                            "position",
+                            format!("{:?} is not on gate {g} (its nearest particle is {d:.4} m away; at most l0 = {l0} m)", s.position),
+                        ));
+                    }
+                    (Mount::Gate(g, x), format!("gate {g}"))
+                }
+                (None, None) => {
+                    let d = nearest(x, &|j| particles.kind[j] == Kind::Wall && particles.group[j] == 0);
+                    if d > l0 {
+                        return Err(self.error_at("pressure_sensor", i, "position", format!("{:?} is on no surface: the nearest wall particle is {d:.4} m away (at most l0 = {l0} m); put it on a tank face or an obstacle, or give body or gate", s.position)));
+                    }
+                    (Mount::Fixed(x), "tank or obstacle".to_string())
+                }
+            };
+            let radius = re.max(0.5 * diameter + l0);
+            definitions.push(json!({ "name": name, "kind": "pressure_sensor", "position": s.position, "diameter": diameter, "on": on, "reach": radius, "every_steps": every,
+                "estimator": "Wendland-weighted mean of fluid pressures within the reach, each carried to the sensor with rho0 g dz" }));
+            list.push(Instrument { name, measure: Measure::Sensor { mount, radius }, every });
+        }
+        for (i, s) in c.probe.iter().enumerate() {
+            let name = name_of("probe", i, &s.name, format!("probe_{i}"))?;
+            let x = DVec3::from_array(s.position);
+            if !inside(x, 1e-9) {
+                return Err(self.error_at("probe", i, "position", format!("{:?} is outside the tank", s.position)));
+            }
+            let radius = positive("probe", i, "radius", s.radius, re)?;
+            let every = every("probe", i, s.interval)?;
+            definitions.push(json!({ "name": name, "kind": "probe", "position": s.position, "radius": radius, "every_steps": every }));
+            list.push(Instrument { name, measure: Measure::Probe { position: x, radius }, every });
+        }
+        for (i, s) in c.load.iter().enumerate() {
+            let name = name_of("load", i, &s.name, format!("load_{i}"))?;
+            let every = every("load", i, s.interval)?;
+            let given = [s.face.is_some(), s.gate.is_some(), s.obstacle.is_some(), s.body.is_some()].iter().filter(|b| **b).count();
+            if given != 1 {
+                return Err(self.error_at("load", i, "face", "give exactly one of face, gate, obstacle or body".into()));
+            }
+            let about = match s.about {
+                Some(a) if DVec3::from_array(a).is_finite() => Some(DVec3::from_array(a)),
+                Some(a) => return Err(self.error_at("load", i, "about", format!("{a:?} must be finite"))),
+                None => None,
+            };
+            let centre_of = |keep: &dyn Fn(usize) -> bool| {
+                let (sum, n) =
+                    (0..particles.len()).filter(|&k| keep(k)).fold((DVec3::ZERO, 0usize), |a, k| (a.0 + particles.pos[k], a.1 + 1));
+                sum / n.max(1) as f64
+            };
+            let (measure, on) = if let Some(f) = &s.face {
+                let Some(&(face, _)) = Face::ALL.iter().find(|(_, n)| n == f) else {
+                    return Err(self.error_at("load", i, "face", format!("'{f}' is not one of floor, x_min, x_max, y_min, y_max")));
+                };
+                let (lo, hi) = (interior.min, interior.max);
+                let mid = 0.5 * (lo + hi);
+                let centre = match face {
+                    Face::Floor => DVec3::new(mid.x, mid.y, lo.z),
+                    Face::XMin => DVec3::new(lo.x, mid.y, mid.z),
+                    Face::XMax => DVec3::new(hi.x, mid.y, mid.z),
+                    Face::YMin => DVec3::new(mid.x, lo.y, mid.z),
+                    Face::YMax => DVec3::new(mid.x, hi.y, mid.z),
+                };
+                (Measure::WallLoad { part: Part::Face(face, interior), about: about.unwrap_or(centre) }, format!("tank face {f}"))
+            } else if let Some(g) = s.gate {
+                if g >= self.spec.gates.len() {
+                    return Err(self.error_at(
+                        "load",
+                        i,
+                        "gate",
+                        format!("the case has {} gates (numbered from 0)", self.spec.gates.len()),
+                    ));
+                }
+                let group = (g + 1) as u16;
+                let centre = centre_of(&|k| !particles.kind[k].moves_freely() && particles.group[k] == group);
+                (Measure::WallLoad { part: Part::Gate(g), about: about.unwrap_or(centre) }, format!("gate {g}"))
+            } else if let Some(o) = s.obstacle {
+                let Some(ids) = report.solid_ids.get(o) else {
+                    return Err(self.error_at(
+                        "load",
+                        i,
+                        "obstacle",
+                        format!("the case has {} obstacles (numbered from 0)", report.solid_ids.len()),
+                    ));
+                };
+                let mut ids = ids.clone();
+                ids.sort_unstable();
+                let centre = centre_of(&|k| ids.binary_search(&particles.id[k]).is_ok());
+                (Measure::WallLoad { part: Part::Ids(ids), about: about.unwrap_or(centre) }, format!("obstacle {o}"))
+            } else {
+                let b = s.body.clone().unwrap_or_default();
+                let k = body_index("load", i, &b)?;
+                if about.is_some() {
+                    return Err(self.error_at("load", i, "about", "a body's moments are about its centre of mass; leave about out".into()));
+                }
+                (Measure::BodyLoad { body: k }, format!("body '{b}'"))
+            };
+            let about = match &measure {
+                Measure::WallLoad { about, .. } => json!(about.to_array()),
+                _ => json!("centre of mass"),
+            };
+            definitions.push(json!({ "name": name, "kind": "load", "on": on, "about": about, "every_steps": every }));
+            list.push(Instrument { name, measure, every });
+        }
+        Ok(Instruments { list, definitions })
     }
 }

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use emps_io::checkpoint::{read_checkpoint, write_checkpoint, Header};
+use emps_io::instruments::InstrumentObserver;
 use emps_io::{write_atomic, write_points, write_pvd, Field, PointCloud};
 use emps_solver::{Particles, RigidBody, Simulation};
 use serde_json::json;
@@ -141,6 +142,8 @@ struct Outputs {
     next_snapshot: u64,
     /// (step, CSV rows of the bodies)
     bodies: Vec<(u64, String)>,
+    /// Snapshots hold the walls too (no separate boundary part).
+    walls_in_snapshots: bool,
 }
 
 impl Outputs {
@@ -148,7 +151,8 @@ impl Outputs {
         "time,step,dt,kinetic_energy,potential_energy,max_speed,max_pressure,fluid_out,particles_out"
     }
 
-    fn record(&mut self, sim: &Simulation, snapshots: bool) -> Result<()> {
+    fn record(&mut self, sim: &Simulation, snapshots: bool, walls: bool) -> Result<()> {
+        self.walls_in_snapshots = walls;
         let d = sim.diagnostics();
         self.log.push((
             sim.step,
@@ -219,7 +223,7 @@ impl Outputs {
         }
         if snapshots {
             let name = format!("snapshots/particles_{:05}.vtu", self.next_snapshot);
-            write_snapshot(&self.dir.join(&name), &sim.particles, Selection::Moving)?;
+            write_snapshot(&self.dir.join(&name), &sim.particles, if walls { Selection::All } else { Selection::Moving })?;
             self.pvd.push((sim.step, sim.time(), name));
             self.next_snapshot += 1;
             self.write_pvd()?;
@@ -232,7 +236,9 @@ impl Outputs {
         let mut entries = Vec::new();
         for (_, t, f) in &self.pvd {
             entries.push((*t, f.clone(), 0));
-            entries.push((*t, "snapshots/boundary.vtu".to_string(), 1));
+            if !self.walls_in_snapshots {
+                entries.push((*t, "snapshots/boundary.vtu".to_string(), 1));
+            }
         }
         write_pvd(&self.dir.join("particles.pvd"), &entries)?;
         Ok(())
@@ -253,7 +259,7 @@ impl Outputs {
         pvd.retain(|e| e.0 % every == 0);
         bodies.retain(|e| e.0 % every == 0);
         let next_snapshot = pvd.len() as u64;
-        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies })
+        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots: false })
     }
 }
 
@@ -277,6 +283,7 @@ fn counts_json(c: [usize; 4]) -> serde_json::Value {
 pub fn check(a: CheckArgs) -> Result<()> {
     let case = Case::load(&a.case, None)?;
     let (particles, gates, bodies, report) = case.build()?;
+    let instruments = case.instruments(&particles, &report, &bodies)?;
     let c = report.counts;
     let p = &case.params;
     let n = particles.len();
@@ -313,6 +320,9 @@ pub fn check(a: CheckArgs) -> Result<()> {
             if b.mass_from == "cad" { "CAD solid" } else { "particles" }
         );
     }
+    if !instruments.list.is_empty() {
+        println!("  instruments: {}", instruments.list.iter().map(|i| i.name.as_str()).collect::<Vec<_>>().join(", "));
+    }
     for w in p.warnings() {
         println!("  warning: {w}");
     }
@@ -331,6 +341,12 @@ pub fn run(a: RunArgs) -> Result<()> {
     let dir = a.resume.clone().or(a.output.clone()).unwrap_or_else(|| PathBuf::from("out").join(&stem));
     std::fs::create_dir_all(dir.join("snapshots")).with_context(|| format!("{}: cannot create the output folder", dir.display()))?;
 
+    // The instruments are checked against the scene as built at t = 0 (also when resuming:
+    // sensors on bodies and gates are placed from there), before any step.
+    let instruments = {
+        let (particles, _, bodies, report) = case.build()?;
+        case.instruments(&particles, &report, &bodies)?
+    };
     let (mut sim, mut outputs, initial_counts, overlap, initial_bodies) = if let Some(rdir) = &a.resume {
         let path = rdir.join("checkpoint.bin");
         let (h, particles, grid) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
@@ -356,7 +372,8 @@ pub fn run(a: RunArgs) -> Result<()> {
         let (particles, gates, bodies, report) = case.build()?;
         let mut sim = Simulation::new(case.params, particles, gates, bodies)?;
         sim.tank = case.spec.tank.map(|t| t.interior);
-        let outputs = Outputs { dir: dir.clone(), log: Vec::new(), pvd: Vec::new(), next_snapshot: 0, bodies: Vec::new() };
+        let outputs =
+            Outputs { dir: dir.clone(), log: Vec::new(), pvd: Vec::new(), next_snapshot: 0, bodies: Vec::new(), walls_in_snapshots: false };
         let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
         (sim, outputs, report.counts, report.fluid_overlap_removed, initial_bodies)
     };
@@ -368,11 +385,16 @@ pub fn run(a: RunArgs) -> Result<()> {
     let every = ((case.output_interval / dt).round() as u64).max(1);
     let checkpoint_every = if case.checkpoint_interval > 0.0 { ((case.checkpoint_interval / dt).round() as u64).max(1) } else { u64::MAX };
     let snapshots = case.parsed.output.snapshots;
+    let walls_in_snapshots = case.parsed.output.wall_pressure;
+    let instrument_definitions = instruments.definitions.clone();
+    let mut observer = InstrumentObserver::new(&dir, instruments.list, a.resume.as_ref().map(|_| (sim.step, dt)))
+        .context("cannot open the instruments' files")?;
     if sim.step == 0 {
-        if snapshots {
+        observer.observe(&sim)?;
+        if snapshots && !walls_in_snapshots {
             write_snapshot(&dir.join("snapshots/boundary.vtu"), &sim.particles, Selection::Static)?;
         }
-        outputs.record(&sim, snapshots)?;
+        outputs.record(&sim, snapshots, walls_in_snapshots)?;
     }
     let extra_state = |outputs: &Outputs| {
         let mut v = outputs.state();
@@ -393,17 +415,21 @@ pub fn run(a: RunArgs) -> Result<()> {
             break;
         }
         progress.update(a.quiet, &sim, end_step, first);
+        observer.observe(&sim)?;
         if sim.step % every == 0 || sim.step == end_step {
-            outputs.record(&sim, snapshots)?;
+            observer.flush()?;
+            outputs.record(&sim, snapshots, walls_in_snapshots)?;
             last_good = Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone()));
         }
         if sim.step % checkpoint_every == 0 || sim.step == end_step {
             let mut h = header(&sim, &outputs);
             h.extra = extra_state(&outputs);
+            observer.flush()?;
             write_checkpoint(&dir.join("checkpoint.bin"), &h, &sim.particles, Some(&sim.grid_state()))?;
         }
     }
     progress.finish();
+    observer.flush()?;
     let wall = started.elapsed().as_secs_f64();
     let steps_done = sim.step - first;
     let n = sim.particles.len();
@@ -431,6 +457,11 @@ pub fn run(a: RunArgs) -> Result<()> {
         "bytes_per_particle": sim.bytes_per_particle(),
         "stage_seconds": timers,
         "final": d,
+        "instruments": instrument_definitions.iter().map(|d| {
+            let mut d = d.clone();
+            d["file"] = json!(format!("instruments/{}.csv", d["name"].as_str().unwrap_or("")));
+            d
+        }).collect::<Vec<_>>(),
         "bodies": sim.bodies.iter().enumerate().map(|(b, body)| {
             let (x0, q0) = initial_bodies.get(b).copied().unwrap_or((body.position, body.orientation));
             let info = case.body_info.get(b);

@@ -270,3 +270,5 @@ pub fn write_pvd(path: &Path, entries: &[(f64, String, u32)]) -> Result<(), IoEr
 }
 
 pub mod checkpoint;
+pub mod instruments;
+pub mod series;

@@ -35,4 +35,24 @@ impl Gate {
             DVec3::ZERO
         }
     }
+
+    /// How far the gate has moved after `steps` steps of `dt` (the sum of the velocities of
+    /// [`velocity_at`](Self::velocity_at) over those steps, times dt).
+    pub fn displacement(&self, steps: u64, dt: f64) -> DVec3 {
+        // The first step k whose midpoint k dt + dt / 2 is at or after t.
+        let first_at = |t: f64| {
+            let at = |k: u64| k as f64 * dt + 0.5 * dt >= t;
+            let mut k = (t / dt - 0.5).ceil().clamp(0.0, 1e18) as u64;
+            while k > 0 && at(k - 1) {
+                k -= 1;
+            }
+            while !at(k) {
+                k += 1;
+            }
+            k
+        };
+        let (a, b) = (first_at(self.start_time), first_at(self.end_time()));
+        let moving = steps.clamp(a, b.max(a)) - a;
+        self.velocity * dt * moving as f64
+    }
 }

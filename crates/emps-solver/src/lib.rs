@@ -6,6 +6,8 @@
 //! - [`neighbours`]: cell grid with particles sorted by cell;
 //! - [`viscosity`], [`collision`], [`number_density`], [`pressure_gradient`]: the operators of
 //!   the six-step order, one module each;
+//! - [`wall_pressure`]: wall, dummy and body pressures extrapolated from the fluid;
+//! - [`instruments`]: water level, pressure, velocity and loads read off the state;
 //! - [`gate`]: walls with prescribed motion; [`scene`]: building particles on the global lattice;
 //! - [`simulation`]: the state and [`Simulation::advance`], one time step.
 //!
@@ -14,6 +16,7 @@
 
 pub mod collision;
 pub mod gate;
+pub mod instruments;
 pub mod kernel;
 pub mod neighbours;
 pub mod number_density;
@@ -24,10 +27,11 @@ pub mod rigid_body;
 pub mod scene;
 pub mod simulation;
 pub mod viscosity;
+pub mod wall_pressure;
 
 pub use gate::Gate;
 pub use kernel::ReferenceValues;
-pub use params::{GradientForm, ParameterError, Parameters};
+pub use params::{GradientForm, ParameterError, Parameters, WallPressure};
 pub use particles::{Kind, Particles};
 pub use rigid_body::{ContactModel, RigidBody, TangentialSpring};
 pub use scene::{build_scene, BodySpec, Box3, GateSpec, SceneError, SceneReport, SceneSpec, SolidSpec, TankSpec};

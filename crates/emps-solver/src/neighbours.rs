@@ -269,6 +269,48 @@ impl CellGrid {
 }
 
 impl CellGrid {
+    /// Calls `f(j)` for every particle j within `radius` of the point `x` at positions `pos`,
+    /// where no particle has moved farther than `margin` since the grid was built; in particle
+    /// order within each row of cells, rows in a fixed order (so sums over them are deterministic).
+    pub fn for_each_near_point(&self, x: DVec3, radius: f64, margin: f64, pos: &[DVec3], mut f: impl FnMut(usize)) {
+        if radius.is_nan() || radius < 0.0 {
+            return;
+        }
+        let r2 = radius * radius;
+        let reach = DVec3::splat(radius + margin);
+        self.for_each_in_box(x - reach, x + reach, |j| {
+            if pos[j].distance_squared(x) <= r2 {
+                f(j);
+            }
+        });
+    }
+
+    /// Calls `f(j)` for every particle binned in a cell that overlaps the box `[lo, hi]`
+    /// (clamped to the grid), rows of cells in a fixed order.
+    pub fn for_each_in_box(&self, lo: DVec3, hi: DVec3, mut f: impl FnMut(usize)) {
+        if self.cell.is_empty() || !lo.is_finite() || !hi.is_finite() {
+            return;
+        }
+        let m = self.per_reach;
+        let lo = ((lo - self.origin) / self.cell_size).floor();
+        let hi = ((hi - self.origin) / self.cell_size).floor();
+        let clamp = |v: f64, a: usize| (v + m[a] as f64).clamp(0.0, (self.dims[a] - 1) as f64) as usize;
+        let (x0, x1) = (clamp(lo.x, 0), clamp(hi.x, 0));
+        let (y0, y1) = (clamp(lo.y, 1), clamp(hi.y, 1));
+        let (z0, z1) = (clamp(lo.z, 2), clamp(hi.z, 2));
+        for z in z0..=z1 {
+            for y in y0..=y1 {
+                let row = (z * self.dims[1] + y) * self.dims[0];
+                let (a, b) = (self.start[row + x0] as usize, self.start[row + x1 + 1] as usize);
+                for j in a..b {
+                    f(j);
+                }
+            }
+        }
+    }
+}
+
+impl CellGrid {
     #[inline(always)]
     fn coords(&self, c: usize) -> [usize; 3] {
         // 32-bit divisions (the grid has fewer than 2^32 cells): much cheaper than 64-bit ones.

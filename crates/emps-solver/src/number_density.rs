@@ -3,51 +3,80 @@
 //! ```text
 //! n_i = sum_{j != i} w(r_ij)                 (all kinds)
 //! rho_i = rho0 n_i / n0
-//! P_i = c^2 (rho_i - rho0)  if rho_i > rho0, else 0       (fluid, wall and rigid; dummies P = 0)
+//! P_i = c^2 (rho_i - rho0)  if rho_i > rho0, else 0       (fluid; walls and rigid particles too
+//!                                                          under WallPressure::Density; dummies P = 0)
 //! ```
 //!
-//! Wall particles with no freely moving particle within reach are skipped (n = P = 0): their
-//! pressure would reach no one.
+//! Under [`WallPressure::Density`] wall particles with no freely moving particle within reach are
+//! skipped (n = P = 0): their pressure would reach no one. Under [`WallPressure::Extrapolated`]
+//! only fluid and rigid particles are summed here, and each marks the wall, dummy and other
+//! bodies' particles within re as needing a pressure, which [`crate::wall_pressure`] then gives
+//! them.
+
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::kernel::weights;
 use crate::neighbours::{neighbour_pass, CellGrid, Pair};
+use crate::params::WallPressure;
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
+use crate::wall_pressure::NEEDED;
 
 neighbour_pass! {
-    /// Fills `n` and `pressure`.
+    /// Fills `n` and `pressure`; under `Extrapolated`, marks in `status` the particles that need
+    /// an extrapolated pressure (`status` all zero on entry).
     pub(crate) fn number_density_and_pressure(
         grid: &CellGrid,
         pos: &[DVec3],
         kind: &[Kind],
+        group: &[u16],
         re: f64,
         n0: f64,
         rho0: f64,
         sound_speed: f64,
+        mode: WallPressure,
+        status: &[AtomicU8],
         n: &mut [f64],
         pressure: &mut [f64],
     ) {
         let re2 = re * re;
         let inv_re = 1.0 / re;
         let c2 = sound_speed * sound_speed;
+        let extrapolated = mode == WallPressure::Extrapolated;
         n.par_chunks_mut(CHUNK).zip(pressure.par_chunks_mut(CHUNK)).enumerate().for_each(|(c, (nc, pc))| {
             for k in 0..nc.len() {
                 let i = c * CHUNK + k;
-                // Dummies get no pressure, and a wall with no fluid near gives its pressure to nobody.
-                if kind[i] == Kind::Dummy || (kind[i] == Kind::Wall && !grid.near_busy(i)) {
+                let skip = match kind[i] {
+                    Kind::Fluid => false,
+                    Kind::Rigid => false,
+                    // Dummies get no pressure, and a wall with no fluid near gives its pressure to nobody.
+                    Kind::Dummy => true,
+                    Kind::Wall => extrapolated || !grid.near_busy(i),
+                };
+                if skip {
                     nc[k] = 0.0;
                     pc[k] = 0.0;
                     continue;
                 }
                 let mut sum = 0.0;
-                grid.for_each_pair(i, pos, re2, |&Pair { r, inv_r, .. }| {
-                    sum += weights(r, inv_r, re, inv_re).0;
-                });
+                if extrapolated {
+                    let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
+                    grid.for_each_pair(i, pos, re2, |&Pair { j, r, inv_r, .. }| {
+                        sum += weights(r, inv_r, re, inv_re).0;
+                        if kind[j] != Kind::Fluid && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
+                            status[j].store(NEEDED, Ordering::Relaxed);
+                        }
+                    });
+                } else {
+                    grid.for_each_pair(i, pos, re2, |&Pair { r, inv_r, .. }| {
+                        sum += weights(r, inv_r, re, inv_re).0;
+                    });
+                }
                 nc[k] = sum;
-                pc[k] = equation_of_state(sum, n0, rho0, c2);
+                pc[k] = if extrapolated && kind[i] == Kind::Rigid { 0.0 } else { equation_of_state(sum, n0, rho0, c2) };
             }
         });
     }

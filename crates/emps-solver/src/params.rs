@@ -15,6 +15,20 @@ pub enum GradientForm {
     Corrected,
 }
 
+/// Where the pressures of wall, dummy and rigid-body particles come from (see [`crate::wall_pressure`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WallPressure {
+    /// The study's: walls and rigid particles get `P = c^2 (rho - rho0)` from their own number
+    /// density like fluid; dummies get none. A body resting on a wall then feels the pressure
+    /// of a lattice that is barely compressed under it, not the water's (too little buoyancy).
+    #[default]
+    Density,
+    /// Extrapolated from the fluid within re with the hydrostatic term, and carried on through
+    /// walls and bodies out of the fluid's reach (under a body's footprint). The default.
+    Extrapolated,
+}
+
 /// Everything the solver needs besides the particles. Lengths in metres, times in seconds.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Parameters {
@@ -39,6 +53,10 @@ pub struct Parameters {
     /// Restitution coefficient of the collision stabiliser (default 0.2).
     pub restitution: f64,
     pub gradient: GradientForm,
+    /// How walls, dummies and rigid particles get their pressure (checkpoints written before
+    /// this field existed read as the study's `Density`).
+    #[serde(default)]
+    pub wall_pressure: WallPressure,
     /// Particles outside this box are taken out of the computation (m).
     pub domain_min: DVec3,
     pub domain_max: DVec3,
@@ -77,6 +95,7 @@ impl Parameters {
             collision_distance: 0.5,
             restitution: 0.2,
             gradient: GradientForm::Corrected,
+            wall_pressure: WallPressure::Extrapolated,
             domain_min,
             domain_max,
             skin: 0.1,

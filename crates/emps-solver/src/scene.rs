@@ -89,6 +89,9 @@ pub struct SceneReport {
     pub fluid_overlap_removed: usize,
     /// Particles by kind: fluid, wall, dummy, rigid.
     pub counts: [usize; 4],
+    /// Ids of the wall and dummy particles of each solid (obstacle), in the order of the spec.
+    #[serde(skip)]
+    pub solid_ids: Vec<Vec<u32>>,
 }
 
 #[non_exhaustive]
@@ -175,7 +178,11 @@ pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, Vec<RigidB
         }
     }
 
-    for s in &spec.solids {
+    let mut solid_of: HashMap<[i64; 3], usize> = HashMap::new();
+    for (k, s) in spec.solids.iter().enumerate() {
+        for &c in &s.cells {
+            solid_of.insert(c, k);
+        }
         let set: std::collections::HashSet<[i64; 3]> = s.cells.iter().copied().collect();
         for (c, layer) in solid_layers(&s.cells, &set) {
             if layer <= s.wall_layers {
@@ -236,8 +243,14 @@ pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, Vec<RigidB
     let mut by_kind: Vec<([i64; 3], Kind, u16)> = order.iter().map(|c| (*c, occupied[c].0, occupied[c].1)).collect();
     // Ids are consecutive within each body (sorted by kind, then group).
     by_kind.sort_by_key(|&(c, k, g)| (k, g, c[2], c[1], c[0]));
+    report.solid_ids = vec![Vec::new(); spec.solids.len()];
     for (c, kind, group) in by_kind {
         let p = o + l0 * (DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) + DVec3::splat(0.5));
+        if matches!(kind, Kind::Wall | Kind::Dummy) && group == 0 {
+            if let Some(&k) = solid_of.get(&c) {
+                report.solid_ids[k].push(particles.len() as u32);
+            }
+        }
         particles.push(p, kind, group);
     }
     report.counts = particles.counts();

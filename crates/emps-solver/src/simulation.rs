@@ -1,5 +1,6 @@
 //! The E-MPS time step (METHOD.md section 5) and the simulation state.
 
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::{Duration, Instant};
 
 use glam::DVec3;
@@ -11,11 +12,12 @@ use crate::gate::Gate;
 use crate::kernel::ReferenceValues;
 use crate::neighbours::{CellGrid, OUTSIDE};
 use crate::number_density::number_density_and_pressure;
-use crate::params::{ParameterError, Parameters};
+use crate::params::{ParameterError, Parameters, WallPressure};
 use crate::particles::{Kind, Particles};
 use crate::pressure_gradient::correct_velocity;
 use crate::rigid_body::{contact_force, spring_dashpot, ContactModel, RigidBody, TangentialSpring, PLANE};
 use crate::viscosity::{predict_velocity, CHUNK};
+use crate::wall_pressure::{extrapolate, NOT_NEEDED};
 
 /// Wall-clock time spent in each stage since the simulation was made.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
@@ -137,6 +139,11 @@ pub struct Simulation {
     scratch_u32: Vec<u32>,
     /// Upper bound of how far any particle has moved since the grid was built.
     drift: f64,
+    /// Per particle, whether its extrapolated wall pressure is needed or set (see
+    /// [`crate::wall_pressure`]).
+    status: Vec<AtomicU8>,
+    /// Boundary particles that needed an extrapolated pressure and got none at the last step.
+    pub unreached: usize,
 }
 
 impl Simulation {
@@ -228,6 +235,8 @@ impl Simulation {
             scratch_u16: Vec::new(),
             scratch_u32: Vec::new(),
             drift: f64::INFINITY,
+            status: Vec::new(),
+            unreached: 0,
         };
         match saved_grid {
             Some(g) if g.cells.len() == sim.particles.len() && g.drift.is_finite() && sim.grid.restore(&g.cells) => {
@@ -252,6 +261,34 @@ impl Simulation {
     /// Whether the AVX-512 neighbour filter is in use.
     pub fn wide_filter(&self) -> bool {
         self.grid.wide_filter()
+    }
+
+    /// Calls `f(i)` for every particle within `radius` of `x` (the point query of the
+    /// instruments), in a fixed order.
+    pub fn for_each_near_point(&self, x: DVec3, radius: f64, f: impl FnMut(usize)) {
+        let margin = if self.drift.is_finite() { self.drift } else { 0.0 };
+        self.grid.for_each_near_point(x, radius, margin, &self.particles.pos, f);
+    }
+
+    /// Calls `f(i)` for every particle whose centre lies within `radius` of the vertical line
+    /// through (x, y), from the bottom of the grid to its top, in a fixed order.
+    pub fn for_each_in_column(&self, x: f64, y: f64, radius: f64, mut f: impl FnMut(usize)) {
+        let margin = if self.drift.is_finite() { self.drift } else { 0.0 };
+        let reach = radius + margin;
+        let (lo, hi) = (self.params.domain_min, self.params.domain_max);
+        let pos = &self.particles.pos;
+        self.grid.for_each_in_box(DVec3::new(x - reach, y - reach, lo.z - reach), DVec3::new(x + reach, y + reach, hi.z + reach), |j| {
+            let d = pos[j];
+            if (d.x - x) * (d.x - x) + (d.y - y) * (d.y - y) < radius * radius {
+                f(j);
+            }
+        });
+    }
+
+    /// For each particle, whether its extrapolated wall pressure is set (false under the
+    /// study's wall pressure, and for walls no fluid reaches).
+    pub fn has_wall_pressure(&self, i: usize) -> bool {
+        self.status.get(i).is_some_and(|s| s.load(Ordering::Relaxed) == crate::wall_pressure::SET)
     }
 
     /// The neighbour grid's state, for a checkpoint.
@@ -282,6 +319,7 @@ impl Simulation {
             + per(self.scratch_kind.capacity(), 1)
             + per(self.scratch_u16.capacity(), 2)
             + per(self.scratch_u32.capacity(), 4)
+            + per(self.status.capacity(), 1)
             + self.grid.heap_bytes() as f64;
         arrays / n
     }
@@ -342,17 +380,41 @@ impl Simulation {
     /// Number density and pressure at the current positions.
     fn update_pressure(&mut self) {
         let p = &mut self.particles;
+        let mode = self.params.wall_pressure;
+        if mode == WallPressure::Extrapolated {
+            if self.status.len() != p.len() {
+                self.status = (0..p.len()).map(|_| AtomicU8::new(NOT_NEEDED)).collect();
+            } else {
+                self.status.par_iter().for_each(|s| s.store(NOT_NEEDED, Ordering::Relaxed));
+            }
+        }
         number_density_and_pressure(
             &self.grid,
             &p.pos,
             &p.kind,
+            &p.group,
             self.params.re(),
             self.reference.n0,
             self.params.density,
             self.params.sound_speed,
+            mode,
+            &self.status,
             &mut p.number_density,
             &mut p.pressure,
         );
+        if mode == WallPressure::Extrapolated {
+            self.unreached = extrapolate(
+                &self.grid,
+                &p.pos,
+                &p.kind,
+                &self.status,
+                self.params.density,
+                self.params.gravity,
+                self.params.re(),
+                &mut p.number_density,
+                &mut p.pressure,
+            );
+        }
     }
 
     /// Moves every particle by its velocity change (new - old) times dt, and swaps in the new
@@ -496,6 +558,8 @@ impl Simulation {
                 self.params.re(),
                 self.reference.n0_grad,
                 self.params.gradient,
+                self.params.wall_pressure,
+                &self.status,
                 dt,
                 &mut self.next_vel,
             );

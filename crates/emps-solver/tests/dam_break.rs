@@ -182,7 +182,10 @@ fn wide_and_narrow_filters_give_the_same_bits() {
 fn a_restart_with_the_grid_state_continues_bitwise() {
     let (params, particles, gates, bodies) = small_dam_break();
     let mut whole = Simulation::new(params, particles, gates.clone(), bodies.clone()).unwrap();
-    for _ in 0..300 {
+    // Restart late in the life of a grid (particles have crossed cells since it was built) but
+    // not just before a rebuild (which would make both restarts the same).
+    let skin = whole.params.skin * whole.params.spacing;
+    while whole.step < 300 || !(whole.grid_state().drift > 0.5 * skin && whole.grid_state().drift < 0.8 * skin) {
         whole.advance().unwrap();
     }
     let saved = (whole.particles.clone(), whole.grid_state(), whole.step);

@@ -92,6 +92,9 @@ fn momentum_lost_by_the_body_is_gained_by_the_fluid() {
     b.velocity = DVec3::new(0.8, 0.1, 0.0);
     let water = Box3 { min: DVec3::new(0.05, -0.02, -0.02), max: DVec3::new(0.13, 0.06, 0.06) };
     let mut sim = vacuum(vec![b], vec![water], DVec3::ZERO, GradientForm::Study);
+    // The study's model, in which fluid and body exchange exactly opposite forces (the default
+    // corrective gradient on body particles does not).
+    sim.params.wall_pressure = WallPressure::Density;
     let m = sim.params.density * sim.params.spacing.powi(3);
     let momentum = |sim: &Simulation| {
         let p = &sim.particles;
@@ -208,4 +211,54 @@ fn a_box_on_an_incline_sticks_below_the_friction_angle_and_slides_above_it() {
     let exact = 9.81 * (theta.sin() - mu * theta.cos());
     eprintln!("tan(theta) = {}: acceleration {accel:.4} m/s^2 against {exact:.4}", 1.5 * mu);
     assert!((accel - exact).abs() < 0.02 * exact, "acceleration {accel} against {exact}");
+}
+
+/// A heavy box resting on the floor under still water (issue 8): with the extrapolated wall
+/// pressure (the default) the fluid force on it is its buoyancy rho0 g V within a few per cent
+/// (the water under its footprint keeps its hydrostatic pressure); with the study's wall
+/// pressure it feels almost none, since the lattice under it is barely compressed.
+#[test]
+fn a_box_resting_on_the_floor_feels_its_buoyancy() {
+    let l0 = 0.01;
+    let depth = 0.15;
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.16, 0.16, 0.2) };
+    let run = |mode: WallPressure| {
+        let spec = SceneSpec {
+            spacing: l0,
+            origin: DVec3::ZERO,
+            tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+            fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.16, 0.16, depth) }],
+            gates: vec![],
+            solids: vec![],
+            bodies: vec![body("box", block([6, 6, 0], [4, 4, 4]), 2300.0)],
+        };
+        let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+        let margin = DVec3::splat(6.0 * l0);
+        let mut params = Parameters::new(l0, (2.0 * 9.81 * depth).sqrt(), interior.min - margin, interior.max + margin);
+        params.wall_pressure = mode;
+        let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+        sim.tank = Some(interior);
+        let steps = (0.8 / sim.params.dt).round() as usize;
+        let (mut fz, mut torque, mut n) = (0.0, DVec3::ZERO, 0);
+        for s in 0..steps {
+            sim.advance().unwrap();
+            if s >= steps / 2 {
+                fz += sim.bodies[0].fluid_force.z;
+                torque += sim.bodies[0].fluid_torque;
+                n += 1;
+            }
+        }
+        (fz / n as f64, torque / n as f64, sim.bodies[0].orientation)
+    };
+    let buoyancy = 1000.0 * 9.81 * 64.0 * l0.powi(3);
+    let (fz, torque, q) = run(WallPressure::Extrapolated);
+    eprintln!("extrapolated: fluid force {fz:.4} N against rho0 g V = {buoyancy:.4} N ({:.3}), torque {torque:?}", fz / buoyancy);
+    assert!((fz / buoyancy - 1.0).abs() < 0.06, "fluid force {fz} against {buoyancy}");
+    // No spurious moment (as the buoyancy shifted by less than a tenth of a spacing), and the
+    // box stays flat on the floor.
+    assert!(torque.length() < 0.1 * l0 * buoyancy, "torque {torque}");
+    assert!(2.0 * q.w.abs().min(1.0).acos().to_degrees() < 1.0, "the box turned: {q:?}");
+    let (fz, _, _) = run(WallPressure::Density);
+    eprintln!("study's wall pressure: fluid force {fz:.4} N ({:.3})", fz / buoyancy);
+    assert!(fz < 0.3 * buoyancy, "the study's model gave {fz}");
 }

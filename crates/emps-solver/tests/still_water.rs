@@ -94,3 +94,54 @@ fn still_water_settles_to_hydrostatic_pressure() {
     // The study's normalisation pushes harder than the corrected one: its pressure settles lower.
     assert!(means[1] < means[0], "study {} vs corrected {}", means[1], means[0]);
 }
+
+/// The gauge's water level on a sloping surface and under a splash (no stepping: the particles
+/// are placed, then measured).
+#[test]
+fn gauge_reads_a_sloping_surface_and_ignores_a_splash() {
+    let l0 = 0.01;
+    let mut p = Particles::default();
+    // Floor: two layers of wall particles under x, y in [0, 0.2] x [0, 0.06].
+    for k in 0..2 {
+        for j in 0..6 {
+            for i in 0..20 {
+                p.push(DVec3::new((i as f64 + 0.5) * l0, (j as f64 + 0.5) * l0, -(k as f64 + 0.5) * l0), Kind::Wall, 0);
+            }
+        }
+    }
+    // Water whose surface rises from 0.05 m at x = 0 to 0.15 m at x = 0.2 (a column of whole
+    // layers under 0.05 + 0.5 x), and a splash 5 layers above the column at x = 0.155.
+    let surface = |x: f64| 0.05 + 0.5 * x;
+    for i in 0..20 {
+        let x = (i as f64 + 0.5) * l0;
+        let layers = (surface(x) / l0).floor() as usize;
+        for j in 0..6 {
+            for k in 0..layers {
+                p.push(DVec3::new(x, (j as f64 + 0.5) * l0, (k as f64 + 0.5) * l0), Kind::Fluid, 0);
+            }
+        }
+        if i == 15 {
+            for j in 0..6 {
+                p.push(DVec3::new(x, (j as f64 + 0.5) * l0, (layers as f64 + 5.5) * l0), Kind::Fluid, 0);
+            }
+        }
+    }
+    let params = Parameters::new(l0, 1.0, DVec3::new(-0.05, -0.05, -0.05), DVec3::new(0.25, 0.11, 0.3));
+    let sim = Simulation::new(params, p, vec![], vec![]).unwrap();
+    for x in [0.025, 0.085, 0.155, 0.195] {
+        let level = instruments::water_level(&sim, x, 0.035, 1.5 * l0, 0.0);
+        // The highest column within the radius (1.5 l0: the columns beside it too).
+        let expected = [-l0, 0.0, l0]
+            .iter()
+            .map(|dx| x + dx)
+            .filter(|c| *c > 0.0 && *c < 0.2)
+            .map(|c| (surface(c) / l0).floor() * l0)
+            .fold(0.0, f64::max);
+        eprintln!("x = {x}: level {:.4} m, depth {:.4}, expected {expected:.4}", level.surface, level.depth());
+        assert!((level.surface - expected).abs() < 0.5 * l0, "x = {x}: {level:?}");
+        assert!(level.bed.abs() < 1e-12, "{level:?}");
+    }
+    // Off the water: dry, the bed's height.
+    let dry = instruments::water_level(&sim, 0.5, 0.035, 1.5 * l0, 0.0);
+    assert_eq!(dry.depth(), 0.0);
+}

@@ -1,0 +1,183 @@
+//! Instruments end to end: still water read by gauges, pressure sensors, probes and loads; a
+//! resumed run continues the instruments' files byte for byte; bad instruments are refused
+//! before any step with the line and field.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn emps(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_emps")).args(args).output().unwrap()
+}
+
+fn ok(out: Output) -> Output {
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Still water 0.15 m deep in a 0.1 m x 0.1 m tank at l0 = 1 cm, with instruments.
+fn still_case(dir: &Path, end_time: f64, instruments: &str) -> PathBuf {
+    let text = format!(
+        r#"
+[simulation]
+spacing = 0.01
+end_time = {end_time}
+
+[output]
+interval = 0.1
+checkpoint_interval = 0.4
+snapshots = false
+
+[tank]
+min = [0.0, 0.0, 0.0]
+max = [0.1, 0.1, 0.25]
+
+[[fluid]]
+min = [0.0, 0.0, 0.0]
+max = [0.1, 0.1, 0.15]
+{instruments}
+"#
+    );
+    let p = dir.join("still.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+const INSTRUMENTS: &str = r#"
+[[gauge]]
+name = "level"
+position = [0.05, 0.05]
+[[pressure_sensor]]
+name = "floor"
+position = [0.05, 0.05, 0.0]
+diameter = 0.008
+[[pressure_sensor]]
+name = "side"
+position = [0.1, 0.05, 0.04]
+interval = 0.002
+[[probe]]
+name = "middle"
+position = [0.05, 0.05, 0.07]
+[[load]]
+name = "floor_load"
+face = "floor"
+[[load]]
+name = "wall_load"
+face = "x_max"
+about = [0.1, 0.05, 0.0]
+"#;
+
+/// Mean of each column after the time column over the rows from `from` s on.
+fn means(path: &Path, from: f64) -> Vec<f64> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap()).collect())
+        .filter(|r: &Vec<f64>| r[0] >= from)
+        .collect();
+    assert!(!rows.is_empty(), "{}", path.display());
+    (1..rows[0].len()).map(|k| rows.iter().map(|r| r[k]).sum::<f64>() / rows.len() as f64).collect()
+}
+
+#[test]
+fn instruments_read_still_water() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = still_case(dir.path(), 0.8, INSTRUMENTS);
+    let out = dir.path().join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    let ins = out.join("instruments");
+    let header = std::fs::read_to_string(ins.join("floor_load.csv")).unwrap();
+    assert!(header.starts_with("time [s],fx [N],fy [N],fz [N],mx [N m],my [N m],mz [N m]\n"));
+    // Every step, or every 0.002 s.
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let steps = summary["steps"].as_u64().unwrap() as usize;
+    let rows = |n: &str| std::fs::read_to_string(ins.join(format!("{n}.csv"))).unwrap().lines().count() - 1;
+    assert_eq!(rows("floor"), steps + 1);
+    let dt = summary["dt"].as_f64().unwrap();
+    let every = (0.002 / dt).round() as usize;
+    assert_eq!(rows("side"), steps / every + 1);
+    assert_eq!(summary["instruments"].as_array().unwrap().len(), 6);
+    assert_eq!(summary["instruments"][1]["file"], "instruments/floor.csv");
+
+    let (rho_g, width) = (1000.0 * 9.81, 0.1);
+    let level = means(&ins.join("level.csv"), 0.4)[0];
+    // The column compresses under its weight (about 1 %) and its top layer is not full.
+    eprintln!("gauge level {level:.4} m (filled to 0.15)");
+    assert!((level - 0.15).abs() < 0.01, "level {level}");
+    // The floor carries the water's weight; the side wall rho g h^2 / 2 per width, at h / 3.
+    let floor = means(&ins.join("floor_load.csv"), 0.4);
+    let weight = rho_g * 0.1 * 0.1 * 0.15;
+    eprintln!("floor load {:.3} N against the weight {weight:.3} N", -floor[2]);
+    assert!((-floor[2] / weight - 1.0).abs() < 0.03, "floor {floor:?}");
+    let wall = means(&ins.join("wall_load.csv"), 0.4);
+    let thrust = 0.5 * rho_g * level * level * width;
+    eprintln!(
+        "side wall load {:.3} N against rho g h^2 b / 2 = {thrust:.3} N; arm {:.4} m against h / 3 = {:.4}",
+        wall[0],
+        wall[4] / wall[0],
+        level / 3.0
+    );
+    assert!((wall[0] / thrust - 1.0).abs() < 0.03, "wall {wall:?}");
+    assert!((wall[4] / wall[0] - level / 3.0).abs() < 0.1 * level / 3.0, "moment arm {}", wall[4] / wall[0]);
+    // Sensors and the probe read the particles' pressures carried to the point: in still water
+    // at this resolution a few per cent below rho0 g h (see docs/validation.md).
+    for (name, z) in [("floor", 0.0), ("side", 0.04), ("middle", 0.07)] {
+        let p = means(&ins.join(format!("{name}.csv")), 0.4)[0];
+        let hydro = rho_g * (level - z);
+        eprintln!("{name}: {p:.1} Pa against rho0 g h = {hydro:.1} Pa ({:.3})", p / hydro);
+        assert!((p / hydro - 1.0).abs() < 0.08, "{name}: {p} against {hydro}");
+    }
+    let probe = means(&ins.join("middle.csv"), 0.4);
+    assert!(probe[1..4].iter().all(|v| v.abs() < 0.01) && probe[4] == 1.0, "{probe:?}");
+}
+
+#[test]
+fn a_resumed_run_continues_the_instruments_byte_for_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = still_case(dir.path(), 0.2, INSTRUMENTS);
+    let whole = dir.path().join("whole");
+    ok(emps(&["run", s(&case), "-o", s(&whole), "--quiet"]));
+    let part = dir.path().join("part");
+    ok(emps(&["run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.13"]));
+    ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
+    for name in ["level", "floor", "side", "middle", "floor_load", "wall_load"] {
+        let a = std::fs::read(whole.join(format!("instruments/{name}.csv"))).unwrap();
+        let b = std::fs::read(part.join(format!("instruments/{name}.csv"))).unwrap();
+        assert!(a == b, "{name}.csv differs after the resume");
+    }
+}
+
+#[test]
+fn bad_instruments_are_refused_with_line_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        ("[[pressure_sensor]]\nposition = [0.05, 0.05, 0.07]\n", "on no surface", "pressure_sensor[0].position", 19),
+        ("[[gauge]]\nposition = [0.5, 0.05]\n", "not over the tank", "gauge[0].position", 19),
+        ("[[gauge]]\nposition = [0.05, 0.05]\ninterval = -1\n", "positive number of seconds", "gauge[0].interval", 20),
+        ("[[probe]]\nposition = [0.05, 0.05, 0.07]\nradius = 0\n", "positive", "probe[0].radius", 20),
+        ("[[load]]\nbody = \"block\"\n", "no body is named 'block'", "load[0].body", 19),
+        ("[[load]]\nface = \"roof\"\n", "not one of floor", "load[0].face", 19),
+        ("[[load]]\nobstacle = 0\n", "0 obstacles", "load[0].obstacle", 19),
+        ("[[probe]]\nposition = [0.05, 0.05, 0.3]\n", "outside the tank", "probe[0].position", 19),
+        (
+            "[[gauge]]\nname = \"a\"\nposition = [0.05, 0.05]\n[[probe]]\nname = \"a\"\nposition = [0.05, 0.05, 0.05]\n",
+            "another instrument",
+            "probe[0].name",
+            22,
+        ),
+    ];
+    for (text, message, field, line) in cases {
+        let case = still_case(dir.path(), 0.1, text);
+        let out = dir.path().join("out_bad");
+        let r = emps(&["run", s(&case), "-o", s(&out), "--quiet"]);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(!r.status.success(), "{text}");
+        assert!(err.contains(message) && err.contains(field) && err.contains(&format!("still.toml:{line}:")), "{text}: {err}");
+        assert!(!out.join("log.csv").exists(), "{text}: a step was run");
+        let _ = std::fs::remove_dir_all(&out);
+    }
+}

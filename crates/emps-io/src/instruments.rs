@@ -1,0 +1,237 @@
+//! The instruments observer: samples each instrument of a case at its own interval (in steps)
+//! and appends a row to its CSV file (`instruments/NAME.csv`). What is measured, and how, is in
+//! [`emps_solver::instruments`]; this module only schedules and writes.
+
+use std::path::Path;
+
+use emps_solver::instruments::{point_value, wall_load, water_level};
+use emps_solver::scene::Box3;
+use emps_solver::{Kind, Simulation};
+use glam::DVec3;
+
+use crate::series::SeriesFile;
+use crate::IoError;
+
+/// A face of the tank, by the side of the interior it bounds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Face {
+    Floor,
+    XMin,
+    XMax,
+    YMin,
+    YMax,
+}
+
+impl Face {
+    pub const ALL: [(Face, &'static str); 5] =
+        [(Face::Floor, "floor"), (Face::XMin, "x_min"), (Face::XMax, "x_max"), (Face::YMin, "y_min"), (Face::YMax, "y_max")];
+
+    /// The face whose wall a tank particle at `x` belongs to (None inside the interior: an
+    /// obstacle). Particles below the floor belong to it; corner columns to the x faces.
+    pub fn of(x: DVec3, interior: &Box3) -> Option<Face> {
+        if x.z < interior.min.z {
+            Some(Face::Floor)
+        } else if x.x < interior.min.x {
+            Some(Face::XMin)
+        } else if x.x > interior.max.x {
+            Some(Face::XMax)
+        } else if x.y < interior.min.y {
+            Some(Face::YMin)
+        } else if x.y > interior.max.y {
+            Some(Face::YMax)
+        } else {
+            None
+        }
+    }
+}
+
+/// Where a point instrument is: fixed, or carried by a gate or a body.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Mount {
+    Fixed(DVec3),
+    /// Gate number and the position at t = 0.
+    Gate(usize, DVec3),
+    /// Body number and the offset in the body's frame from its centre of mass.
+    Body(usize, DVec3),
+}
+
+impl Mount {
+    pub fn position(&self, sim: &Simulation) -> DVec3 {
+        match *self {
+            Mount::Fixed(x) => x,
+            Mount::Gate(g, x) => x + sim.gates[g].displacement(sim.step, sim.params.dt),
+            Mount::Body(b, q) => {
+                let body = &sim.bodies[b];
+                body.position + body.orientation * q
+            }
+        }
+    }
+}
+
+/// Which wall particles a load sums over.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Part {
+    /// A face of the tank (its wall and dummy layers).
+    Face(Face, Box3),
+    /// Gate number.
+    Gate(usize),
+    /// The particles with these ids (sorted): an obstacle.
+    Ids(Vec<u32>),
+}
+
+/// What an instrument measures.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Measure {
+    /// Water level at (x, y): columns level (surface above the tank floor) and depth (over the bed).
+    Gauge { x: f64, y: f64, radius: f64, floor: f64 },
+    /// Pressure at a point on a surface, averaged over a reach (see `point_value`).
+    Sensor { mount: Mount, radius: f64 },
+    /// Pressure and velocity at a point in the water.
+    Probe { position: DVec3, radius: f64 },
+    /// Force and moment of the fluid on walls, about a point.
+    WallLoad { part: Part, about: DVec3 },
+    /// Fluid force and moment (about the centre of mass) on a body, and the contact's.
+    BodyLoad { body: usize },
+}
+
+impl Measure {
+    /// Column names (with units) after the time.
+    pub fn columns(&self) -> Vec<&'static str> {
+        match self {
+            Measure::Gauge { .. } => vec!["level [m]", "depth [m]"],
+            Measure::Sensor { .. } => vec!["pressure [Pa]", "x [m]", "y [m]", "z [m]"],
+            Measure::Probe { .. } => vec!["pressure [Pa]", "vx [m/s]", "vy [m/s]", "vz [m/s]", "wet"],
+            Measure::WallLoad { .. } => vec!["fx [N]", "fy [N]", "fz [N]", "mx [N m]", "my [N m]", "mz [N m]"],
+            Measure::BodyLoad { .. } => vec![
+                "fx [N]",
+                "fy [N]",
+                "fz [N]",
+                "mx [N m]",
+                "my [N m]",
+                "mz [N m]",
+                "contact_fx [N]",
+                "contact_fy [N]",
+                "contact_fz [N]",
+                "contact_mx [N m]",
+                "contact_my [N m]",
+                "contact_mz [N m]",
+            ],
+        }
+    }
+}
+
+/// One instrument of a case.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Instrument {
+    /// Also the file name: `instruments/NAME.csv`.
+    pub name: String,
+    pub measure: Measure,
+    /// Steps between samples (1: every step). Samples fall on the steps divisible by it.
+    pub every: u64,
+}
+
+/// Samples and writes the instruments.
+pub struct InstrumentObserver {
+    instruments: Vec<(Instrument, SeriesFile)>,
+    /// Per instrument, the particle indices of its wall part, and the sort count they hold for.
+    members: Vec<Option<(u64, Vec<usize>)>>,
+    values: Vec<f64>,
+}
+
+impl InstrumentObserver {
+    /// Opens `dir/instruments/NAME.csv` for each instrument: new files, or, when resuming from
+    /// the checkpoint of step `resume_step`, the files of the run cut back to that step.
+    pub fn new(dir: &Path, instruments: Vec<Instrument>, resume_step: Option<(u64, f64)>) -> Result<InstrumentObserver, IoError> {
+        let folder = dir.join("instruments");
+        if !instruments.is_empty() {
+            std::fs::create_dir_all(&folder).map_err(|source| IoError::Io { path: folder.clone(), source })?;
+        }
+        let mut out = Vec::new();
+        for ins in instruments {
+            let path = folder.join(format!("{}.csv", ins.name));
+            let mut header = vec!["time [s]".to_string()];
+            header.extend(ins.measure.columns().iter().map(|c| c.to_string()));
+            let file = match resume_step {
+                Some((step, dt)) => SeriesFile::resume(&path, &header, |t| (t / dt).round() as u64 <= step)?,
+                None => SeriesFile::create(&path, &header)?,
+            };
+            out.push((ins, file));
+        }
+        let n = out.len();
+        Ok(InstrumentObserver { instruments: out, members: vec![None; n], values: Vec::new() })
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.instruments.is_empty()
+    }
+
+    /// Samples the instruments due at this step.
+    pub fn observe(&mut self, sim: &Simulation) -> Result<(), IoError> {
+        let sorts = sim.sorts + sim.extra_sorts;
+        for (k, (ins, file)) in self.instruments.iter_mut().enumerate() {
+            if sim.step % ins.every != 0 {
+                continue;
+            }
+            self.values.clear();
+            match &ins.measure {
+                Measure::Gauge { x, y, radius, floor } => {
+                    let l = water_level(sim, *x, *y, *radius, *floor);
+                    self.values.extend([l.surface - floor, l.depth()]);
+                }
+                Measure::Sensor { mount, radius } => {
+                    let x = mount.position(sim);
+                    let v = point_value(sim, x, *radius);
+                    self.values.extend([v.pressure, x.x, x.y, x.z]);
+                }
+                Measure::Probe { position, radius } => {
+                    let v = point_value(sim, *position, *radius);
+                    let u = v.velocity;
+                    self.values.extend([v.pressure, u.x, u.y, u.z, if v.weight > 0.0 { 1.0 } else { 0.0 }]);
+                }
+                Measure::WallLoad { part, about } => {
+                    let p = &sim.particles;
+                    let member = |i: usize| part_holds(part, sim, i);
+                    let fresh = matches!(&self.members[k], Some((s, _)) if *s == sorts);
+                    if !fresh {
+                        let list = (0..p.len()).filter(|&i| member(i)).collect();
+                        self.members[k] = Some((sorts, list));
+                    }
+                    let list = &self.members[k].as_ref().map(|m| &m.1).cloned().unwrap_or_default();
+                    let load = wall_load(sim, list, member, *about);
+                    self.values.extend(load.force.to_array());
+                    self.values.extend(load.moment.to_array());
+                }
+                Measure::BodyLoad { body } => {
+                    let b = &sim.bodies[*body];
+                    for v in [b.fluid_force, b.fluid_torque, b.contact_force, b.contact_torque] {
+                        self.values.extend(v.to_array());
+                    }
+                }
+            }
+            file.row(sim.time(), &self.values)?;
+        }
+        Ok(())
+    }
+
+    /// Writes every buffered row to its file.
+    pub fn flush(&mut self) -> Result<(), IoError> {
+        for (_, f) in &mut self.instruments {
+            f.flush()?;
+        }
+        Ok(())
+    }
+}
+
+/// Whether particle i belongs to the wall part.
+fn part_holds(part: &Part, sim: &Simulation, i: usize) -> bool {
+    let p = &sim.particles;
+    if p.kind[i].moves_freely() {
+        return false;
+    }
+    match part {
+        Part::Face(face, interior) => p.group[i] == 0 && Face::of(p.pos[i], interior) == Some(*face),
+        Part::Gate(g) => p.group[i] as usize == g + 1 && p.kind[i] != Kind::Rigid,
+        Part::Ids(ids) => p.group[i] == 0 && ids.binary_search(&p.id[i]).is_ok(),
+    }
+}

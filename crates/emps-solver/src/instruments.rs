@@ -1,0 +1,193 @@
+//! What the instruments of a case measure, read off the state (no I/O; the output observes).
+//!
+//! - Water level at (x, y) ([`water_level`]): fluid particles whose centres lie within a
+//!   horizontal radius R of the vertical line through (x, y) are sorted by height. The column
+//!   starts at the lowest of them if that one is within one spacing of the bed (the top face of
+//!   the highest wall, dummy or body particle in the cylinder below it, or the tank floor), and
+//!   goes up while consecutive particles are at most 1.5 l0 apart in height; the free surface is
+//!   the top of the column plus l0 / 2. A splash above the column is not counted (it is not
+//!   connected), and a cylinder whose lowest fluid is not on the bed is dry (surface = bed).
+//! - Pressure at a point ([`point_value`]): the fluid particles f within a radius R of the
+//!   point x, weighted by the Wendland function W(q) = (1 - q)^4 (1 + 4 q), q = |x - r_f| / R,
+//!   each carried to x with the hydrostatic term, as the walls are (see [`crate::wall_pressure`]):
+//!
+//!   ```text
+//!   P(x) = sum_f W (P_f + rho0 g . (x - r_f)) / sum_f W,      u(x) = sum_f W u_f / sum_f W
+//!   ```
+//!
+//!   For a sensor of face diameter D on a surface, R = max(re, D / 2 + l0): the fluid in front
+//!   of its face within the reach of the pressure operator. No fluid within R reads 0 (dry).
+//! - Load on a set of wall particles ([`wall_load`]): the reaction of the pressure force those
+//!   particles exert on the fluid in step 5 (METHOD.md section 3, with each fluid particle's own
+//!   normalisation N_f), and its moment about a point:
+//!
+//!   ```text
+//!   F = sum_f sum_{j in set} l0^3 d / N_f (P_f + P_j) (r_j - r_f) / r^2 w_grad(r),    M = sum (r_j - a) x F_fj
+//!   ```
+//!
+//!   Loads on bodies are the fluid and contact forces the body integrates each step.
+
+use glam::DVec3;
+
+use crate::kernel::weight_gradient;
+use crate::params::GradientForm;
+use crate::particles::Kind;
+use crate::simulation::Simulation;
+
+/// The free surface over one point of the floor.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Level {
+    /// Height of the free surface (m, world z).
+    pub surface: f64,
+    /// Height of the bed under it (m): the tank floor, or the top of a wall or body below.
+    pub bed: f64,
+}
+
+impl Level {
+    /// Water depth over the bed (m).
+    pub fn depth(&self) -> f64 {
+        self.surface - self.bed
+    }
+}
+
+/// Water level at (x, y) with horizontal radius `radius` (see the module docs). `floor` is the
+/// tank floor's height, the bed where no solid particle lies under the column.
+pub fn water_level(sim: &Simulation, x: f64, y: f64, radius: f64, floor: f64) -> Level {
+    let p = &sim.particles;
+    let l0 = sim.params.spacing;
+    let mut fluid: Vec<f64> = Vec::new();
+    let mut solid: Vec<f64> = Vec::new();
+    sim.for_each_in_column(x, y, radius, |i| {
+        if p.kind[i] == Kind::Fluid {
+            fluid.push(p.pos[i].z);
+        } else {
+            solid.push(p.pos[i].z);
+        }
+    });
+    fluid.sort_by(f64::total_cmp);
+    let bed_below = |z: f64| solid.iter().copied().filter(|&s| s < z).fold(f64::NEG_INFINITY, f64::max) + 0.5 * l0;
+    let Some(&first) = fluid.first() else {
+        let bed = bed_below(f64::INFINITY).max(floor);
+        return Level { surface: bed, bed };
+    };
+    let bed = bed_below(first).max(floor);
+    if first - 0.5 * l0 > bed + l0 {
+        return Level { surface: bed, bed };
+    }
+    let mut top = first;
+    for &z in &fluid[1..] {
+        if z - top > 1.5 * l0 {
+            break;
+        }
+        top = z;
+    }
+    Level { surface: top + 0.5 * l0, bed }
+}
+
+/// Pressure and velocity at a point, and the weight of fluid behind them (0: dry).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PointValue {
+    /// Pa.
+    pub pressure: f64,
+    /// m/s.
+    pub velocity: DVec3,
+    /// Sum of the weights W of the fluid particles used (0 when none was within reach).
+    pub weight: f64,
+}
+
+/// The Wendland weight W(q) = (1 - q)^4 (1 + 4 q) for q < 1.
+#[inline]
+pub fn wendland(q: f64) -> f64 {
+    if q < 1.0 {
+        (1.0 - q).powi(4) * (1.0 + 4.0 * q)
+    } else {
+        0.0
+    }
+}
+
+/// Pressure and velocity of the fluid at `x` within `radius` (see the module docs).
+pub fn point_value(sim: &Simulation, x: DVec3, radius: f64) -> PointValue {
+    let p = &sim.particles;
+    let (rho0, g) = (sim.params.density, sim.params.gravity);
+    let (mut num, mut vel, mut den) = (0.0, DVec3::ZERO, 0.0);
+    sim.for_each_near_point(x, radius, |i| {
+        if p.kind[i] == Kind::Fluid {
+            let w = wendland(p.pos[i].distance(x) / radius);
+            num += w * (p.pressure[i] + rho0 * g.dot(x - p.pos[i]));
+            vel += w * p.vel[i];
+            den += w;
+        }
+    });
+    if den > 0.0 {
+        PointValue { pressure: (num / den).max(0.0), velocity: vel / den, weight: den }
+    } else {
+        PointValue::default()
+    }
+}
+
+/// Force (N) and moment (N m) of the fluid on a set of particles.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Load {
+    pub force: DVec3,
+    pub moment: DVec3,
+}
+
+/// The fluid's pressure force on the wall and dummy particles for which `member(i)` holds, and
+/// its moment about `about` (see the module docs). `candidates` lists (in any order) the set's
+/// particles, or a superset of them.
+pub fn wall_load(sim: &Simulation, candidates: &[usize], member: impl Fn(usize) -> bool + Sync, about: DVec3) -> Load {
+    use rayon::prelude::*;
+    let p = &sim.particles;
+    let re = sim.params.re();
+    let l0 = sim.params.spacing;
+    // The fluid particles within re of a member, each once, in index order.
+    let mut fluid: Vec<usize> = candidates
+        .par_iter()
+        .filter(|&&j| member(j) && !p.kind[j].moves_freely())
+        .flat_map_iter(|&j| {
+            let mut near = Vec::new();
+            sim.for_each_near_point(p.pos[j], re, |f| {
+                if p.kind[f] == Kind::Fluid {
+                    near.push(f);
+                }
+            });
+            near
+        })
+        .collect();
+    fluid.par_sort_unstable();
+    fluid.dedup();
+    let n0_grad = sim.reference.n0_grad;
+    let parts: Vec<Load> = fluid
+        .par_chunks(64)
+        .map(|chunk| {
+            let mut load = Load::default();
+            for &f in chunk {
+                let (xf, pf) = (p.pos[f], p.pressure[f]);
+                let (mut weight_sum, mut sum, mut moment) = (0.0, DVec3::ZERO, DVec3::ZERO);
+                sim.for_each_near_point(xf, re, |j| {
+                    let d = p.pos[j] - xf;
+                    let r2 = d.length_squared();
+                    if j == f || r2 == 0.0 || r2 >= re * re {
+                        return;
+                    }
+                    let w = weight_gradient(r2.sqrt(), re);
+                    weight_sum += w;
+                    if !p.kind[j].moves_freely() && member(j) {
+                        let fj = (pf + p.pressure[j]) * w / r2 * d;
+                        sum += fj;
+                        moment += (p.pos[j] - about).cross(fj);
+                    }
+                });
+                let norm = match sim.params.gradient {
+                    GradientForm::Study => n0_grad,
+                    GradientForm::Corrected => weight_sum.max(n0_grad),
+                };
+                let c = l0.powi(3) * 3.0 / norm;
+                load.force += c * sum;
+                load.moment += c * moment;
+            }
+            load
+        })
+        .collect();
+    parts.iter().fold(Load::default(), |a, b| Load { force: a.force + b.force, moment: a.moment + b.moment })
+}

@@ -1,0 +1,186 @@
+//! Pressures of wall, dummy and rigid-body particles extrapolated from the fluid
+//! ([`WallPressure::Extrapolated`](crate::WallPressure), the default).
+//!
+//! The study gives walls and rigid particles the pressure of their own number density. Under a
+//! body that rests on a wall the lattice of wall and body particles is full but barely
+//! compressed, so both carry almost no pressure there: the body loses the water pressure on its
+//! underside and feels a third too little buoyancy (issue 8). Instead, as the wall treatment of
+//! Adami, Hu and Adams (2012) does for SPH, a boundary particle b takes the pressure the water
+//! would have at its place, from the fluid particles f within re and the hydrostatic term:
+//!
+//! ```text
+//! P_b = max(0, sum_f w(r_bf) (P_f + rho0 g . (r_b - r_f)) / sum_f w(r_bf))
+//! ```
+//!
+//! (the walls' own acceleration is left out: gates move at constant speed, and a body's
+//! acceleration is small against g except in the instants of an impact). Boundary particles that
+//! a fluid or another body's particle needs but that have no fluid within re (the wall under a
+//! block's footprint, the block's own particles touching it) take the same average over their
+//! neighbours that already have a pressure, sweep after sweep (each sweep reaches one re
+//! farther; Jacobi order, so the result does not depend on the order of the particles):
+//!
+//! ```text
+//! P_b = max(0, sum_k w(r_bk) (P_k + rho0 g . (r_b - r_k)) / sum_k w(r_bk))    (k: wall, dummy,
+//!                                                                              rigid with a pressure)
+//! ```
+//!
+//! With every pressure around a body a linear field P = a + b . x on a full lattice, the
+//! gradient operator returns b at each body particle and the pairs within the body cancel, so the
+//! fluid force on the body is -V b (Archimedes) and the torque about the particles' centre is zero.
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use crate::kernel::weights;
+use crate::neighbours::{neighbour_pass, CellGrid, Pair};
+use crate::particles::Kind;
+
+/// Status of a particle in [`extrapolate`]: nobody needs its pressure.
+pub const NOT_NEEDED: u8 = 0;
+/// A fluid particle or another body's particle has it within re.
+pub const NEEDED: u8 = 1;
+/// It has its extrapolated pressure.
+pub const SET: u8 = 2;
+
+/// Sweeps of the carrying-on stage: each reaches about one re farther from the fluid.
+pub const SWEEPS: usize = 12;
+
+/// Largest f64 below which a particle counts as "no source found".
+const NONE: f64 = f64::NEG_INFINITY;
+
+neighbour_pass! {
+    /// For the boundary particles in `list`: `(P, n)` extrapolated from the fluid within re
+    /// (`P` = [`NONE`] when no fluid is near) and the number density over all kinds.
+    fn from_fluid(
+        grid: &CellGrid,
+        pos: &[DVec3],
+        kind: &[Kind],
+        list: &[u32],
+        pressure: &[f64],
+        rho0: f64,
+        gravity: DVec3,
+        re: f64,
+        out: &mut [(f64, f64)],
+    ) {
+        let re2 = re * re;
+        let inv_re = 1.0 / re;
+        out.par_chunks_mut(256).zip(list.par_chunks(256)).for_each(|(o, l)| {
+            for (o, &i) in o.iter_mut().zip(l) {
+                let i = i as usize;
+                let (mut num, mut den, mut n) = (0.0, 0.0, 0.0);
+                grid.for_each_pair(i, pos, re2, |&Pair { j, d, r, inv_r, .. }| {
+                    let w = weights(r, inv_r, re, inv_re).0;
+                    n += w;
+                    if kind[j] == Kind::Fluid {
+                        // r_b - r_f = -d.
+                        num += w * (pressure[j] - rho0 * gravity.dot(d));
+                        den += w;
+                    }
+                });
+                *o = (if den > 0.0 { (num / den).max(0.0) } else { NONE }, n);
+            }
+        });
+    }
+}
+
+neighbour_pass! {
+    /// One sweep for the particles in `list`: the average over neighbours whose status is SET.
+    fn from_boundary(
+        grid: &CellGrid,
+        pos: &[DVec3],
+        status: &[AtomicU8],
+        list: &[u32],
+        pressure: &[f64],
+        rho0: f64,
+        gravity: DVec3,
+        re: f64,
+        out: &mut [f64],
+    ) {
+        let re2 = re * re;
+        let inv_re = 1.0 / re;
+        out.par_chunks_mut(256).zip(list.par_chunks(256)).for_each(|(o, l)| {
+            for (o, &i) in o.iter_mut().zip(l) {
+                let i = i as usize;
+                let (mut num, mut den) = (0.0, 0.0);
+                grid.for_each_pair(i, pos, re2, |&Pair { j, d, r, inv_r, .. }| {
+                    if status[j].load(Ordering::Relaxed) == SET {
+                        let w = weights(r, inv_r, re, inv_re).0;
+                        num += w * (pressure[j] - rho0 * gravity.dot(d));
+                        den += w;
+                    }
+                });
+                *o = if den > 0.0 { (num / den).max(0.0) } else { NONE };
+            }
+        });
+    }
+}
+
+/// Gives every rigid particle and every wall or dummy particle marked [`NEEDED`] in `status` its
+/// extrapolated pressure (and number density), after the fluid's pressures are known. Particles
+/// that no sweep reaches keep P = 0. Returns how many were left so.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn extrapolate(
+    grid: &CellGrid,
+    pos: &[DVec3],
+    kind: &[Kind],
+    status: &[AtomicU8],
+    rho0: f64,
+    gravity: DVec3,
+    re: f64,
+    n: &mut [f64],
+    pressure: &mut [f64],
+) -> usize {
+    let list: Vec<u32> = (0..kind.len() as u32)
+        .into_par_iter()
+        .filter(|&i| {
+            kind[i as usize] != Kind::Fluid && (kind[i as usize] == Kind::Rigid || status[i as usize].load(Ordering::Relaxed) == NEEDED)
+        })
+        .collect();
+    if list.is_empty() {
+        return 0;
+    }
+    let mut values = vec![(0.0, 0.0); list.len()];
+    from_fluid(grid, pos, kind, &list, pressure, rho0, gravity, re, &mut values);
+    let mut waiting = Vec::new();
+    for (&i, &(p, ni)) in list.iter().zip(&values) {
+        let i = i as usize;
+        n[i] = ni;
+        if p == NONE {
+            pressure[i] = 0.0;
+            waiting.push(i as u32);
+        } else {
+            pressure[i] = p;
+            status[i].store(SET, Ordering::Relaxed);
+        }
+    }
+    let mut sweep = vec![0.0; waiting.len()];
+    for _ in 0..SWEEPS {
+        if waiting.is_empty() {
+            break;
+        }
+        sweep.resize(waiting.len(), 0.0);
+        from_boundary(grid, pos, status, &waiting, pressure, rho0, gravity, re, &mut sweep);
+        let before = waiting.len();
+        let mut still = Vec::new();
+        for (&i, &p) in waiting.iter().zip(&sweep) {
+            if p == NONE {
+                still.push(i);
+            } else {
+                pressure[i as usize] = p;
+            }
+        }
+        // Commit after the whole sweep (Jacobi): this sweep's values become sources next sweep.
+        for (&i, &p) in waiting.iter().zip(&sweep) {
+            if p != NONE {
+                status[i as usize].store(SET, Ordering::Relaxed);
+            }
+        }
+        waiting = still;
+        if waiting.len() == before {
+            break;
+        }
+    }
+    waiting.len()
+}
