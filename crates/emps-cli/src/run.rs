@@ -151,8 +151,7 @@ impl Outputs {
         "time,step,dt,kinetic_energy,potential_energy,max_speed,max_pressure,fluid_out,particles_out"
     }
 
-    fn record(&mut self, sim: &Simulation, snapshots: bool, walls: bool) -> Result<()> {
-        self.walls_in_snapshots = walls;
+    fn record(&mut self, sim: &Simulation, snapshots: bool) -> Result<()> {
         let d = sim.diagnostics();
         self.log.push((
             sim.step,
@@ -223,7 +222,11 @@ impl Outputs {
         }
         if snapshots {
             let name = format!("snapshots/particles_{:05}.vtu", self.next_snapshot);
-            write_snapshot(&self.dir.join(&name), &sim.particles, if walls { Selection::All } else { Selection::Moving })?;
+            write_snapshot(
+                &self.dir.join(&name),
+                &sim.particles,
+                if self.walls_in_snapshots { Selection::All } else { Selection::Moving },
+            )?;
             self.pvd.push((sim.step, sim.time(), name));
             self.next_snapshot += 1;
             self.write_pvd()?;
@@ -251,7 +254,7 @@ impl Outputs {
     /// The driver state of a checkpoint, keeping only the outputs on the schedule (every
     /// `every` steps): a run stopped between outputs wrote one extra at its end, which the
     /// uninterrupted run does not have.
-    fn restore(dir: &Path, v: &serde_json::Value, every: u64) -> Result<Outputs> {
+    fn restore(dir: &Path, v: &serde_json::Value, every: u64, walls_in_snapshots: bool) -> Result<Outputs> {
         let mut log: Vec<(u64, String)> = serde_json::from_value(v["log"].clone()).context("checkpoint: driver state")?;
         let mut pvd: Vec<(u64, f64, String)> = serde_json::from_value(v["pvd"].clone()).context("checkpoint: driver state")?;
         let mut bodies: Vec<(u64, String)> = serde_json::from_value(v["bodies"].clone()).unwrap_or_default();
@@ -259,7 +262,7 @@ impl Outputs {
         pvd.retain(|e| e.0 % every == 0);
         bodies.retain(|e| e.0 % every == 0);
         let next_snapshot = pvd.len() as u64;
-        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots: false })
+        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots })
     }
 }
 
@@ -343,10 +346,8 @@ pub fn run(a: RunArgs) -> Result<()> {
 
     // The instruments are checked against the scene as built at t = 0 (also when resuming:
     // sensors on bodies and gates are placed from there), before any step.
-    let instruments = {
-        let (particles, _, bodies, report) = case.build()?;
-        case.instruments(&particles, &report, &bodies)?
-    };
+    let built = case.build()?;
+    let instruments = case.instruments(&built.0, &built.3, &built.2)?;
     let (mut sim, mut outputs, initial_counts, overlap, initial_bodies) = if let Some(rdir) = &a.resume {
         let path = rdir.join("checkpoint.bin");
         let (h, particles, grid) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
@@ -362,18 +363,24 @@ pub fn run(a: RunArgs) -> Result<()> {
         sim.step = h.step;
         sim.removed = h.removed;
         let every = ((case.output_interval / h.params.dt).round() as u64).max(1);
-        let outputs = Outputs::restore(&dir, &h.extra, every)?;
+        let outputs = Outputs::restore(&dir, &h.extra, every, case.parsed.output.wall_pressure)?;
         let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
         let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
         let initial_bodies: Vec<(glam::DVec3, glam::DQuat)> = serde_json::from_value(h.extra["initial_bodies"].clone()).unwrap_or_default();
         eprintln!("resuming {} at t = {:.4} s (step {})", dir.display(), sim.time(), sim.step);
         (sim, outputs, initial, overlap, initial_bodies)
     } else {
-        let (particles, gates, bodies, report) = case.build()?;
+        let (particles, gates, bodies, report) = built;
         let mut sim = Simulation::new(case.params, particles, gates, bodies)?;
         sim.tank = case.spec.tank.map(|t| t.interior);
-        let outputs =
-            Outputs { dir: dir.clone(), log: Vec::new(), pvd: Vec::new(), next_snapshot: 0, bodies: Vec::new(), walls_in_snapshots: false };
+        let outputs = Outputs {
+            dir: dir.clone(),
+            log: Vec::new(),
+            pvd: Vec::new(),
+            next_snapshot: 0,
+            bodies: Vec::new(),
+            walls_in_snapshots: case.parsed.output.wall_pressure,
+        };
         let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
         (sim, outputs, report.counts, report.fluid_overlap_removed, initial_bodies)
     };
@@ -394,7 +401,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         if snapshots && !walls_in_snapshots {
             write_snapshot(&dir.join("snapshots/boundary.vtu"), &sim.particles, Selection::Static)?;
         }
-        outputs.record(&sim, snapshots, walls_in_snapshots)?;
+        outputs.record(&sim, snapshots)?;
     }
     let extra_state = |outputs: &Outputs| {
         let mut v = outputs.state();
@@ -418,7 +425,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         observer.observe(&sim)?;
         if sim.step % every == 0 || sim.step == end_step {
             observer.flush()?;
-            outputs.record(&sim, snapshots, walls_in_snapshots)?;
+            outputs.record(&sim, snapshots)?;
             last_good = Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone()));
         }
         if sim.step % checkpoint_every == 0 || sim.step == end_step {
@@ -457,6 +464,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         "bytes_per_particle": sim.bytes_per_particle(),
         "stage_seconds": timers,
         "final": d,
+        "wall_pressure_unreached": sim.unreached,
         "instruments": instrument_definitions.iter().map(|d| {
             let mut d = d.clone();
             d["file"] = json!(format!("instruments/{}.csv", d["name"].as_str().unwrap_or("")));

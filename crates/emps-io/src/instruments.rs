@@ -192,12 +192,11 @@ impl InstrumentObserver {
                 Measure::WallLoad { part, about } => {
                     let p = &sim.particles;
                     let member = |i: usize| part_holds(part, sim, i);
-                    let fresh = matches!(&self.members[k], Some((s, _)) if *s == sorts);
-                    if !fresh {
-                        let list = (0..p.len()).filter(|&i| member(i)).collect();
-                        self.members[k] = Some((sorts, list));
-                    }
-                    let list = &self.members[k].as_ref().map(|m| &m.1).cloned().unwrap_or_default();
+                    // The particles' indices change only when the grid is rebuilt.
+                    let list = match &mut self.members[k] {
+                        Some((s, list)) if *s == sorts => list,
+                        slot => &mut slot.insert((sorts, (0..p.len()).filter(|&i| member(i)).collect())).1,
+                    };
                     let load = wall_load(sim, list, member, *about);
                     self.values.extend(load.force.to_array());
                     self.values.extend(load.moment.to_array());

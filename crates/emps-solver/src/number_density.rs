@@ -9,9 +9,9 @@
 //!
 //! Under [`WallPressure::Density`] wall particles with no freely moving particle within reach are
 //! skipped (n = P = 0): their pressure would reach no one. Under [`WallPressure::Extrapolated`]
-//! only fluid and rigid particles are summed here, and each marks the wall, dummy and other
-//! bodies' particles within re as needing a pressure, which [`crate::wall_pressure`] then gives
-//! them.
+//! only fluid and rigid particles are summed here; each rigid particle marks the wall, dummy and
+//! other bodies' particles within re as needed by a body, and [`crate::wall_pressure`] then gives
+//! the walls, the marked particles and the bodies their pressures.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -26,8 +26,8 @@ use crate::viscosity::CHUNK;
 use crate::wall_pressure::NEEDED;
 
 neighbour_pass! {
-    /// Fills `n` and `pressure`; under `Extrapolated`, marks in `status` the particles that need
-    /// an extrapolated pressure (`status` all zero on entry).
+    /// Fills `n` and `pressure`; under `Extrapolated`, marks in `status` the particles a body
+    /// needs an extrapolated pressure of (`status` all zero on entry).
     pub(crate) fn number_density_and_pressure(
         grid: &CellGrid,
         pos: &[DVec3],
@@ -62,11 +62,11 @@ neighbour_pass! {
                     continue;
                 }
                 let mut sum = 0.0;
-                if extrapolated {
-                    let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
+                if extrapolated && kind[i] == Kind::Rigid {
+                    let own = group[i];
                     grid.for_each_pair(i, pos, re2, |&Pair { j, r, inv_r, .. }| {
                         sum += weights(r, inv_r, re, inv_re).0;
-                        if kind[j] != Kind::Fluid && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
+                        if kind[j] != Kind::Fluid && !(kind[j] == Kind::Rigid && group[j] == own) {
                             status[j].store(NEEDED, Ordering::Relaxed);
                         }
                     });

@@ -285,12 +285,6 @@ impl Simulation {
         });
     }
 
-    /// For each particle, whether its extrapolated wall pressure is set (false under the
-    /// study's wall pressure, and for walls no fluid reaches).
-    pub fn has_wall_pressure(&self, i: usize) -> bool {
-        self.status.get(i).is_some_and(|s| s.load(Ordering::Relaxed) == crate::wall_pressure::SET)
-    }
-
     /// The neighbour grid's state, for a checkpoint.
     pub fn grid_state(&self) -> GridState {
         GridState { cells: self.grid.cell.clone(), drift: self.drift }

@@ -13,9 +13,12 @@
 //! ```
 //!
 //! (the walls' own acceleration is left out: gates move at constant speed, and a body's
-//! acceleration is small against g except in the instants of an impact). Boundary particles that
-//! a fluid or another body's particle needs but that have no fluid within re (the wall under a
-//! block's footprint, the block's own particles touching it) take the same average over their
+//! acceleration is small against g except in the instants of an impact). This is done for the
+//! walls near moving particles, for every body particle, and for the dummies that another
+//! body's particle has within re; dummies elsewhere keep P = 0 (with two or more wall layers no
+//! fluid reaches them). Body particles, and the walls and dummies another body's particle has
+//! within re, that have no fluid within re (the wall under a block's footprint, the block's own
+//! particles touching it) take the same average over their
 //! neighbours that already have a pressure, sweep after sweep (each sweep reaches one re
 //! farther; Jacobi order, so the result does not depend on the order of the particles):
 //!
@@ -39,7 +42,7 @@ use crate::particles::Kind;
 
 /// Status of a particle in [`extrapolate`]: nobody needs its pressure.
 pub const NOT_NEEDED: u8 = 0;
-/// A fluid particle or another body's particle has it within re.
+/// Another body's particle has it within re.
 pub const NEEDED: u8 = 1;
 /// It has its extrapolated pressure.
 pub const SET: u8 = 2;
@@ -47,7 +50,7 @@ pub const SET: u8 = 2;
 /// Sweeps of the carrying-on stage: each reaches about one re farther from the fluid.
 pub const SWEEPS: usize = 12;
 
-/// Largest f64 below which a particle counts as "no source found".
+/// Marks "no source within re" in the results of the two passes.
 const NONE: f64 = f64::NEG_INFINITY;
 
 neighbour_pass! {
@@ -117,8 +120,9 @@ neighbour_pass! {
     }
 }
 
-/// Gives every rigid particle and every wall or dummy particle marked [`NEEDED`] in `status` its
-/// extrapolated pressure (and number density), after the fluid's pressures are known. Particles
+/// Gives every rigid particle, every wall near moving particles and every wall or dummy marked
+/// [`NEEDED`] in `status` its extrapolated pressure (and number density), after the fluid's
+/// pressures are known. Particles
 /// that no sweep reaches keep P = 0. Returns how many were left so.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn extrapolate(
@@ -135,7 +139,13 @@ pub(crate) fn extrapolate(
     let list: Vec<u32> = (0..kind.len() as u32)
         .into_par_iter()
         .filter(|&i| {
-            kind[i as usize] != Kind::Fluid && (kind[i as usize] == Kind::Rigid || status[i as usize].load(Ordering::Relaxed) == NEEDED)
+            let i = i as usize;
+            match kind[i] {
+                Kind::Fluid => false,
+                Kind::Rigid => true,
+                Kind::Wall => grid.near_busy(i) || status[i].load(Ordering::Relaxed) == NEEDED,
+                Kind::Dummy => status[i].load(Ordering::Relaxed) == NEEDED,
+            }
         })
         .collect();
     if list.is_empty() {
@@ -149,7 +159,10 @@ pub(crate) fn extrapolate(
         n[i] = ni;
         if p == NONE {
             pressure[i] = 0.0;
-            waiting.push(i as u32);
+            // Carried on only where a body needs it (walls no fluid reaches matter to nobody else).
+            if kind[i] == Kind::Rigid || status[i].load(Ordering::Relaxed) == NEEDED {
+                waiting.push(i as u32);
+            }
         } else {
             pressure[i] = p;
             status[i].store(SET, Ordering::Relaxed);

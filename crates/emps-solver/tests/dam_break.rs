@@ -124,8 +124,9 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
 }
 
 /// A narrow 3D dam break (column 0.05 m x 0.1 m, four particles thick) at rest, for the
-/// bitwise tests.
-fn small_dam_break() -> (Parameters, Particles, Vec<Gate>, Vec<RigidBody>) {
+/// bitwise tests; with `body`, a block (density 1500) on the floor at the foot of the column, so the
+/// rigid-body paths (extrapolated pressures, corrective gradient, contact) are covered too.
+fn small_dam_break(body: bool) -> (Parameters, Particles, Vec<Gate>, Vec<RigidBody>) {
     let a = 0.05;
     let l0 = a / 10.0;
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(3.0 * a, 4.0 * l0, 2.2 * a) };
@@ -136,7 +137,20 @@ fn small_dam_break() -> (Parameters, Particles, Vec<Gate>, Vec<RigidBody>) {
         fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(a, 4.0 * l0, 2.0 * a) }],
         gates: vec![],
         solids: vec![],
-        bodies: vec![],
+        bodies: if body {
+            let cells = (0..3).flat_map(|k| (1..3).flat_map(move |j| (3..6).map(move |i| [i, j, k]))).collect();
+            vec![BodySpec {
+                name: "block".into(),
+                cells,
+                density: 1500.0,
+                mass_properties: None,
+                friction: 0.6,
+                velocity: DVec3::ZERO,
+                angular_velocity: DVec3::ZERO,
+            }]
+        } else {
+            vec![]
+        },
     };
     let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
     let margin = DVec3::splat(6.0 * l0);
@@ -153,8 +167,14 @@ fn same_bits(a: &Particles, b: &Particles) -> bool {
 /// elsewhere both runs use SSE2 and the test says so).
 #[test]
 fn wide_and_narrow_filters_give_the_same_bits() {
+    for body in [false, true] {
+        wide_and_narrow_agree(body);
+    }
+}
+
+fn wide_and_narrow_agree(body: bool) {
     let run = |wide: bool| {
-        let (params, particles, gates, bodies) = small_dam_break();
+        let (params, particles, gates, bodies) = small_dam_break(body);
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
         sim.set_wide_filter(wide);
         let used = sim.wide_filter();
@@ -180,21 +200,27 @@ fn wide_and_narrow_filters_give_the_same_bits() {
 /// and one restarted without it (grid rebuilt at the restart) does not.
 #[test]
 fn a_restart_with_the_grid_state_continues_bitwise() {
-    let (params, particles, gates, bodies) = small_dam_break();
-    let mut whole = Simulation::new(params, particles, gates.clone(), bodies.clone()).unwrap();
+    for body in [false, true] {
+        restart_continues_bitwise(body);
+    }
+}
+
+fn restart_continues_bitwise(body: bool) {
+    let (params, particles, gates, bodies) = small_dam_break(body);
+    let mut whole = Simulation::new(params, particles, gates.clone(), bodies).unwrap();
     // Restart late in the life of a grid (particles have crossed cells since it was built) but
     // not just before a rebuild (which would make both restarts the same).
     let skin = whole.params.skin * whole.params.spacing;
     while whole.step < 300 || !(whole.grid_state().drift > 0.5 * skin && whole.grid_state().drift < 0.8 * skin) {
         whole.advance().unwrap();
     }
-    let saved = (whole.particles.clone(), whole.grid_state(), whole.step);
+    let saved = (whole.particles.clone(), whole.grid_state(), whole.step, whole.bodies.clone());
     assert!(saved.1.drift > 0.0, "the restart must fall between two grid rebuilds");
     for _ in 0..300 {
         whole.advance().unwrap();
     }
     let restart = |grid| {
-        let mut sim = Simulation::resume(params, saved.0.clone(), gates.clone(), bodies.clone(), grid).unwrap();
+        let mut sim = Simulation::resume(params, saved.0.clone(), gates.clone(), saved.3.clone(), grid).unwrap();
         sim.step = saved.2;
         for _ in 0..300 {
             sim.advance().unwrap();
@@ -203,4 +229,26 @@ fn a_restart_with_the_grid_state_continues_bitwise() {
     };
     assert!(same_bits(&restart(Some(saved.1.clone())), &whole.particles));
     assert!(!same_bits(&restart(None), &whole.particles), "the test cannot tell a restored grid from a rebuilt one");
+}
+
+/// One and two worker threads give bitwise the same run, with a rigid body in the water (the
+/// extrapolated pressures, the corrective gradient and the contacts included).
+#[test]
+fn one_and_two_threads_give_the_same_bits_with_a_body() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let (params, particles, gates, bodies) = small_dam_break(true);
+            let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+            for _ in 0..150 {
+                sim.advance().unwrap();
+            }
+            (sim.particles, sim.bodies)
+        })
+    };
+    let (one, b1) = run(1);
+    let (two, b2) = run(2);
+    assert!(same_bits(&one, &two));
+    assert_eq!(b1, b2);
+    assert!(b2[0].fluid_force.length() > 0.0);
 }

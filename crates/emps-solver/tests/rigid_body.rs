@@ -111,6 +111,29 @@ fn momentum_lost_by_the_body_is_gained_by_the_fluid() {
     assert!(((f1 + b1) - (f0 + b0)).length() < 1e-9 * b0.length(), "momentum {} -> {}", f0 + b0, f1 + b1);
 }
 
+/// Water `depth` deep over the whole floor of a tank with 2 wall and 2 dummy layers at l0 = 1 cm,
+/// with `bodies` (the water they overlap removed), the bodies touching the tank's faces as planes.
+fn pool(interior: Box3, depth: f64, bodies: Vec<BodySpec>, wall_pressure: WallPressure) -> (Simulation, SceneReport) {
+    let l0 = 0.01;
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        fluids: vec![Box3 { min: interior.min, max: DVec3::new(interior.max.x, interior.max.y, depth) }],
+        gates: vec![],
+        solids: vec![],
+        bodies,
+    };
+    let (particles, gates, bodies, report) = build_scene(&spec).unwrap();
+    let u_max = (2.0 * 9.81 * depth).sqrt();
+    let margin = DVec3::splat(6.0 * l0);
+    let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
+    params.wall_pressure = wall_pressure;
+    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+    sim.tank = Some(interior);
+    (sim, report)
+}
+
 #[test]
 fn a_light_box_floats_at_half_its_height_and_a_heavy_one_rests_on_the_floor() {
     let l0 = 0.01;
@@ -120,22 +143,8 @@ fn a_light_box_floats_at_half_its_height_and_a_heavy_one_rests_on_the_floor() {
     // heavy box 4 x 4 x 4, density 2300, released in mid-water.
     let light = body("light", block([3, 7, 13], [6, 6, 4]), 500.0);
     let heavy = body("heavy", block([20, 8, 5], [4, 4, 4]), 2300.0);
-    let spec = SceneSpec {
-        spacing: l0,
-        origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
-        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.3, 0.2, depth) }],
-        gates: vec![],
-        solids: vec![],
-        bodies: vec![light, heavy],
-    };
-    let (particles, gates, bodies, report) = build_scene(&spec).unwrap();
+    let (mut sim, report) = pool(interior, depth, vec![light, heavy], WallPressure::Extrapolated);
     assert_eq!(report.fluid_overlap_removed, 6 * 6 * 2 + 4 * 4 * 4);
-    let u_max = (2.0 * 9.81 * depth).sqrt();
-    let margin = DVec3::splat(6.0 * l0);
-    let params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
-    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
-    sim.tank = Some(interior);
     let steps = (1.5 / sim.params.dt).round() as u64;
     let mut drafts = Vec::new();
     for s in 0..steps {
@@ -219,25 +228,11 @@ fn a_box_on_an_incline_sticks_below_the_friction_angle_and_slides_above_it() {
 /// pressure it feels almost none, since the lattice under it is barely compressed.
 #[test]
 fn a_box_resting_on_the_floor_feels_its_buoyancy() {
-    let l0 = 0.01;
+    let l0: f64 = 0.01;
     let depth = 0.15;
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.16, 0.16, 0.2) };
     let run = |mode: WallPressure| {
-        let spec = SceneSpec {
-            spacing: l0,
-            origin: DVec3::ZERO,
-            tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
-            fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.16, 0.16, depth) }],
-            gates: vec![],
-            solids: vec![],
-            bodies: vec![body("box", block([6, 6, 0], [4, 4, 4]), 2300.0)],
-        };
-        let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
-        let margin = DVec3::splat(6.0 * l0);
-        let mut params = Parameters::new(l0, (2.0 * 9.81 * depth).sqrt(), interior.min - margin, interior.max + margin);
-        params.wall_pressure = mode;
-        let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
-        sim.tank = Some(interior);
+        let (mut sim, _) = pool(interior, depth, vec![body("box", block([6, 6, 0], [4, 4, 4]), 2300.0)], mode);
         let steps = (0.8 / sim.params.dt).round() as usize;
         let (mut fz, mut torque, mut n) = (0.0, DVec3::ZERO, 0);
         for s in 0..steps {
