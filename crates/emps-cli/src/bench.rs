@@ -21,6 +21,44 @@ pub struct BenchArgs {
     /// Print the result as JSON.
     #[arg(long)]
     json: bool,
+    /// Also sample this many point instruments every step (30 % gauges, 40 % pressure sensors on
+    /// the floor and the wall behind the column, 30 % probes), writing their files to a temporary
+    /// folder, and time them apart from the step.
+    #[arg(long, default_value_t = 0)]
+    instruments: usize,
+    /// Also sample this many loads on the tank's faces every step (floor, x_min, x_max, y_min,
+    /// y_max in turn), timed with the instruments.
+    #[arg(long, default_value_t = 0)]
+    loads: usize,
+}
+
+/// `count` point instruments spread over the benchmark's water and `loads` loads (see
+/// `BenchArgs::instruments`).
+fn bench_instruments(count: usize, loads: usize, l0: f64) -> Vec<emps_io::instruments::Instrument> {
+    use emps_io::instruments::{Face, Instrument, Measure, Mount, Part};
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.5, 0.3, 0.22) };
+    let re = 2.1 * l0;
+    let faces = [Face::Floor, Face::XMin, Face::XMax, Face::YMin, Face::YMax];
+    let faces = (0..loads).map(|k| Instrument {
+        name: format!("load{k}"),
+        measure: Measure::WallLoad { part: Part::Face(faces[k % 5], interior), about: DVec3::ZERO },
+        every: 1,
+    });
+    (0..count)
+        .map(|k| {
+            // A point over the column's footprint, spread by a low-discrepancy sequence.
+            let (u, v) = ((k as f64 * 0.618034) % 1.0, (k as f64 * 0.754878) % 1.0);
+            let (x, y) = (0.005 + 0.09 * u, 0.005 + 0.29 * v);
+            let measure = match k % 10 {
+                0..=2 => Measure::Gauge { x, y, radius: 1.5 * l0, floor: 0.0 },
+                3..=4 => Measure::Sensor { mount: Mount::Fixed(DVec3::new(x, y, 0.0)), radius: re },
+                5..=6 => Measure::Sensor { mount: Mount::Fixed(DVec3::new(0.0, y, 0.2 * u)), radius: re },
+                _ => Measure::Probe { position: DVec3::new(x, y, 0.1), radius: re },
+            };
+            Instrument { name: format!("i{k}"), measure, every: 1 }
+        })
+        .chain(faces)
+        .collect()
 }
 
 /// The benchmark case: a water column 0.1 m long (x), 0.3 m across (y), 0.2 m high, at one end of
@@ -54,11 +92,22 @@ pub fn run(a: BenchArgs) -> Result<()> {
     sim.timers = Default::default();
     (sim.sorts, sim.extra_sorts) = (0, 0);
     let n = sim.particles.len();
+    let folder = std::env::temp_dir().join(format!("emps-bench-{}", std::process::id()));
+    let mut observer = emps_io::instruments::InstrumentObserver::new(&folder, bench_instruments(a.instruments, a.loads, a.spacing), None)?;
+    let mut observing = std::time::Duration::ZERO;
     let t = Instant::now();
     for _ in 0..a.steps {
         sim.advance()?;
+        if !observer.is_empty() {
+            let o = Instant::now();
+            observer.observe(&sim)?;
+            observing += o.elapsed();
+        }
     }
-    let wall = t.elapsed().as_secs_f64();
+    observer.flush()?;
+    let wall = t.elapsed().as_secs_f64() - observing.as_secs_f64();
+    let observing = observing.as_secs_f64() * 1e3 / a.steps as f64;
+    let _ = std::fs::remove_dir_all(&folder);
     let rate = (n as f64 * a.steps as f64) / wall;
     let counts = sim.particles.counts();
     let stages: Vec<(String, f64)> =
@@ -71,6 +120,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "grid_rebuilds_at_step_start": sim.sorts,
             "grid_rebuilds_within_steps": sim.extra_sorts,
             "wide_filter": sim.wide_filter(),
+            "instruments": a.instruments,
+            "loads": a.loads,
+            "instruments_ms_per_step": observing,
         });
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
@@ -91,6 +143,15 @@ pub fn run(a: BenchArgs) -> Result<()> {
         );
         let per: Vec<String> = stages.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
         println!("ms per step: {} (grid rebuilds: {} at step start, {} within steps)", per.join(", "), sim.sorts, sim.extra_sorts);
+        if a.instruments + a.loads > 0 {
+            let step = wall * 1e3 / a.steps as f64;
+            println!(
+                "{} point instruments and {} loads sampled every step: {observing:.3} ms per step, {:.2} % of the step's {step:.2} ms",
+                a.instruments,
+                a.loads,
+                100.0 * observing / step
+            );
+        }
     }
     Ok(())
 }

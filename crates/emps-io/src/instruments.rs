@@ -134,8 +134,10 @@ pub struct Instrument {
 /// Samples and writes the instruments.
 pub struct InstrumentObserver {
     instruments: Vec<(Instrument, SeriesFile)>,
-    /// Per instrument, the particle indices of its wall part, and the sort count they hold for.
-    members: Vec<Option<(u64, Vec<usize>)>>,
+    /// Per instrument, the bounding box of its wall part, and the grid rebuild count it holds for.
+    /// A gate's box is kept with the gate's displacement when it was found, and shifted by how
+    /// far the gate has moved since.
+    members: Vec<Option<(u64, DVec3, DVec3, DVec3)>>,
     values: Vec<f64>,
 }
 
@@ -192,12 +194,23 @@ impl InstrumentObserver {
                 Measure::WallLoad { part, about } => {
                     let p = &sim.particles;
                     let member = |i: usize| part_holds(part, sim, i);
-                    // The particles' indices change only when the grid is rebuilt.
-                    let list = match &mut self.members[k] {
-                        Some((s, list)) if *s == sorts => list,
-                        slot => &mut slot.insert((sorts, (0..p.len()).filter(|&i| member(i)).collect())).1,
+                    // The part's particles are re-indexed only when the grid is rebuilt (their
+                    // box is found again then) and move only with a gate.
+                    let shift = |sim: &Simulation| match part {
+                        Part::Gate(g) => sim.gates[*g].displacement(sim.step, sim.params.dt),
+                        _ => DVec3::ZERO,
                     };
-                    let load = wall_load(sim, list, member, *about);
+                    let (lo, hi) = match self.members[k] {
+                        Some((s, lo, hi, at)) if s == sorts => (lo + shift(sim) - at, hi + shift(sim) - at),
+                        _ => {
+                            let (lo, hi) = (0..p.len())
+                                .filter(|&i| member(i))
+                                .fold((DVec3::INFINITY, DVec3::NEG_INFINITY), |(a, b), i| (a.min(p.pos[i]), b.max(p.pos[i])));
+                            self.members[k] = Some((sorts, lo, hi, shift(sim)));
+                            (lo, hi)
+                        }
+                    };
+                    let load = wall_load(sim, lo, hi, member, *about);
                     self.values.extend(load.force.to_array());
                     self.values.extend(load.moment.to_array());
                 }

@@ -133,29 +133,21 @@ pub struct Load {
 }
 
 /// The fluid's pressure force on the wall and dummy particles for which `member(i)` holds, and
-/// its moment about `about` (see the module docs). `candidates` lists (in any order) the set's
-/// particles, or a superset of them.
-pub fn wall_load(sim: &Simulation, candidates: &[usize], member: impl Fn(usize) -> bool + Sync, about: DVec3) -> Load {
+/// its moment about `about` (see the module docs). `[lo, hi]` bounds the members' positions.
+pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) -> bool + Sync, about: DVec3) -> Load {
     use rayon::prelude::*;
     let p = &sim.particles;
     let re = sim.params.re();
     let l0 = sim.params.spacing;
-    // The fluid particles within re of a member, each once, in index order.
-    let mut fluid: Vec<usize> = candidates
-        .par_iter()
-        .filter(|&&j| member(j) && !p.kind[j].moves_freely())
-        .flat_map_iter(|&j| {
-            let mut near = Vec::new();
-            sim.for_each_near_point(p.pos[j], re, |f| {
-                if p.kind[f] == Kind::Fluid {
-                    near.push(f);
-                }
-            });
-            near
-        })
-        .collect();
-    fluid.par_sort_unstable();
-    fluid.dedup();
+    // The fluid particles that may lie within re of a member, in index order.
+    let margin = DVec3::splat(re + if sim.drift().is_finite() { sim.drift() } else { 0.0 });
+    let mut fluid: Vec<usize> = Vec::new();
+    sim.grid().for_each_in_box(lo - margin, hi + margin, |f| {
+        if p.kind[f] == Kind::Fluid {
+            fluid.push(f);
+        }
+    });
+    fluid.sort_unstable();
     let n0_grad = sim.reference.n0_grad;
     let parts: Vec<Load> = fluid
         .par_chunks(64)

@@ -285,6 +285,16 @@ impl Simulation {
         });
     }
 
+    /// The neighbour grid (its cells hold the particles as binned at the last rebuild).
+    pub fn grid(&self) -> &CellGrid {
+        &self.grid
+    }
+
+    /// Bound on how far any particle has moved since the grid was last built (m).
+    pub fn drift(&self) -> f64 {
+        self.drift
+    }
+
     /// The neighbour grid's state, for a checkpoint.
     pub fn grid_state(&self) -> GridState {
         GridState { cells: self.grid.cell.clone(), drift: self.drift }
