@@ -92,6 +92,9 @@ pub struct SensorSection {
     /// Face diameter (m; default l0).
     pub diameter: Option<f64>,
     pub interval: Option<f64>,
+    /// Seconds over which a trailing mean of the pressure is also written (sampled every step;
+    /// default none).
+    pub average: Option<f64>,
     /// Carried by this body (its name) ...
     pub body: Option<String>,
     /// ... or by this gate (index from 0).
@@ -774,9 +777,16 @@ impl Case {
                 }
             };
             let radius = re.max(0.5 * diameter + l0);
-            definitions.push(json!({ "name": name, "kind": "pressure_sensor", "position": s.position, "diameter": diameter, "on": on, "reach": radius, "every_steps": every,
+            let window = match s.average {
+                None => 0,
+                Some(v) if v.is_finite() && v > 0.0 => ((v / dt).round() as usize).max(1),
+                Some(v) => {
+                    return Err(self.error_at("pressure_sensor", i, "average", format!("must be a positive number of seconds, got {v}")))
+                }
+            };
+            definitions.push(json!({ "name": name, "kind": "pressure_sensor", "position": s.position, "diameter": diameter, "on": on, "reach": radius, "every_steps": every, "average_steps": window,
                 "estimator": "Wendland-weighted mean of fluid pressures within the reach, each carried to the sensor with rho0 g dz" }));
-            list.push(Instrument { name, measure: Measure::Sensor { mount, radius }, every });
+            list.push(Instrument { name, measure: Measure::Sensor { mount, radius, window }, every });
         }
         for (i, s) in c.probe.iter().enumerate() {
             let name = name_of("probe", i, &s.name, format!("probe_{i}"))?;

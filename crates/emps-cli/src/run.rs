@@ -348,6 +348,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     // sensors on bodies and gates are placed from there), before any step.
     let built = case.build()?;
     let instruments = case.instruments(&built.0, &built.3, &built.2)?;
+    let mut observer_state = serde_json::Value::Null;
     let (mut sim, mut outputs, initial_counts, overlap, initial_bodies) = if let Some(rdir) = &a.resume {
         let path = rdir.join("checkpoint.bin");
         let (h, particles, grid) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
@@ -366,6 +367,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         let outputs = Outputs::restore(&dir, &h.extra, every, case.parsed.output.wall_pressure)?;
         let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
         let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
+        observer_state = h.extra["instruments"].clone();
         let initial_bodies: Vec<(glam::DVec3, glam::DQuat)> = serde_json::from_value(h.extra["initial_bodies"].clone()).unwrap_or_default();
         eprintln!("resuming {} at t = {:.4} s (step {})", dir.display(), sim.time(), sim.step);
         (sim, outputs, initial, overlap, initial_bodies)
@@ -396,6 +398,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let instrument_definitions = instruments.definitions.clone();
     let mut observer = InstrumentObserver::new(&dir, instruments.list, a.resume.as_ref().map(|_| (sim.step, dt)))
         .context("cannot open the instruments' files")?;
+    observer.restore(&observer_state);
     if sim.step == 0 {
         observer.observe(&sim)?;
         if snapshots && !walls_in_snapshots {
@@ -403,8 +406,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         }
         outputs.record(&sim, snapshots)?;
     }
-    let extra_state = |outputs: &Outputs| {
+    let extra_state = |outputs: &Outputs, observer: &InstrumentObserver| {
         let mut v = outputs.state();
+        v["instruments"] = observer.state();
         v["initial_counts"] = json!(initial_counts);
         v["fluid_overlap_removed"] = json!(overlap);
         v["initial_bodies"] = json!(initial_bodies);
@@ -413,8 +417,9 @@ pub fn run(a: RunArgs) -> Result<()> {
     let first = sim.step;
     let started = Instant::now();
     let mut progress = Progress::new(a.quiet, end_step, first);
-    let mut last_good: Option<(u64, Particles, [u64; 4], Vec<RigidBody>)> =
-        Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone()));
+    // With the instruments' state of that step, so a resume from it averages as the run did.
+    let mut last_good: Option<(u64, Particles, [u64; 4], Vec<RigidBody>, serde_json::Value)> =
+        Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone(), observer.state()));
     let mut failure = None;
     while sim.step < end_step {
         if let Err(e) = sim.advance() {
@@ -426,11 +431,11 @@ pub fn run(a: RunArgs) -> Result<()> {
         if sim.step % every == 0 || sim.step == end_step {
             observer.flush()?;
             outputs.record(&sim, snapshots)?;
-            last_good = Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone()));
+            last_good = Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone(), observer.state()));
         }
         if sim.step % checkpoint_every == 0 || sim.step == end_step {
             let mut h = header(&sim, &outputs);
-            h.extra = extra_state(&outputs);
+            h.extra = extra_state(&outputs, &observer);
             observer.flush()?;
             write_checkpoint(&dir.join("checkpoint.bin"), &h, &sim.particles, Some(&sim.grid_state()))?;
         }
@@ -491,14 +496,15 @@ pub fn run(a: RunArgs) -> Result<()> {
     });
     if let Some(e) = &failure {
         summary["error"] = json!(e.to_string());
-        if let Some((step, particles, removed, bodies)) = &last_good {
+        if let Some((step, particles, removed, bodies, instruments)) = &last_good {
             write_snapshot(&dir.join("snapshots/last_good.vtu"), particles, Selection::All)?;
             let mut h = header(&sim, &outputs);
             h.step = *step;
             h.removed = *removed;
             h.particles = particles.len();
             h.bodies = bodies.clone();
-            h.extra = extra_state(&outputs);
+            h.extra = extra_state(&outputs, &observer);
+            h.extra["instruments"] = instruments.clone();
             write_checkpoint(&dir.join("checkpoint_last_good.bin"), &h, particles, None)?;
             summary["last_good_step"] = json!(step);
         }

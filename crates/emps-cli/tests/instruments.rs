@@ -58,6 +58,10 @@ diameter = 0.008
 name = "side"
 position = [0.1, 0.05, 0.04]
 interval = 0.002
+average = 0.005
+[[pressure_sensor]]
+name = "side_every_step"
+position = [0.1, 0.05, 0.04]
 [[probe]]
 name = "middle"
 position = [0.05, 0.05, 0.07]
@@ -100,8 +104,29 @@ fn instruments_read_still_water() {
     let dt = summary["dt"].as_f64().unwrap();
     let every = (0.002 / dt).round() as usize;
     assert_eq!(rows("side"), steps / every + 1);
-    assert_eq!(summary["instruments"].as_array().unwrap().len(), 6);
-    assert_eq!(summary["instruments"][1]["file"], "instruments/floor.csv");
+    // The side sensor's trailing 5 ms mean is the mean of the same sensor's readings at the last
+    // round(0.005 / dt) steps (read from a twin sampled every step).
+    let table = |n: &str| -> Vec<Vec<f64>> {
+        let text = std::fs::read_to_string(ins.join(format!("{n}.csv"))).unwrap();
+        text.lines().skip(1).map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap()).collect()).collect()
+    };
+    let side_header = std::fs::read_to_string(ins.join("side.csv")).unwrap();
+    assert!(side_header.starts_with("time [s],pressure [Pa],x [m],y [m],z [m],pressure_mean [Pa]\n"));
+    let (side, twin) = (table("side"), table("side_every_step"));
+    let window = (0.005 / dt).round() as usize;
+    for (r, row) in side.iter().enumerate() {
+        let step = r * every;
+        assert_eq!(row[1], twin[step][1], "row {r}");
+        let from = (step + 1).saturating_sub(window);
+        let mean = twin[from..=step].iter().map(|t| t[1]).sum::<f64>() / (step + 1 - from) as f64;
+        assert!((row[5] - mean).abs() <= 1e-9 * mean.abs().max(1.0), "row {r}: {} against {mean}", row[5]);
+    }
+    let late: Vec<&Vec<f64>> = side.iter().filter(|row| row[0] >= 0.4).collect();
+    let sd = |k: usize| {
+        let m = late.iter().map(|r| r[k]).sum::<f64>() / late.len() as f64;
+        (late.iter().map(|r| (r[k] - m).powi(2)).sum::<f64>() / late.len() as f64).sqrt()
+    };
+    eprintln!("side sensor in still water: standard deviation {:.1} Pa raw, {:.1} Pa as a 5 ms mean", sd(1), sd(5));
 
     let (rho_g, width) = (1000.0 * 9.81, 0.1);
     let level = means(&ins.join("level.csv"), 0.4)[0];
@@ -144,7 +169,7 @@ fn a_resumed_run_continues_the_instruments_byte_for_byte() {
     let part = dir.path().join("part");
     ok(emps(&["run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.13"]));
     ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
-    for name in ["level", "floor", "side", "middle", "floor_load", "wall_load"] {
+    for name in ["level", "floor", "side", "side_every_step", "middle", "floor_load", "wall_load"] {
         let a = std::fs::read(whole.join(format!("instruments/{name}.csv"))).unwrap();
         let b = std::fs::read(part.join(format!("instruments/{name}.csv"))).unwrap();
         assert!(a == b, "{name}.csv differs after the resume");

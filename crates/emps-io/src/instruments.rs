@@ -85,8 +85,9 @@ pub enum Part {
 pub enum Measure {
     /// Water level at (x, y): columns level (surface above the tank floor) and depth (over the bed).
     Gauge { x: f64, y: f64, radius: f64, floor: f64 },
-    /// Pressure at a point on a surface, averaged over a reach (see `point_value`).
-    Sensor { mount: Mount, radius: f64 },
+    /// Pressure at a point on a surface, averaged over a reach (see `point_value`); with
+    /// `window` > 0 also the mean of its values at the last `window` steps (sampled every step).
+    Sensor { mount: Mount, radius: f64, window: usize },
     /// Pressure and velocity at a point in the water.
     Probe { position: DVec3, radius: f64 },
     /// Force and moment of the fluid on walls, about a point.
@@ -100,7 +101,8 @@ impl Measure {
     pub fn columns(&self) -> Vec<&'static str> {
         match self {
             Measure::Gauge { .. } => vec!["level [m]", "depth [m]"],
-            Measure::Sensor { .. } => vec!["pressure [Pa]", "x [m]", "y [m]", "z [m]"],
+            Measure::Sensor { window: 0, .. } => vec!["pressure [Pa]", "x [m]", "y [m]", "z [m]"],
+            Measure::Sensor { .. } => vec!["pressure [Pa]", "x [m]", "y [m]", "z [m]", "pressure_mean [Pa]"],
             Measure::Probe { .. } => vec!["pressure [Pa]", "vx [m/s]", "vy [m/s]", "vz [m/s]", "wet"],
             Measure::WallLoad { .. } => vec!["fx [N]", "fy [N]", "fz [N]", "mx [N m]", "my [N m]", "mz [N m]"],
             Measure::BodyLoad { .. } => vec![
@@ -139,6 +141,8 @@ pub struct InstrumentObserver {
     /// far the gate has moved since.
     members: Vec<Option<(u64, DVec3, DVec3, DVec3)>>,
     values: Vec<f64>,
+    /// Per averaging sensor, its values at the last `window` steps.
+    history: Vec<std::collections::VecDeque<f64>>,
 }
 
 impl InstrumentObserver {
@@ -161,7 +165,28 @@ impl InstrumentObserver {
             out.push((ins, file));
         }
         let n = out.len();
-        Ok(InstrumentObserver { instruments: out, members: vec![None; n], values: Vec::new() })
+        Ok(InstrumentObserver { instruments: out, members: vec![None; n], values: Vec::new(), history: vec![Default::default(); n] })
+    }
+
+    /// What a checkpoint must keep for the run to go on as it would have: the last values of
+    /// the averaging sensors (by name).
+    pub fn state(&self) -> serde_json::Value {
+        let mut m = serde_json::Map::new();
+        for ((ins, _), h) in self.instruments.iter().zip(&self.history) {
+            if !h.is_empty() {
+                m.insert(ins.name.clone(), serde_json::json!(h));
+            }
+        }
+        serde_json::Value::Object(m)
+    }
+
+    /// Takes back [`state`](Self::state) from a checkpoint.
+    pub fn restore(&mut self, state: &serde_json::Value) {
+        for ((ins, _), h) in self.instruments.iter().zip(&mut self.history) {
+            if let Ok(v) = serde_json::from_value::<std::collections::VecDeque<f64>>(state[&ins.name].clone()) {
+                *h = v;
+            }
+        }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -172,6 +197,15 @@ impl InstrumentObserver {
     pub fn observe(&mut self, sim: &Simulation) -> Result<(), IoError> {
         let sorts = sim.sorts + sim.extra_sorts;
         for (k, (ins, file)) in self.instruments.iter_mut().enumerate() {
+            if let Measure::Sensor { mount, radius, window } = &ins.measure {
+                if *window > 0 {
+                    let h = &mut self.history[k];
+                    h.push_back(point_value(sim, mount.position(sim), *radius).pressure);
+                    while h.len() > *window {
+                        h.pop_front();
+                    }
+                }
+            }
             if sim.step % ins.every != 0 {
                 continue;
             }
@@ -181,10 +215,14 @@ impl InstrumentObserver {
                     let l = water_level(sim, *x, *y, *radius, *floor);
                     self.values.extend([l.surface - floor, l.depth()]);
                 }
-                Measure::Sensor { mount, radius } => {
+                Measure::Sensor { mount, radius, window } => {
                     let x = mount.position(sim);
                     let v = point_value(sim, x, *radius);
                     self.values.extend([v.pressure, x.x, x.y, x.z]);
+                    if *window > 0 {
+                        let h = &self.history[k];
+                        self.values.push(h.iter().sum::<f64>() / h.len() as f64);
+                    }
                 }
                 Measure::Probe { position, radius } => {
                     let v = point_value(sim, *position, *radius);
