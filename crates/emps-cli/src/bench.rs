@@ -51,8 +51,8 @@ fn bench_instruments(count: usize, loads: usize, l0: f64) -> Vec<emps_io::instru
             let (x, y) = (0.005 + 0.09 * u, 0.005 + 0.29 * v);
             let measure = match k % 10 {
                 0..=2 => Measure::Gauge { x, y, radius: 1.5 * l0, floor: 0.0 },
-                3..=4 => Measure::Sensor { mount: Mount::Fixed(DVec3::new(x, y, 0.0)), radius: re, window: 0 },
-                5..=6 => Measure::Sensor { mount: Mount::Fixed(DVec3::new(0.0, y, 0.2 * u)), radius: re, window: 0 },
+                3..=4 => Measure::Sensor { mount: Mount::Fixed(DVec3::new(x, y, 0.0)), radius: re, footprint: None, window: 0 },
+                5..=6 => Measure::Sensor { mount: Mount::Fixed(DVec3::new(0.0, y, 0.2 * u)), radius: re, footprint: None, window: 0 },
                 _ => Measure::Probe { position: DVec3::new(x, y, 0.1), radius: re },
             };
             Instrument { name: format!("i{k}"), measure, every: 1 }

@@ -95,6 +95,9 @@ pub struct SensorSection {
     /// Seconds over which a trailing mean of the pressure is also written (sampled every step;
     /// default none).
     pub average: Option<f64>,
+    /// "load" (on a tank face, the default there: the fluid's load on the face around the sensor
+    /// per area) or "fluid" (the fluid's pressure near the sensor; the only one elsewhere).
+    pub estimator: Option<String>,
     /// Carried by this body (its name) ...
     pub body: Option<String>,
     /// ... or by this gate (index from 0).
@@ -651,7 +654,7 @@ impl Case {
 
     /// Validates the instruments against the scene built from this case (before any step).
     pub fn instruments(&self, particles: &Particles, report: &SceneReport, bodies: &[RigidBody]) -> Result<Instruments, CaseError> {
-        use emps_io::instruments::{Face, Instrument, Measure, Mount, Part};
+        use emps_io::instruments::{Face, Footprint, Instrument, Measure, Mount, Part};
         use emps_solver::Kind;
         use serde_json::json;
         let c = &self.parsed;
@@ -777,6 +780,33 @@ impl Case {
                 }
             };
             let radius = re.max(0.5 * diameter + l0);
+            let face = if let Mount::Fixed(_) = mount {
+                Face::ALL
+                    .iter()
+                    .map(|&(f, _)| (f, (x - f.plane_point(&interior)).dot(f.outward()).abs()))
+                    .filter(|&(_, d)| d <= 0.5 * l0)
+                    .min_by(|a, b| a.1.total_cmp(&b.1))
+                    .map(|(f, _)| f)
+            } else {
+                None
+            };
+            let footprint = match s.estimator.as_deref() {
+                None | Some("load") => {
+                    face.and_then(|f| Footprint::on_face(particles, f, interior, x, (0.5 * diameter).max(0.75 * l0), l0))
+                }
+                Some("fluid") => None,
+                Some(other) => {
+                    return Err(self.error_at("pressure_sensor", i, "estimator", format!("'{other}' is not \"load\" or \"fluid\"")))
+                }
+            };
+            if s.estimator.as_deref() == Some("load") && footprint.is_none() {
+                return Err(self.error_at(
+                    "pressure_sensor",
+                    i,
+                    "estimator",
+                    "\"load\" needs the sensor on a tank face (within l0 / 2 of it)".into(),
+                ));
+            }
             let window = match s.average {
                 None => 0,
                 Some(v) if v.is_finite() && v > 0.0 => ((v / dt).round() as usize).max(1),
@@ -785,8 +815,8 @@ impl Case {
                 }
             };
             definitions.push(json!({ "name": name, "kind": "pressure_sensor", "position": s.position, "diameter": diameter, "on": on, "reach": radius, "every_steps": every, "average_steps": window,
-                "estimator": "Wendland-weighted mean of fluid pressures within the reach, each carried to the sensor with rho0 g dz" }));
-            list.push(Instrument { name, measure: Measure::Sensor { mount, radius, window }, every });
+                "estimator": match &footprint { Some(f) => format!("load per area on tank face {:?}: the fluid's pressure force on the face's particles within {:.4} m along the face, over {:.3e} m^2", f.face, f.radius, f.area), None => "fluid: Wendland-weighted mean of the fluid pressures within the reach, each carried to the sensor with rho0 g dz".into() } }));
+            list.push(Instrument { name, measure: Measure::Sensor { mount, radius, footprint, window }, every });
         }
         for (i, s) in c.probe.iter().enumerate() {
             let name = name_of("probe", i, &s.name, format!("probe_{i}"))?;

@@ -148,13 +148,13 @@ fn instruments_read_still_water() {
     );
     assert!((wall[0] / thrust - 1.0).abs() < 0.03, "wall {wall:?}");
     assert!((wall[4] / wall[0] - level / 3.0).abs() < 0.1 * level / 3.0, "moment arm {}", wall[4] / wall[0]);
-    // Sensors and the probe read the particles' pressures carried to the point: in still water
-    // at this resolution a few per cent below rho0 g h (see docs/validation.md).
-    for (name, z) in [("floor", 0.0), ("side", 0.04), ("middle", 0.07)] {
+    // Sensors on tank faces read the load on the face around them per area; the probe, the
+    // fluid particles' pressures carried to the point (see docs/validation.md for a profile).
+    for (name, z, tolerance) in [("floor", 0.0, 0.02), ("side", 0.04, 0.05), ("middle", 0.07, 0.08)] {
         let p = means(&ins.join(format!("{name}.csv")), 0.4)[0];
         let hydro = rho_g * (level - z);
         eprintln!("{name}: {p:.1} Pa against rho0 g h = {hydro:.1} Pa ({:.3})", p / hydro);
-        assert!((p / hydro - 1.0).abs() < 0.08, "{name}: {p} against {hydro}");
+        assert!((p / hydro - 1.0).abs() < tolerance, "{name}: {p} against {hydro}");
     }
     let probe = means(&ins.join("middle.csv"), 0.4);
     assert!(probe[1..4].iter().all(|v| v.abs() < 0.01) && probe[4] == 1.0, "{probe:?}");
@@ -188,6 +188,18 @@ fn bad_instruments_are_refused_with_line_and_field() {
         ("[[load]]\nface = \"roof\"\n", "not one of floor", "load[0].face", 19),
         ("[[load]]\nobstacle = 0\n", "0 obstacles", "load[0].obstacle", 19),
         ("[[probe]]\nposition = [0.05, 0.05, 0.3]\n", "outside the tank", "probe[0].position", 19),
+        (
+            "[[pressure_sensor]]\nposition = [0.05, 0.05, 0.0]\nestimator = \"mean\"\n",
+            "not \"load\" or \"fluid\"",
+            "pressure_sensor[0].estimator",
+            20,
+        ),
+        (
+            "[[pressure_sensor]]\nposition = [0.1, 0.05, 0.05]\naverage = 0\n",
+            "positive number of seconds",
+            "pressure_sensor[0].average",
+            20,
+        ),
         (
             "[[gauge]]\nname = \"a\"\nposition = [0.05, 0.05]\n[[probe]]\nname = \"a\"\nposition = [0.05, 0.05, 0.05]\n",
             "another instrument",

@@ -46,6 +46,82 @@ impl Face {
     }
 }
 
+impl Face {
+    /// A point of the face's plane.
+    pub fn plane_point(self, interior: &Box3) -> DVec3 {
+        if self.outward().max_element() > 0.0 {
+            interior.max
+        } else {
+            interior.min
+        }
+    }
+
+    /// The unit normal out of the water, into the wall.
+    pub fn outward(self) -> DVec3 {
+        match self {
+            Face::Floor => -DVec3::Z,
+            Face::XMin => -DVec3::X,
+            Face::XMax => DVec3::X,
+            Face::YMin => -DVec3::Y,
+            Face::YMax => DVec3::Y,
+        }
+    }
+}
+
+/// The patch of a tank face a sensor reads as a load per area: the fixed wall and dummy
+/// particles behind the face's plane whose distance from the sensor along the face is below
+/// `radius` (a particle of the tank's edges beyond the face counts where the face ends: it
+/// carries part of the push of the water in the corner); `area` is the face area they stand for (l0^2 per column), `[lo, hi]` their box.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Footprint {
+    pub face: Face,
+    pub interior: Box3,
+    pub centre: DVec3,
+    pub radius: f64,
+    pub area: f64,
+    pub lo: DVec3,
+    pub hi: DVec3,
+}
+
+impl Footprint {
+    /// The patch of face `face` around `centre` (a point on the face) within `radius` along the
+    /// face, from the particles at t = 0; None when no wall column of the face lies that close.
+    pub fn on_face(p: &emps_solver::Particles, face: Face, interior: Box3, centre: DVec3, radius: f64, l0: f64) -> Option<Footprint> {
+        let n = face.outward();
+        let behind = |x: DVec3| (x - face.plane_point(&interior)).dot(n) > 0.0;
+        let (mut lo, mut hi, mut columns) = (DVec3::INFINITY, DVec3::NEG_INFINITY, 0usize);
+        for i in 0..p.len() {
+            if p.kind[i].moves_freely() || p.group[i] != 0 || !behind(p.pos[i]) {
+                continue;
+            }
+            // Along the face, a corner particle counts where the face ends.
+            let q = p.pos[i].clamp(interior.min, interior.max);
+            let d = q - centre;
+            if (d - d.dot(n) * n).length_squared() < radius * radius {
+                lo = lo.min(p.pos[i]);
+                hi = hi.max(p.pos[i]);
+                // The first layer behind the face, within the face, stands for a column of area l0^2.
+                let in_face = (p.pos[i] - q - (p.pos[i] - q).dot(n) * n).length_squared() == 0.0;
+                if p.kind[i] == Kind::Wall && in_face && (p.pos[i] - face.plane_point(&interior)).dot(n) < l0 {
+                    columns += 1;
+                }
+            }
+        }
+        (columns > 0).then_some(Footprint { face, interior, centre, radius, area: columns as f64 * l0 * l0, lo, hi })
+    }
+
+    /// Whether particle i is part of the patch.
+    pub fn holds(&self, sim: &Simulation, i: usize) -> bool {
+        let p = &sim.particles;
+        let n = self.face.outward();
+        if p.kind[i].moves_freely() || p.group[i] != 0 || (p.pos[i] - self.face.plane_point(&self.interior)).dot(n) <= 0.0 {
+            return false;
+        }
+        let d = p.pos[i].clamp(self.interior.min, self.interior.max) - self.centre;
+        (d - d.dot(n) * n).length_squared() < self.radius * self.radius
+    }
+}
+
 /// Where a point instrument is: fixed, or carried by a gate or a body.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Mount {
@@ -85,9 +161,11 @@ pub enum Part {
 pub enum Measure {
     /// Water level at (x, y): columns level (surface above the tank floor) and depth (over the bed).
     Gauge { x: f64, y: f64, radius: f64, floor: f64 },
-    /// Pressure at a point on a surface, averaged over a reach (see `point_value`); with
-    /// `window` > 0 also the mean of its values at the last `window` steps (sampled every step).
-    Sensor { mount: Mount, radius: f64, window: usize },
+    /// Pressure at a point on a surface: on a tank face (`footprint`), the fluid's load on the
+    /// face's particles around it per area; elsewhere the fluid's pressure averaged over a reach
+    /// (see `point_value`). With `window` > 0 also the mean of its values at the last `window`
+    /// steps (sampled every step).
+    Sensor { mount: Mount, radius: f64, footprint: Option<Footprint>, window: usize },
     /// Pressure and velocity at a point in the water.
     Probe { position: DVec3, radius: f64 },
     /// Force and moment of the fluid on walls, about a point.
@@ -197,16 +275,21 @@ impl InstrumentObserver {
     pub fn observe(&mut self, sim: &Simulation) -> Result<(), IoError> {
         let sorts = sim.sorts + sim.extra_sorts;
         for (k, (ins, file)) in self.instruments.iter_mut().enumerate() {
-            if let Measure::Sensor { mount, radius, window } = &ins.measure {
-                if *window > 0 {
+            let due = sim.step % ins.every == 0;
+            let mut reading = None;
+            if let Measure::Sensor { mount, radius, footprint, window } = &ins.measure {
+                if *window > 0 || due {
+                    reading = Some(sensor_pressure(sim, mount, *radius, footprint.as_ref()));
+                }
+                if let (true, Some(v)) = (*window > 0, reading) {
                     let h = &mut self.history[k];
-                    h.push_back(point_value(sim, mount.position(sim), *radius).pressure);
+                    h.push_back(v);
                     while h.len() > *window {
                         h.pop_front();
                     }
                 }
             }
-            if sim.step % ins.every != 0 {
+            if !due {
                 continue;
             }
             self.values.clear();
@@ -215,10 +298,9 @@ impl InstrumentObserver {
                     let l = water_level(sim, *x, *y, *radius, *floor);
                     self.values.extend([l.surface - floor, l.depth()]);
                 }
-                Measure::Sensor { mount, radius, window } => {
+                Measure::Sensor { mount, window, .. } => {
                     let x = mount.position(sim);
-                    let v = point_value(sim, x, *radius);
-                    self.values.extend([v.pressure, x.x, x.y, x.z]);
+                    self.values.extend([reading.unwrap_or_default(), x.x, x.y, x.z]);
                     if *window > 0 {
                         let h = &self.history[k];
                         self.values.push(h.iter().sum::<f64>() / h.len() as f64);
@@ -270,6 +352,18 @@ impl InstrumentObserver {
             f.flush()?;
         }
         Ok(())
+    }
+}
+
+/// A pressure sensor's reading (Pa): the load per area on its footprint, or the fluid's
+/// pressure carried to the sensor.
+fn sensor_pressure(sim: &Simulation, mount: &Mount, radius: f64, footprint: Option<&Footprint>) -> f64 {
+    match footprint {
+        Some(f) => {
+            let load = wall_load(sim, f.lo, f.hi, |i| f.holds(sim, i), f.centre);
+            (load.force.dot(f.face.outward()) / f.area).max(0.0)
+        }
+        None => point_value(sim, mount.position(sim), radius).pressure,
     }
 }
 
