@@ -266,6 +266,28 @@ impl Outputs {
     }
 }
 
+/// The state at the last output, written on a blow-up (with the instruments' state of that
+/// step, so that a resume from it averages as the run did).
+struct LastGood {
+    step: u64,
+    particles: Particles,
+    removed: [u64; 4],
+    bodies: Vec<RigidBody>,
+    instruments: serde_json::Value,
+}
+
+impl LastGood {
+    fn of(sim: &Simulation, observer: &InstrumentObserver) -> LastGood {
+        LastGood {
+            step: sim.step,
+            particles: sim.particles.clone(),
+            removed: sim.removed,
+            bodies: sim.bodies.clone(),
+            instruments: observer.state(),
+        }
+    }
+}
+
 fn header(sim: &Simulation, outputs: &Outputs) -> Header {
     Header {
         step: sim.step,
@@ -417,9 +439,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let first = sim.step;
     let started = Instant::now();
     let mut progress = Progress::new(a.quiet, end_step, first);
-    // With the instruments' state of that step, so a resume from it averages as the run did.
-    let mut last_good: Option<(u64, Particles, [u64; 4], Vec<RigidBody>, serde_json::Value)> =
-        Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone(), observer.state()));
+    let mut last_good = LastGood::of(&sim, &observer);
     let mut failure = None;
     while sim.step < end_step {
         if let Err(e) = sim.advance() {
@@ -431,7 +451,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         if sim.step % every == 0 || sim.step == end_step {
             observer.flush()?;
             outputs.record(&sim, snapshots)?;
-            last_good = Some((sim.step, sim.particles.clone(), sim.removed, sim.bodies.clone(), observer.state()));
+            last_good = LastGood::of(&sim, &observer);
         }
         if sim.step % checkpoint_every == 0 || sim.step == end_step {
             let mut h = header(&sim, &outputs);
@@ -496,7 +516,8 @@ pub fn run(a: RunArgs) -> Result<()> {
     });
     if let Some(e) = &failure {
         summary["error"] = json!(e.to_string());
-        if let Some((step, particles, removed, bodies, instruments)) = &last_good {
+        {
+            let LastGood { step, particles, removed, bodies, instruments } = &last_good;
             write_snapshot(&dir.join("snapshots/last_good.vtu"), particles, Selection::All)?;
             let mut h = header(&sim, &outputs);
             h.step = *step;
