@@ -8,6 +8,7 @@ use emps_solver::{
     build_scene, BodySpec, Box3, Gate, GateSpec, GradientForm, Parameters, Particles, RigidBody, SceneReport, SceneSpec, SolidSpec,
     TankSpec, WallPressure,
 };
+use emps_solver::initial::{hydrostatic, InitialState};
 use serde::Deserialize;
 
 fn default_re() -> f64 {
@@ -67,6 +68,24 @@ pub struct CaseFile {
     pub probe: Vec<ProbeSection>,
     #[serde(default)]
     pub load: Vec<LoadSection>,
+    #[serde(default)]
+    pub front: Vec<FrontSection>,
+}
+
+/// `[[front]]`: how far the water has run along a line on the floor.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrontSection {
+    pub name: Option<String>,
+    /// (x, y) where the line starts, in the water at t = 0 (m).
+    pub start: [f64; 2],
+    /// "+x", "-x", "+y" or "-y" (default "+x").
+    pub direction: Option<String>,
+    /// Radius of the line's gauges (m; default 1.5 l0).
+    pub radius: Option<f64>,
+    /// Depth from which a gauge counts as wet (m; default l0 / 2).
+    pub threshold: Option<f64>,
+    pub interval: Option<f64>,
 }
 
 /// `[[gauge]]`: water level at (x, y).
@@ -217,6 +236,12 @@ pub struct SimulationSection {
     pub gradient: GradientForm,
     #[serde(default = "default_wall_pressure")]
     pub wall_pressure: WallPressure,
+    #[serde(default = "default_initial_state")]
+    pub initial_state: InitialState,
+}
+
+fn default_initial_state() -> InitialState {
+    InitialState::Hydrostatic
 }
 
 fn default_wall_pressure() -> WallPressure {
@@ -631,7 +656,14 @@ impl Case {
 
     /// Builds the particles.
     pub fn build(&self) -> anyhow::Result<(Particles, Vec<Gate>, Vec<RigidBody>, SceneReport)> {
-        Ok(build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?)
+        let (mut particles, gates, bodies, mut report) = build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?;
+        if self.parsed.simulation.initial_state == InitialState::Hydrostatic {
+            report.hydrostatic = Some(hydrostatic(&mut particles, self.spec.origin, &self.params).map_err(|e| {
+                let line = locate(&self.text, "simulation", 0, Some("initial_state")).map(|l| format!(":{l}")).unwrap_or_default();
+                anyhow::anyhow!("{}{line}: simulation.initial_state: {e}", self.file.display())
+            })?);
+        }
+        Ok((particles, gates, bodies, report))
     }
 }
 
@@ -721,6 +753,43 @@ impl Case {
             definitions.push(json!({ "name": name, "kind": "gauge", "position": [x, y], "radius": radius, "every_steps": every,
                 "columns": "level: free surface above the tank floor (m); depth: water over the bed under the gauge (m)" }));
             list.push(Instrument { name, measure: Measure::Gauge { x, y, radius, floor: interior.min.z }, every });
+        }
+        for (i, f) in c.front.iter().enumerate() {
+            let name = name_of("front", i, &f.name, format!("front_{i}"))?;
+            let [x, y] = f.start;
+            if !inside(DVec3::new(x, y, interior.min.z), 1e-9) {
+                return Err(self.error_at(
+                    "front",
+                    i,
+                    "start",
+                    format!("({x}, {y}) is not over the tank's floor ({:?} to {:?})", interior.min.to_array(), interior.max.to_array()),
+                ));
+            }
+            let dir = match f.direction.as_deref().unwrap_or("+x") {
+                "+x" => glam::DVec2::X,
+                "-x" => -glam::DVec2::X,
+                "+y" => glam::DVec2::Y,
+                "-y" => -glam::DVec2::Y,
+                other => return Err(self.error_at("front", i, "direction", format!("'{other}' is not one of \"+x\", \"-x\", \"+y\", \"-y\""))),
+            };
+            // The line runs to the tank's wall.
+            let length = match (dir.x, dir.y) {
+                (a, _) if a > 0.0 => interior.max.x - x,
+                (a, _) if a < 0.0 => x - interior.min.x,
+                (_, b) if b > 0.0 => interior.max.y - y,
+                _ => y - interior.min.y,
+            };
+            let radius = positive("front", i, "radius", f.radius, 1.5 * l0)?;
+            let threshold = positive("front", i, "threshold", f.threshold, 0.5 * l0)?;
+            let every = every("front", i, f.interval)?;
+            definitions.push(json!({ "name": name, "kind": "front", "start": [x, y], "direction": f.direction.as_deref().unwrap_or("+x"),
+                "radius": radius, "threshold": threshold, "every_steps": every,
+                "columns": "front: coordinate of the front along the direction (m); distance: from the start (m); depth: water depth at the last wet gauge (m)" }));
+            list.push(Instrument {
+                name,
+                measure: Measure::Front { start: glam::DVec2::new(x, y), dir, length, radius, threshold, floor: interior.min.z },
+                every,
+            });
         }
         for (i, s) in c.pressure_sensor.iter().enumerate() {
             let name = name_of("pressure_sensor", i, &s.name, format!("sensor_{i}"))?;

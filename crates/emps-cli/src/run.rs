@@ -321,6 +321,13 @@ pub fn check(a: CheckArgs) -> Result<()> {
         println!("  fluid cells left out where walls, gates or obstacles are: {}", report.fluid_overlap_removed);
     }
     println!("  l0 = {} m, re = {} l0, rho0 = {} kg/m^3, nu = {} m^2/s", p.spacing, p.effective_radius, p.density, p.viscosity);
+    match &report.hydrostatic {
+        Some(h) => println!(
+            "  initial state: hydrostatic (connected bodies of water: {}; up to {:.0} Pa; squeezed down by up to {:.2e} m)",
+            h.water_bodies, h.max_pressure, h.max_shift
+        ),
+        None => println!("  initial state: on the lattice at zero pressure"),
+    }
     println!("  u_max = {:.4} m/s, c = {:.4} m/s, dt = {:.4e} s", p.max_speed, p.sound_speed, p.dt);
     println!("  Courant numbers: acoustic c dt / l0 = {:.3}, velocity u_max dt / l0 = {:.3}", p.acoustic_courant(), p.velocity_courant());
     println!("  {} steps to t = {} s, {:.3e} particle-steps", steps, case.end_time, steps as f64 * n as f64);
@@ -371,7 +378,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let built = case.build()?;
     let instruments = case.instruments(&built.0, &built.3, &built.2)?;
     let mut observer_state = serde_json::Value::Null;
-    let (mut sim, mut outputs, initial_counts, overlap, initial_bodies) = if let Some(rdir) = &a.resume {
+    let (mut sim, mut outputs, initial_counts, overlap, initial_bodies, initial_state) = if let Some(rdir) = &a.resume {
         let path = rdir.join("checkpoint.bin");
         let (h, particles, grid) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
         if h.params != case.params {
@@ -392,7 +399,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         observer_state = h.extra["instruments"].clone();
         let initial_bodies: Vec<(glam::DVec3, glam::DQuat)> = serde_json::from_value(h.extra["initial_bodies"].clone()).unwrap_or_default();
         eprintln!("resuming {} at t = {:.4} s (step {})", dir.display(), sim.time(), sim.step);
-        (sim, outputs, initial, overlap, initial_bodies)
+        (sim, outputs, initial, overlap, initial_bodies, h.extra["initial_state"].clone())
     } else {
         let (particles, gates, bodies, report) = built;
         let mut sim = Simulation::new(case.params, particles, gates, bodies)?;
@@ -406,7 +413,11 @@ pub fn run(a: RunArgs) -> Result<()> {
             walls_in_snapshots: case.parsed.output.wall_pressure,
         };
         let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
-        (sim, outputs, report.counts, report.fluid_overlap_removed, initial_bodies)
+        let initial_state = match &report.hydrostatic {
+            Some(r) => json!({ "kind": "hydrostatic", "water_bodies": r.water_bodies, "max_pressure": r.max_pressure, "max_shift": r.max_shift }),
+            None => json!({ "kind": "lattice" }),
+        };
+        (sim, outputs, report.counts, report.fluid_overlap_removed, initial_bodies, initial_state)
     };
     for w in sim.params.warnings() {
         eprintln!("warning: {w}");
@@ -434,6 +445,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         v["initial_counts"] = json!(initial_counts);
         v["fluid_overlap_removed"] = json!(overlap);
         v["initial_bodies"] = json!(initial_bodies);
+        v["initial_state"] = initial_state.clone();
         v
     };
     let first = sim.step;
@@ -475,6 +487,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         "particles_final": counts_json(sim.particles.counts()),
         "particles_out": { "fluid": sim.removed[0], "wall": sim.removed[1], "dummy": sim.removed[2], "rigid": sim.removed[3] },
         "fluid_overlap_removed": overlap,
+        "initial_state": initial_state,
         "steps": sim.step,
         "steps_this_run": steps_done,
         "simulated_time": sim.time(),

@@ -188,6 +188,9 @@ fn bad_instruments_are_refused_with_line_and_field() {
         ("[[load]]\nface = \"roof\"\n", "not one of floor", "load[0].face", 19),
         ("[[load]]\nobstacle = 0\n", "0 obstacles", "load[0].obstacle", 19),
         ("[[probe]]\nposition = [0.05, 0.05, 0.3]\n", "outside the tank", "probe[0].position", 19),
+        ("[[front]]\nstart = [0.05, 0.05]\ndirection = \"up\"\n", "not one of", "front[0].direction", 20),
+        ("[[front]]\nstart = [0.05, -0.05]\n", "not over the tank", "front[0].start", 19),
+        ("[[front]]\nstart = [0.05, 0.05]\nthreshold = 0\n", "positive", "front[0].threshold", 20),
         (
             "[[pressure_sensor]]\nposition = [0.05, 0.05, 0.0]\nestimator = \"mean\"\n",
             "not \"load\" or \"fluid\"",
@@ -217,4 +220,53 @@ fn bad_instruments_are_refused_with_line_and_field() {
         assert!(!out.join("log.csv").exists(), "{text}: a step was run");
         let _ = std::fs::remove_dir_all(&out);
     }
+}
+
+/// A front probe on a small dam break (a column 0.1 m wide and 0.1 m high in a tank 0.4 m long):
+/// it starts at the column's face, only moves forward (by less than l0 / 2 back at most, the
+/// resolution of its gauges), and runs at the speed a dam break has (Ritter's 2 sqrt(g H) is
+/// the upper bound of a frictionless front; the measured surge runs at about 1.3 to 1.5 sqrt(g H)).
+#[test]
+fn a_front_probe_follows_a_dam_break() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = r#"
+[simulation]
+spacing = 0.01
+end_time = 0.25
+
+[output]
+interval = 0.05
+snapshots = false
+checkpoint_interval = 0
+
+[tank]
+min = [0.0, 0.0, 0.0]
+max = [0.4, 0.04, 0.2]
+
+[[fluid]]
+min = [0.0, 0.0, 0.0]
+max = [0.1, 0.04, 0.1]
+
+[[front]]
+name = "front"
+start = [0.005, 0.02]
+interval = 0.005
+"#;
+    let case = dir.path().join("front.toml");
+    std::fs::write(&case, text).unwrap();
+    let out = dir.path().join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    let csv = std::fs::read_to_string(out.join("instruments/front.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next().unwrap(), "time [s],front [m],distance [m],depth [m]");
+    let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    assert!((rows[0][1] - 0.1).abs() < 1e-9 && (rows[0][2] - 0.095).abs() < 1e-9, "{:?}", rows[0]);
+    for w in rows.windows(2) {
+        assert!(w[1][1] > w[0][1] - 0.005, "the front went back: {:?} then {:?}", w[0], w[1]);
+    }
+    // Mean speed from t = 0.1 s to 0.2 s, against sqrt(g H) with H = 0.1 m.
+    let at = |t: f64| rows.iter().find(|r| r[0] >= t - 1e-9).unwrap()[1];
+    let speed = (at(0.2) - at(0.1)) / 0.1 / (9.81f64 * 0.1).sqrt();
+    eprintln!("front at t = 0.1 s {:.3} m, 0.2 s {:.3} m: speed {speed:.2} sqrt(g H)", at(0.1), at(0.2));
+    assert!(speed > 1.0 && speed < 2.0, "front speed {speed} sqrt(g H)");
 }

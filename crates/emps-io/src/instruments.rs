@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use emps_solver::instruments::{point_value, wall_load, water_level};
+use emps_solver::instruments::{front, point_value, wall_load, water_level};
 use emps_solver::scene::Box3;
 use emps_solver::{Kind, Simulation};
 use glam::DVec3;
@@ -161,6 +161,9 @@ pub enum Part {
 pub enum Measure {
     /// Water level at (x, y): columns level (surface above the tank floor) and depth (over the bed).
     Gauge { x: f64, y: f64, radius: f64, floor: f64 },
+    /// The water's front along a line from `start` in the unit direction `dir`, at most `length`
+    /// far (see `emps_solver::instruments::front`).
+    Front { start: glam::DVec2, dir: glam::DVec2, length: f64, radius: f64, threshold: f64, floor: f64 },
     /// Pressure at a point on a surface: on a tank face (`footprint`), the fluid's load on the
     /// face's particles around it per area; elsewhere the fluid's pressure averaged over a reach
     /// (see `point_value`). With `window` > 0 also the mean of its values at the last `window`
@@ -179,6 +182,7 @@ impl Measure {
     pub fn columns(&self) -> Vec<&'static str> {
         match self {
             Measure::Gauge { .. } => vec!["level [m]", "depth [m]"],
+            Measure::Front { .. } => vec!["front [m]", "distance [m]", "depth [m]"],
             Measure::Sensor { window: 0, .. } => vec!["pressure [Pa]", "x [m]", "y [m]", "z [m]"],
             Measure::Sensor { .. } => vec!["pressure [Pa]", "x [m]", "y [m]", "z [m]", "pressure_mean [Pa]"],
             Measure::Probe { .. } => vec!["pressure [Pa]", "vx [m/s]", "vy [m/s]", "vz [m/s]", "wet"],
@@ -297,6 +301,10 @@ impl InstrumentObserver {
                 Measure::Gauge { x, y, radius, floor } => {
                     let l = water_level(sim, *x, *y, *radius, *floor);
                     self.values.extend([l.surface - floor, l.depth()]);
+                }
+                Measure::Front { start, dir, length, radius, threshold, floor } => {
+                    let f = front(sim, *start, *dir, *length, *radius, *threshold, *floor);
+                    self.values.extend([dir.dot(*start) * (dir.x + dir.y) + f.distance * (dir.x + dir.y), f.distance, f.depth]);
                 }
                 Measure::Sensor { mount, window, .. } => {
                     let x = mount.position(sim);

@@ -7,6 +7,9 @@
 //!   goes up while consecutive particles are at most 1.5 l0 apart in height; the free surface is
 //!   the top of the column plus l0 / 2. A splash above the column is not counted (it is not
 //!   connected), and a cylinder whose lowest fluid is not on the bed is dry (surface = bed).
+//! - Front along a line ([`front`]): gauges every l0 / 2 from a start point in the water, wet
+//!   while they read a depth of at least a threshold; the front is the leading edge of the
+//!   farthest particle of the last wet gauge's column.
 //! - Pressure at a point ([`point_value`]): the fluid particles f within a radius R of the
 //!   point x, weighted by the Wendland function W(q) = (1 - q)^4 (1 + 4 q), q = |x - r_f| / R,
 //!   each carried to x with the hydrostatic term, as the walls are (see [`crate::wall_pressure`]):
@@ -53,35 +56,74 @@ impl Level {
 /// Water level at (x, y) with horizontal radius `radius` (see the module docs). `floor` is the
 /// tank floor's height, the bed where no solid particle lies under the column.
 pub fn water_level(sim: &Simulation, x: f64, y: f64, radius: f64, floor: f64) -> Level {
+    column(sim, x, y, radius, floor, glam::DVec2::X).0
+}
+
+/// The level at (x, y) and the largest coordinate along `along` (a horizontal unit vector) of
+/// the particles of its connected column (NEG_INFINITY when dry).
+fn column(sim: &Simulation, x: f64, y: f64, radius: f64, floor: f64, along: glam::DVec2) -> (Level, f64) {
     let p = &sim.particles;
     let l0 = sim.params.spacing;
-    let mut fluid: Vec<f64> = Vec::new();
+    let mut fluid: Vec<(f64, f64)> = Vec::new();
     let mut solid: Vec<f64> = Vec::new();
     sim.for_each_in_column(x, y, radius, |i| {
         if p.kind[i] == Kind::Fluid {
-            fluid.push(p.pos[i].z);
+            fluid.push((p.pos[i].z, along.x * p.pos[i].x + along.y * p.pos[i].y));
         } else {
             solid.push(p.pos[i].z);
         }
     });
-    fluid.sort_by(f64::total_cmp);
+    fluid.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
     let bed_below = |z: f64| solid.iter().copied().filter(|&s| s < z).fold(f64::NEG_INFINITY, f64::max) + 0.5 * l0;
-    let Some(&first) = fluid.first() else {
+    let Some(&(first, s0)) = fluid.first() else {
         let bed = bed_below(f64::INFINITY).max(floor);
-        return Level { surface: bed, bed };
+        return (Level { surface: bed, bed }, f64::NEG_INFINITY);
     };
     let bed = bed_below(first).max(floor);
     if first - 0.5 * l0 > bed + l0 {
-        return Level { surface: bed, bed };
+        return (Level { surface: bed, bed }, f64::NEG_INFINITY);
     }
-    let mut top = first;
-    for &z in &fluid[1..] {
+    let (mut top, mut reach) = (first, s0);
+    for &(z, s) in &fluid[1..] {
         if z - top > 1.5 * l0 {
             break;
         }
         top = z;
+        reach = reach.max(s);
     }
-    Level { surface: top + 0.5 * l0, bed }
+    (Level { surface: top + 0.5 * l0, bed }, reach)
+}
+
+/// Where the water's front is along a horizontal line.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Front {
+    /// Distance from the start along the direction to the front (m); 0 when the start is dry.
+    pub distance: f64,
+    /// Water depth at the last wet station (m).
+    pub depth: f64,
+}
+
+/// The front of the water along the line from `start` in the horizontal unit direction `dir`,
+/// at most `length` far: gauges of radius `radius` every l0 / 2 along the line, from the start
+/// on, are wet while they read a depth of at least `threshold`; the first dry one ends the
+/// search. The front is the leading edge (l0 / 2 ahead of the centre) of the farthest particle of
+/// the last wet gauge's connected column, so water cut off from the start by a dry stretch
+/// (a jet landing ahead, a splash) does not count, nor does a drop in the air over the line.
+pub fn front(sim: &Simulation, start: glam::DVec2, dir: glam::DVec2, length: f64, radius: f64, threshold: f64, floor: f64) -> Front {
+    let l0 = sim.params.spacing;
+    let step = 0.5 * l0;
+    let s_start = dir.dot(start);
+    let mut out = Front { distance: 0.0, depth: 0.0 };
+    let stations = (length / step).floor() as usize;
+    for k in 0..=stations {
+        let x = start + dir * (k as f64 * step);
+        let (level, reach) = column(sim, x.x, x.y, radius, floor, dir);
+        if level.depth() < threshold {
+            break;
+        }
+        out = Front { distance: (reach + 0.5 * l0 - s_start).clamp(0.0, length), depth: level.depth() };
+    }
+    out
 }
 
 /// Pressure and velocity at a point, and the weight of fluid behind them (0: dry).

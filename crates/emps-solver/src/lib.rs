@@ -16,6 +16,7 @@
 
 pub mod collision;
 pub mod gate;
+pub mod initial;
 pub mod instruments;
 pub mod kernel;
 pub mod neighbours;

@@ -92,6 +92,9 @@ pub struct SceneReport {
     /// Ids of the wall and dummy particles of each solid (obstacle), in the order of the spec.
     #[serde(skip)]
     pub solid_ids: Vec<Vec<u32>>,
+    /// What the hydrostatic initial state did, where the water starts in it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hydrostatic: Option<crate::initial::HydrostaticReport>,
 }
 
 #[non_exhaustive]

@@ -22,9 +22,17 @@ fn read_csv(name: &str) -> Option<Vec<(f64, f64)>> {
     )
 }
 
+/// The surge front, (T, Z), two ways: the leading edge of the farthest fluid particle, and the
+/// gauge-based front probe along the slab's middle line ([`instruments::front`]).
+struct Fronts {
+    farthest: Vec<(f64, f64)>,
+    gauged: Vec<(f64, f64)>,
+}
+
 /// Runs a column of width `a`, height 2a, `cells` particles across a, in a slab `thickness`
-/// particles thick (y), released at t = 0; returns (T, Z) of the front and the fluid counts.
-fn run_dam_break(a: f64, cells: usize, thickness: usize, t_end: f64) -> (Vec<(f64, f64)>, usize, usize) {
+/// particles thick (y), released at t = 0 from the lattice or its hydrostatic state; returns
+/// the fronts and the fluid counts.
+fn run_dam_break(a: f64, cells: usize, thickness: usize, t_end: f64, initial: initial::InitialState) -> (Fronts, usize, usize) {
     let l0 = a / cells as f64;
     let width = thickness as f64 * l0;
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(5.0 * a, width, (2.2 * a / l0).round() * l0) };
@@ -37,23 +45,29 @@ fn run_dam_break(a: f64, cells: usize, thickness: usize, t_end: f64) -> (Vec<(f6
         solids: vec![],
         bodies: vec![],
     };
-    let (particles, gates, bodies, report) = build_scene(&spec).unwrap();
+    let (mut particles, gates, bodies, report) = build_scene(&spec).unwrap();
     let u_max = (2.0 * 9.81 * 2.0 * a).sqrt();
     let margin = DVec3::splat(6.0 * l0);
     let params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 2.0 * a));
+    if initial == initial::InitialState::Hydrostatic {
+        initial::hydrostatic(&mut particles, spec.origin, &params).unwrap();
+    }
     let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
     let scale = (2.0 * 9.81 / a).sqrt();
     let every = ((0.02 / scale) / sim.params.dt).round().max(1.0) as u64;
-    let mut front = vec![(0.0, 1.0)];
+    let mut fronts = Fronts { farthest: vec![(0.0, 1.0)], gauged: vec![(0.0, 1.0)] };
+    let start = glam::DVec2::new(0.5 * l0, 0.5 * width);
     while sim.time() * scale < t_end {
         sim.advance().unwrap();
         if sim.step % every == 0 {
             let p = &sim.particles;
             let x = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.pos[i].x).fold(0.0, f64::max) + 0.5 * l0;
-            front.push((sim.time() * scale, x / a));
+            fronts.farthest.push((sim.time() * scale, x / a));
+            let f = instruments::front(&sim, start, glam::DVec2::X, interior.max.x - start.x, 1.5 * l0, 0.5 * l0, 0.0);
+            fronts.gauged.push((sim.time() * scale, (start.x + f.distance) / a));
         }
     }
-    (front, report.counts[0], sim.particles.counts()[0])
+    (fronts, report.counts[0], sim.particles.counts()[0])
 }
 
 /// Simulated Z at T by linear interpolation.
@@ -93,32 +107,41 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
         eprintln!("skipping: ../shared/validation is absent");
         return;
     };
-    // Martin and Moyce's column: a = 2.25 in; l0 = a / 20; a slab four particles thick.
-    let (front, fluid0, fluid1) = run_dam_break(0.05715, 20, 4, 3.2);
-    assert_eq!(fluid0, fluid1, "fluid particles were lost");
-    // Tolerances: Martin and Moyce's two digitisations differ by about 2%, and Koshizuka's front
-    // is slower late in the run than Martin and Moyce's (dZ/dT about 1.1 against 1.35 over
-    // T = 1.2 to 3), so its speed is reported, not asserted.
-    for (name, exp, tolerance, check_speed) in
-        [("Martin and Moyce 1952 (a = 2.25 in)", &mm, 0.05, true), ("Koshizuka et al. 1995", &kz, 0.06, false)]
-    {
-        let (shift, err) = aligned_error(&front, exp, 3.0);
-        let unshifted = {
-            let pts: Vec<&(f64, f64)> = exp.iter().filter(|p| p.0 > 0.3 && p.0 <= 3.0).collect();
-            pts.iter().map(|p| (z_at(&front, p.0) - p.1).abs() / p.1).sum::<f64>() / pts.len() as f64
-        };
-        let (s_sim, s_exp) = (slope(&front, 1.5, 3.0), slope(exp, 1.5, 3.0));
-        eprintln!(
-            "{name}: mean |Z error| {:.1}% unshifted, {:.1}% with simulation time shifted by {shift:+.2} in T; late front speed dZ/dT {s_sim:.3} against {s_exp:.3}",
-            100.0 * unshifted,
-            100.0 * err
-        );
-        // METHOD.md 5a: the front leads by a near-constant time (the gate-release delay of the
-        // experiment); after one shift the error falls to a few percent.
-        assert!(err < tolerance, "{name}: mean error {err} after the shift");
-        assert!(shift.abs() <= 0.5, "{name}: shift {shift}");
-        if check_speed {
-            assert!((s_sim - s_exp).abs() / s_exp < 0.1, "{name}: front speed {s_sim} against {s_exp}");
+    // From the lattice at zero pressure (the study's) and from the hydrostatic state.
+    for initial in [initial::InitialState::Lattice, initial::InitialState::Hydrostatic] {
+        // Martin and Moyce's column: a = 2.25 in; l0 = a / 20; a slab four particles thick.
+        let (fronts, fluid0, fluid1) = run_dam_break(0.05715, 20, 4, 3.2, initial);
+        assert_eq!(fluid0, fluid1, "fluid particles were lost");
+        // The gauge-based front probe follows the farthest particle while the surge is one body
+        // (until the tip thins out into drops, late in the run).
+        let lead = fronts.farthest.iter().zip(&fronts.gauged).filter(|(f, _)| f.0 <= 2.0).map(|(f, g)| (f.1 - g.1).abs()).fold(0.0, f64::max);
+        eprintln!("front probe against the farthest particle, T <= 2: largest difference {lead:.3} a");
+        assert!(lead < 0.1, "the gauged front differs from the farthest particle by {lead} a");
+        let front = &fronts.gauged;
+        // Tolerances: Martin and Moyce's two digitisations differ by about 2%, and Koshizuka's front
+        // is slower late in the run than Martin and Moyce's (dZ/dT about 1.1 against 1.35 over
+        // T = 1.2 to 3), so its speed is reported, not asserted.
+        for (name, exp, tolerance, check_speed) in
+            [("Martin and Moyce 1952 (a = 2.25 in)", &mm, 0.05, true), ("Koshizuka et al. 1995", &kz, 0.06, false)]
+        {
+            let (shift, err) = aligned_error(front, exp, 3.0);
+            let unshifted = {
+                let pts: Vec<&(f64, f64)> = exp.iter().filter(|p| p.0 > 0.3 && p.0 <= 3.0).collect();
+                pts.iter().map(|p| (z_at(front, p.0) - p.1).abs() / p.1).sum::<f64>() / pts.len() as f64
+            };
+            let (s_sim, s_exp) = (slope(front, 1.5, 3.0), slope(exp, 1.5, 3.0));
+            eprintln!(
+                "{initial:?} start, {name}: mean |Z error| {:.1}% unshifted, {:.1}% with simulation time shifted by {shift:+.2} in T; late front speed dZ/dT {s_sim:.3} against {s_exp:.3}",
+                100.0 * unshifted,
+                100.0 * err
+            );
+            // METHOD.md 5a: the front leads by a near-constant time (the gate-release delay of the
+            // experiment); after one shift the error falls to a few percent.
+            assert!(err < tolerance, "{name}: mean error {err} after the shift");
+            assert!(shift.abs() <= 0.5, "{name}: shift {shift}");
+            if check_speed {
+                assert!((s_sim - s_exp).abs() / s_exp < 0.1, "{name}: front speed {s_sim} against {s_exp}");
+            }
         }
     }
 }

@@ -4,6 +4,10 @@ use emps_solver::*;
 use glam::DVec3;
 
 pub fn still_water(l0: f64, depth: f64, width: f64, gradient: GradientForm) -> Simulation {
+    still_water_from(l0, depth, width, gradient, initial::InitialState::Lattice)
+}
+
+pub fn still_water_from(l0: f64, depth: f64, width: f64, gradient: GradientForm, start: initial::InitialState) -> Simulation {
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth + 0.05) };
     let spec = SceneSpec {
         spacing: l0,
@@ -14,11 +18,14 @@ pub fn still_water(l0: f64, depth: f64, width: f64, gradient: GradientForm) -> S
         solids: vec![],
         bodies: vec![],
     };
-    let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let (mut particles, gates, bodies, _) = build_scene(&spec).unwrap();
     let u_max = (2.0 * 9.81 * depth).sqrt();
     let margin = DVec3::splat(5.0 * l0);
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, depth));
     params.gradient = gradient;
+    if start == initial::InitialState::Hydrostatic {
+        initial::hydrostatic(&mut particles, spec.origin, &params).unwrap();
+    }
     Simulation::new(params, particles, gates, bodies).unwrap()
 }
 
@@ -144,4 +151,35 @@ fn gauge_reads_a_sloping_surface_and_ignores_a_splash() {
     // Off the water: dry, the bed's height.
     let dry = instruments::water_level(&sim, 0.5, 0.035, 1.5 * l0, 0.0);
     assert_eq!(dry.depth(), 0.0);
+}
+
+/// The hydrostatic initial state starts still water without the acoustic bang of the lattice
+/// start: from the first step the water below the top layers reads rho0 g h within 3 %, and the
+/// largest kinetic energy of the first 0.2 s (two acoustic periods 4 h / c of the column) is
+/// well below the lattice start's. (After that both settle into the same small jitter of the
+/// method, see docs/validation.md.)
+#[test]
+fn a_hydrostatic_start_begins_at_rest() {
+    let (l0, depth) = (0.01, 0.2);
+    let mut peak = Vec::new();
+    for start in [initial::InitialState::Lattice, initial::InitialState::Hydrostatic] {
+        let mut sim = still_water_from(l0, depth, 0.1, GradientForm::Corrected, start);
+        sim.advance().unwrap();
+        let mut acc = Vec::new();
+        accumulate_layers(&sim, &mut acc);
+        let first = hydrostatic_ratios(&acc, 1000.0 * 9.81, 2);
+        let mut most: f64 = 0.0;
+        while sim.time() < 0.2 {
+            sim.advance().unwrap();
+            most = most.max(sim.diagnostics().kinetic_energy);
+        }
+        eprintln!("{start:?} start: P / rho0 g h after one step {first:.3?}, largest kinetic energy to t = 0.2 s {most:.2e} J");
+        if start == initial::InitialState::Hydrostatic {
+            assert!(first.iter().all(|r| (r - 1.0).abs() < 0.03), "{first:?}");
+        } else {
+            assert!(first.iter().all(|r| *r < 0.5), "the lattice starts near zero pressure: {first:?}");
+        }
+        peak.push(most);
+    }
+    assert!(peak[1] < 0.75 * peak[0], "kinetic energy {peak:?}");
 }

@@ -1,0 +1,357 @@
+//! The initial state of the water: on the lattice at zero pressure (the study's), or
+//! compressed to its hydrostatic pressure before the first step.
+//!
+//! E-MPS takes the pressure from the number density, so water placed on the ideal lattice starts
+//! at P = 0 everywhere and first falls onto itself under gravity: an acoustic transient (the
+//! column sinks by about g H / c^2 of its height, overshoots and rings) before the flow proper.
+//! [`hydrostatic`] removes it by placing each fluid particle where the still water would have it:
+//!
+//! - every connected body of water (fluid lattice cells joined through their faces) gets the
+//!   level `z_s` of its highest particle plus l0 / 2, and each of its particles the pressure
+//!   `P = rho0 |g| (z_s - z)`;
+//! - the strain `eps(P)` that gives a lattice squeezed along z by `(1 - eps)` the number density
+//!   of that pressure, `c^2 rho0 (n(eps) / n0 - 1) = P`, is solved on the ideal lattice (bisection);
+//! - each vertical run of fluid cells is squeezed onto what lies under it (the floor, a body, an
+//!   obstacle): the run's lowest face stays, every cell's height shrinks by its own `1 - eps`;
+//! - the strains are then corrected a few times against the number density the particles really
+//!   have (wall, dummy and body particles beside the water are not squeezed, so the water next to
+//!   them must squeeze more to reach the same pressure), for cells deeper than re.
+//!
+//! The water's top thus drops by about `g H^2 / (2 c^2 k)` (k = d(n/n0)/d eps on the lattice, about
+//! 1.4 at re = 2.1 l0), a fraction of l0. Gravity must point along -z.
+
+use std::collections::HashMap;
+
+use glam::DVec3;
+use thiserror::Error;
+
+use crate::kernel::{weight, ReferenceValues};
+use crate::params::Parameters;
+use crate::particles::{Kind, Particles};
+
+/// How the water starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitialState {
+    /// On the lattice at zero pressure (the study's).
+    Lattice,
+    /// Squeezed to its hydrostatic pressure by [`hydrostatic`].
+    Hydrostatic,
+}
+
+#[non_exhaustive]
+#[derive(Debug, Error, PartialEq)]
+pub enum InitialStateError {
+    #[error("a hydrostatic initial state needs gravity along -z, got {0:?}")]
+    GravityNotVertical([f64; 3]),
+    #[error("fluid particle {0} is not on the lattice")]
+    OffLattice(u32),
+    #[error("the hydrostatic pressure {pressure:.4e} Pa needs a compression of more than half the spacing (sound speed too low for the depth)")]
+    TooDeep { pressure: f64 },
+}
+
+/// What [`hydrostatic`] did.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct HydrostaticReport {
+    /// Connected bodies of water.
+    pub water_bodies: usize,
+    /// The largest pressure given (Pa) and the largest downward shift of a particle (m).
+    pub max_pressure: f64,
+    pub max_shift: f64,
+}
+
+/// Number density of the ideal lattice squeezed along z by `1 - eps`.
+fn squeezed_number_density(eps: f64, re_l0: f64) -> f64 {
+    let reach = re_l0.ceil() as i64 + 1;
+    let mut n = 0.0;
+    for k in -reach..=reach {
+        for j in -reach..=reach {
+            for i in -reach..=reach {
+                if (i, j, k) == (0, 0, 0) {
+                    continue;
+                }
+                let z = k as f64 * (1.0 - eps);
+                let r = ((i * i + j * j) as f64 + z * z).sqrt();
+                n += weight(r, re_l0);
+            }
+        }
+    }
+    n
+}
+
+/// The strain along z whose number density gives pressure `p` (Pa), by bisection.
+pub fn strain_for_pressure(p: f64, params: &Parameters) -> Result<f64, InitialStateError> {
+    if p <= 0.0 {
+        return Ok(0.0);
+    }
+    let re_l0 = params.effective_radius;
+    let n0 = ReferenceValues::cubic_lattice(1.0, re_l0).n0;
+    let c2rho = params.sound_speed * params.sound_speed * params.density;
+    let f = |eps: f64| c2rho * (squeezed_number_density(eps, re_l0) / n0 - 1.0) - p;
+    let (mut lo, mut hi) = (0.0, 0.5);
+    if f(hi) < 0.0 {
+        return Err(InitialStateError::TooDeep { pressure: p });
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if f(mid) < 0.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Ok(0.5 * (lo + hi))
+}
+
+/// Squeezes the fluid particles of `particles` (on the lattice of `origin` and `params.spacing`)
+/// to the hydrostatic state described in the module's documentation, and gives them that
+/// pressure. Other particles are left as they are.
+pub fn hydrostatic(particles: &mut Particles, origin: DVec3, params: &Parameters) -> Result<HydrostaticReport, InitialStateError> {
+    squeeze(particles, origin, params, ITERATIONS)
+}
+
+/// Sweeps of the correction against the real number density.
+const ITERATIONS: usize = 12;
+
+fn squeeze(particles: &mut Particles, origin: DVec3, params: &Parameters, iterations: usize) -> Result<HydrostaticReport, InitialStateError> {
+    let g = params.gravity;
+    if !(g.x == 0.0 && g.y == 0.0 && g.z < 0.0) {
+        return Err(InitialStateError::GravityNotVertical(g.to_array()));
+    }
+    let l0 = params.spacing;
+    let rho_g = params.density * -g.z;
+    // Lattice cell of every fluid particle.
+    let mut cell_of: HashMap<[i64; 3], usize> = HashMap::new();
+    let mut cells: Vec<[i64; 3]> = Vec::new();
+    for i in 0..particles.len() {
+        if particles.kind[i] != Kind::Fluid {
+            continue;
+        }
+        let u = (particles.pos[i] - origin) / l0 - DVec3::splat(0.5);
+        let c = u.round();
+        if (u - c).abs().max_element() > 1e-6 {
+            return Err(InitialStateError::OffLattice(particles.id[i]));
+        }
+        let c = [c.x as i64, c.y as i64, c.z as i64];
+        cell_of.insert(c, i);
+        cells.push(c);
+    }
+    cells.sort_unstable();
+
+    // Connected bodies of water and their levels (the top of the highest cell).
+    let mut component: HashMap<[i64; 3], usize> = HashMap::with_capacity(cells.len());
+    let mut levels: Vec<i64> = Vec::new();
+    for &start in &cells {
+        if component.contains_key(&start) {
+            continue;
+        }
+        let id = levels.len();
+        let mut top = start[2];
+        let mut stack = vec![start];
+        component.insert(start, id);
+        while let Some(c) = stack.pop() {
+            top = top.max(c[2]);
+            for d in [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]] {
+                let n = [c[0] + d[0], c[1] + d[1], c[2] + d[2]];
+                if cell_of.contains_key(&n) && !component.contains_key(&n) {
+                    component.insert(n, id);
+                    stack.push(n);
+                }
+            }
+        }
+        levels.push(top);
+    }
+
+    // Strain of each depth below the level (in cells), solved once per depth.
+    let mut strain: HashMap<i64, f64> = HashMap::new();
+    let mut eps_of = |depth_cells: i64| -> Result<(f64, f64), InitialStateError> {
+        let p = rho_g * l0 * (depth_cells as f64 + 0.5);
+        if let Some(&e) = strain.get(&depth_cells) {
+            return Ok((e, p));
+        }
+        let e = strain_for_pressure(p, params)?;
+        strain.insert(depth_cells, e);
+        Ok((e, p))
+    };
+
+    // Target pressure and first strain of every cell (that of the squeezed ideal lattice).
+    let mut report = HydrostaticReport { water_bodies: levels.len(), ..Default::default() };
+    let mut target = Vec::with_capacity(cells.len());
+    let mut eps = Vec::with_capacity(cells.len());
+    let mut depth = Vec::with_capacity(cells.len());
+    for c in &cells {
+        let d = levels[component[c]] - c[2];
+        let (e, p) = eps_of(d)?;
+        target.push(p);
+        eps.push(e);
+        depth.push(d);
+        report.max_pressure = report.max_pressure.max(p);
+    }
+    let original: Vec<f64> = cells.iter().map(|c| particles.pos[cell_of[c]].z).collect();
+    place(particles, &cells, &cell_of, &eps, origin.z, l0);
+
+    // Then the strains are corrected against the number density the particles really have
+    // (walls, dummies and bodies beside them are not squeezed, so water beside a wall must
+    // squeeze more): ITERATIONS Jacobi sweeps, each cell's strain moved by the pressure it
+    // lacks over the lattice's d P / d eps, for cells deeper than re below the level (the top
+    // layers are short of neighbours, their pressure is the free surface's).
+    let c2rho = params.sound_speed * params.sound_speed * params.density;
+    let n0 = ReferenceValues::cubic_lattice(1.0, params.effective_radius).n0;
+    let stiffness = {
+        let e = strain_for_pressure(0.5 * report.max_pressure.max(1e-9), params)?;
+        if e > 0.0 { 0.5 * report.max_pressure / e } else { c2rho }
+    };
+    let deep = (params.effective_radius).ceil() as i64;
+    let re = params.re();
+    let ids: Vec<usize> = cells.iter().map(|c| cell_of[c]).collect();
+    for _ in 0..iterations {
+        let n = number_densities(particles, &ids, re);
+        for k in 0..cells.len() {
+            if depth[k] < deep {
+                continue;
+            }
+            let p = c2rho * (n[k] / n0 - 1.0).max(0.0);
+            eps[k] = (eps[k] + 0.7 * (target[k] - p) / stiffness).clamp(0.0, 0.5);
+        }
+        place(particles, &cells, &cell_of, &eps, origin.z, l0);
+    }
+    for (k, c) in cells.iter().enumerate() {
+        let i = cell_of[c];
+        particles.pressure[i] = target[k];
+        report.max_shift = report.max_shift.max(original[k] - particles.pos[i].z);
+    }
+    Ok(report)
+}
+
+/// Puts the fluid cells' particles at the heights their strains give: each vertical run of cells
+/// stands on the face under its lowest cell, every cell's height shrunk by its own `1 - eps`.
+/// `cells` is sorted by (x, y, z), so each column's cells come in rising z.
+fn place(particles: &mut Particles, cells: &[[i64; 3]], cell_of: &HashMap<[i64; 3], usize>, eps: &[f64], origin_z: f64, l0: f64) {
+    let mut k = 0;
+    while k < cells.len() {
+        let mut end = k + 1;
+        while end < cells.len() && cells[end][0] == cells[k][0] && cells[end][1] == cells[k][1] && cells[end][2] == cells[end - 1][2] + 1 {
+            end += 1;
+        }
+        let mut z = origin_z + l0 * cells[k][2] as f64;
+        for m in k..end {
+            let h = l0 * (1.0 - eps[m]);
+            particles.pos[cell_of[&cells[m]]].z = z + 0.5 * h;
+            z += h;
+        }
+        k = end;
+    }
+}
+
+/// Number density (METHOD.md section 4, all kinds) of the particles `ids`, by a cell list of
+/// edge re; each sum runs over the cells and their particles in a fixed order.
+fn number_densities(particles: &Particles, ids: &[usize], re: f64) -> Vec<f64> {
+    use rayon::prelude::*;
+    let key = |x: DVec3| {
+        let c = (x / re).floor();
+        [c.x as i64, c.y as i64, c.z as i64]
+    };
+    let mut grid: HashMap<[i64; 3], Vec<usize>> = HashMap::new();
+    for (j, x) in particles.pos.iter().enumerate() {
+        grid.entry(key(*x)).or_default().push(j);
+    }
+    ids.par_iter()
+        .map(|&i| {
+            let x = particles.pos[i];
+            let c = key(x);
+            let mut n = 0.0;
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        if let Some(list) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                            for &j in list {
+                                if j != i {
+                                    n += weight((particles.pos[j] - x).length(), re);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            n
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_squeezed_lattice_has_the_pressure_asked_for() {
+        let mut params = Parameters::new(0.01, 2.0, DVec3::splat(-1.0), DVec3::splat(1.0));
+        params.sound_speed = 10.0;
+        let n0 = ReferenceValues::cubic_lattice(1.0, 2.1).n0;
+        assert!((squeezed_number_density(0.0, 2.1) - n0).abs() < 1e-12);
+        for p in [10.0, 1000.0, 3000.0] {
+            let e = strain_for_pressure(p, &params).unwrap();
+            let got = 100.0 * 1000.0 * (squeezed_number_density(e, 2.1) / n0 - 1.0);
+            assert!((got - p).abs() < 1e-6 * p, "{p}: {got}");
+            // Small strains: about p / (rho c^2 k) with k between 1 and 2 (the uniaxial volume
+            // change is eps, the number density grows a little faster than the volume shrinks).
+            let k = p / (100.0 * 1000.0 * e);
+            assert!(k > 1.0 && k < 2.0, "k = {k}");
+        }
+        assert_eq!(strain_for_pressure(-1.0, &params).unwrap(), 0.0);
+        assert!(matches!(strain_for_pressure(1e9, &params), Err(InitialStateError::TooDeep { .. })));
+    }
+
+    #[test]
+    fn columns_squeeze_onto_their_floor_with_their_levels() {
+        // The layout, without the correction against the real number density (these columns
+        // have no neighbours beside them; see tests/still_water.rs for the corrected state).
+        // Two separate pools (3 and 5 cells deep) and one pool with a step, on the lattice.
+        let l0 = 0.01;
+        let mut params = Parameters::new(l0, 2.0, DVec3::splat(-1.0), DVec3::splat(1.0));
+        params.sound_speed = 5.0;
+        let mut p = Particles::default();
+        let at = |i: i64, j: i64, k: i64| DVec3::new(i as f64 + 0.5, j as f64 + 0.5, k as f64 + 0.5) * l0;
+        for k in 0..3 {
+            p.push(at(0, 0, k), Kind::Fluid, 0);
+        }
+        for k in 0..5 {
+            p.push(at(5, 0, k), Kind::Fluid, 0);
+            p.push(at(6, 0, k), Kind::Fluid, 0);
+        }
+        // A cell of water on a ledge, joined to the deep pool through x: it takes its level.
+        p.push(at(7, 0, 3), Kind::Fluid, 0);
+        p.push(at(7, 0, 4), Kind::Fluid, 0);
+        p.push(at(3, 0, 0), Kind::Wall, 0);
+        let before = p.clone();
+        let r = squeeze(&mut p, DVec3::ZERO, &params, 0).unwrap();
+        assert_eq!(r.water_bodies, 2);
+        let rho_g = 1000.0 * 9.81;
+        for i in 0..p.len() {
+            if p.kind[i] != Kind::Fluid {
+                assert_eq!(p.pos[i], before.pos[i]);
+                continue;
+            }
+            let top = if before.pos[i].x < 0.02 { 3.0 } else { 5.0 } * l0;
+            assert!((p.pressure[i] - rho_g * (top - before.pos[i].z)).abs() < 1e-9);
+            // Shifted down, never up, by less than the column's total strain.
+            let shift = before.pos[i].z - p.pos[i].z;
+            assert!(shift > 0.0 && shift < 5.0 * l0 * strain_for_pressure(rho_g * top, &params).unwrap());
+            assert_eq!((p.pos[i].x, p.pos[i].y), (before.pos[i].x, before.pos[i].y));
+        }
+        // Within a column, the squeezed spacing is l0 (1 - eps) of the pressures either side.
+        let col: Vec<f64> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid && before.pos[i].x < 0.06 && before.pos[i].x > 0.05).map(|i| p.pos[i].z).collect();
+        for w in col.windows(2) {
+            assert!(w[1] - w[0] < l0 && w[1] - w[0] > 0.9 * l0);
+        }
+        // The ledge's lower cell stands on the face at z = 3 l0 (what is under it stays).
+        let ledge = (0..p.len()).find(|&i| before.pos[i] == at(7, 0, 3)).unwrap();
+        let eps = strain_for_pressure(rho_g * 1.5 * l0, &params).unwrap();
+        assert!((p.pos[ledge].z - (3.0 * l0 + 0.5 * l0 * (1.0 - eps))).abs() < 1e-12);
+        params.gravity = DVec3::new(1.0, 0.0, -9.81);
+        assert!(matches!(hydrostatic(&mut p.clone(), DVec3::ZERO, &params), Err(InitialStateError::GravityNotVertical(_))));
+        params.gravity = DVec3::new(0.0, 0.0, -9.81);
+        let mut off = before.clone();
+        off.pos[0].x += 0.3 * l0;
+        assert_eq!(hydrostatic(&mut off, DVec3::ZERO, &params), Err(InitialStateError::OffLattice(0)));
+    }
+}
