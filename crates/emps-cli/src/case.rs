@@ -534,13 +534,22 @@ impl Case {
             let path = dir.join(&o.file);
             let cells = crate::voxelize::voxelize_for_scene(&path, o.unit.as_deref(), o.scale, o.rotate, o.translate, l0, tmin)
                 .map_err(|e| err(at("obstacle", i, "file"), &format!("obstacle[{i}].file"), format!("{e:#}")))?;
+            // Inside the walls and above the floor; it may rise above the walls' top (a building
+            // taller than the tank): that part stands in the air.
+            let mut highest = f64::NEG_INFINITY;
             let outside = cells.iter().any(|c| {
                 let p = tmin + l0 * (DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) + DVec3::splat(0.5));
-                !interior.contains(p)
+                highest = highest.max(p.z);
+                !interior.contains(DVec3::new(p.x, p.y, p.z.min(interior.max.z - 0.25 * l0)))
             });
             if outside {
-                return Err(err(at("obstacle", i, "file"), &format!("obstacle[{i}]"), "part of the obstacle lies outside the tank".into()));
+                return Err(err(
+                    at("obstacle", i, "file"),
+                    &format!("obstacle[{i}]"),
+                    "part of the obstacle lies outside the tank's walls or below its floor".into(),
+                ));
             }
+            top = top.max(highest + 0.5 * l0);
             solids.push(SolidSpec { name: o.file.clone(), cells, wall_layers: o.wall_layers, dummy_layers: o.dummy_layers });
         }
 

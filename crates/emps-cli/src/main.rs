@@ -46,11 +46,18 @@ fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) if e.use_stderr() => {
-            // One line, like every other error of emps (clap's usage hint is left out).
+            // One line, like every other error of emps: clap's message with what it lists on the
+            // lines below it (the missing <CASE>, say), without the usage hint.
             let text = e.to_string();
-            let first = text.lines().next().unwrap_or("").trim_start_matches("error: ");
-            eprintln!("emps: error: {first}");
-            return ExitCode::from(2);
+            let parts: Vec<&str> = text
+                .lines()
+                .take_while(|l| !l.starts_with("Usage:") && !l.starts_with("For more information"))
+                .map(|l| l.trim())
+                .filter(|l| !l.is_empty())
+                .collect();
+            let line = parts.join(" ").trim_start_matches("error: ").replace(": <", ": <").to_string();
+            eprintln!("emps: error: {line}");
+            return ExitCode::from(EXIT_USAGE);
         }
         Err(e) => {
             let _ = e.print();
@@ -70,13 +77,26 @@ fn main() -> ExitCode {
         Err(e) => {
             let mut msg = format!("{e}");
             for cause in e.chain().skip(1) {
-                msg.push_str(&format!(": {cause}"));
+                // Errors that print their source already are not repeated.
+                let c = cause.to_string();
+                if !msg.ends_with(&c) {
+                    msg.push_str(&format!(": {c}"));
+                }
             }
             eprintln!("emps: error: {msg}");
-            ExitCode::FAILURE
+            if e.downcast_ref::<run::BlowUp>().is_some() {
+                ExitCode::from(EXIT_BLOW_UP)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }
+
+/// Exit codes (README): 0 done; 1 an error (bad input, a file that cannot be read or written);
+/// 2 a command line clap cannot parse; 3 a run stopped by a blow-up (its last good state kept).
+const EXIT_USAGE: u8 = 2;
+const EXIT_BLOW_UP: u8 = 3;
 
 /// Parses "X,Y,Z" into three finite numbers.
 pub(crate) fn parse_triple(s: &str) -> Result<[f64; 3], String> {

@@ -26,15 +26,20 @@ type Track = Vec<(f64, String, [f64; 3], DQuat)>;
 
 fn read_bodies(dir: &Path) -> Result<Track> {
     let path = dir.join("bodies.csv");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .flexible(true)
+        .from_path(&path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
     let mut out = Vec::new();
-    for (n, line) in text.lines().enumerate().skip(1) {
-        let c: Vec<&str> = line.split(',').collect();
+    for (n, record) in reader.records().enumerate() {
+        let line = n + 2;
+        let c = record.with_context(|| format!("{}:{line}: not a CSV row", path.display()))?;
         if c.len() < 10 {
-            bail!("{}:{}: expected at least 10 columns (time,body,name,x,y,z,qw,qx,qy,qz,...)", path.display(), n + 1);
+            bail!("{}:{line}: expected at least 10 columns (time,body,name,x,y,z,qw,qx,qy,qz,...)", path.display());
         }
         let num = |k: usize| -> Result<f64> {
-            c[k].parse::<f64>().with_context(|| format!("{}:{}: column {} is not a number", path.display(), n + 1, k + 1))
+            c[k].parse::<f64>().with_context(|| format!("{}:{line}: column {} is not a number", path.display(), k + 1))
         };
         out.push((num(0)?, c[2].to_string(), [num(3)?, num(4)?, num(5)?], DQuat::from_xyzw(num(7)?, num(8)?, num(9)?, num(6)?)));
     }

@@ -23,7 +23,7 @@ pub struct RunArgs {
     #[arg(long, short)]
     pub output: Option<PathBuf>,
     /// Simulated end time (s), overriding the case's.
-    #[arg(long, value_parser = crate::parse_positive)]
+    #[arg(long, value_parser = crate::parse_positive, allow_hyphen_values = true)]
     pub end_time: Option<f64>,
     /// Worker threads (default: all cores). Results do not depend on it.
     #[arg(long)]
@@ -34,7 +34,40 @@ pub struct RunArgs {
     /// No progress display.
     #[arg(long)]
     pub quiet: bool,
+    /// Write into an output folder that is not empty, replacing the outputs of an earlier run
+    /// there (snapshots, instruments, log, bodies, summary, checkpoints); other files are kept.
+    #[arg(long, conflicts_with = "resume")]
+    pub force: bool,
 }
+
+/// Removes what `emps run` writes in `dir` (for `--force`), and nothing else.
+fn clear_outputs(dir: &Path) -> Result<()> {
+    for sub in ["snapshots", "instruments"] {
+        let p = dir.join(sub);
+        if p.is_dir() {
+            std::fs::remove_dir_all(&p).with_context(|| format!("{}: cannot remove it", p.display()))?;
+        }
+    }
+    for f in ["log.csv", "bodies.csv", "summary.json", "particles.pvd", "checkpoint.bin", "checkpoint_last_good.bin", "case.toml"] {
+        let p = dir.join(f);
+        if p.is_file() {
+            std::fs::remove_file(&p).with_context(|| format!("{}: cannot remove it", p.display()))?;
+        }
+    }
+    Ok(())
+}
+
+/// A run stopped by a blow-up (its own exit code).
+#[derive(Debug)]
+pub struct BlowUp(pub String);
+
+impl std::fmt::Display for BlowUp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for BlowUp {}
 
 #[derive(Args)]
 pub struct CheckArgs {
@@ -177,39 +210,18 @@ impl Outputs {
             Ok(())
         })?;
         if !sim.bodies.is_empty() {
-            let mut rows = String::new();
+            // Through the csv crate, so a body name with a comma or a quote is quoted.
+            let mut w = csv::WriterBuilder::new().has_headers(false).from_writer(Vec::new());
             for (b, body) in sim.bodies.iter().enumerate() {
-                let (x, q, v, w) = (body.position, body.orientation, body.velocity, body.angular_velocity);
+                let (x, q, v, wv) = (body.position, body.orientation, body.velocity, body.angular_velocity);
                 let (f, t, fc) = (body.fluid_force, body.fluid_torque, body.contact_force);
-                rows.push_str(&format!(
-                    "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-                    sim.time(),
-                    b,
-                    body.name,
-                    x.x,
-                    x.y,
-                    x.z,
-                    q.w,
-                    q.x,
-                    q.y,
-                    q.z,
-                    v.x,
-                    v.y,
-                    v.z,
-                    w.x,
-                    w.y,
-                    w.z,
-                    f.x,
-                    f.y,
-                    f.z,
-                    t.x,
-                    t.y,
-                    t.z,
-                    fc.x,
-                    fc.y,
-                    fc.z
-                ));
+                let mut record = vec![sim.time().to_string(), b.to_string(), body.name.clone()];
+                for value in [x.x, x.y, x.z, q.w, q.x, q.y, q.z, v.x, v.y, v.z, wv.x, wv.y, wv.z, f.x, f.y, f.z, t.x, t.y, t.z, fc.x, fc.y, fc.z] {
+                    record.push(value.to_string());
+                }
+                w.write_record(&record).context("bodies.csv")?;
             }
+            let rows = String::from_utf8(w.into_inner().context("bodies.csv")?).context("bodies.csv")?;
             self.bodies.push((sim.step, rows));
             write_atomic(&self.dir.join("bodies.csv"), |w| {
                 use std::io::Write;
@@ -371,7 +383,36 @@ pub fn run(a: RunArgs) -> Result<()> {
     let case = Case::load(&a.case, a.end_time)?;
     let stem = a.case.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "case".into());
     let dir = a.resume.clone().or(a.output.clone()).unwrap_or_else(|| PathBuf::from("out").join(&stem));
+    if let Some(rdir) = &a.resume {
+        if !rdir.is_dir() {
+            bail!("cannot resume: {} is not a folder (give the output folder of the run to go on with)", rdir.display());
+        }
+        if !rdir.join("checkpoint.bin").is_file() {
+            bail!("cannot resume: {} holds no checkpoint.bin (the run wrote none yet, or this is not its output folder)", rdir.display());
+        }
+    }
+    if a.resume.is_none() {
+        let entries = std::fs::read_dir(&dir).map(|d| d.count()).unwrap_or(0);
+        if entries > 0 && !a.force {
+            bail!(
+                "{}: the output folder is not empty (an earlier run's outputs?); give --force to replace them, --resume {} to go on with that run, or another --output",
+                dir.display(),
+                dir.display()
+            );
+        }
+        if entries > 0 {
+            clear_outputs(&dir)?;
+        }
+    }
     std::fs::create_dir_all(dir.join("snapshots")).with_context(|| format!("{}: cannot create the output folder", dir.display()))?;
+    if a.resume.is_none() {
+        // The case as it was run, for the record (its relative file paths point from where the
+        // original lies).
+        write_atomic(&dir.join("case.toml"), |w| {
+            use std::io::Write;
+            w.write_all(case.text.as_bytes())
+        })?;
+    }
 
     // The instruments are checked against the scene as built at t = 0 (also when resuming:
     // sensors on bodies and gates are placed from there), before any step.
@@ -548,7 +589,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         writeln!(w, "{}", serde_json::to_string_pretty(&summary).unwrap_or_default())
     })?;
     if let Some(e) = failure {
-        bail!("{e}; the last good state is in {}", dir.join("snapshots/last_good.vtu").display());
+        return Err(BlowUp(format!("{e}; the last good state is in {}", dir.join("snapshots/last_good.vtu").display())).into());
     }
     if !a.quiet {
         eprintln!(

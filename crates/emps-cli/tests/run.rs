@@ -109,7 +109,7 @@ fn a_blow_up_stops_with_a_message_and_keeps_the_last_good_state() {
     let out_dir = dir.path().join("out");
     let out = emps(&["run", s(&case), "-o", s(&out_dir), "--quiet"]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(3), "a blow-up has its own exit code: {err}");
     assert!(err.contains("warning") && err.contains("Courant"), "{err}");
     assert!(err.contains("blow-up"), "{err}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap()).unwrap();
@@ -260,4 +260,92 @@ fn an_stl_obstacle_becomes_wall_and_dummy_layers_on_the_lattice() {
     assert_eq!(count(&text, "dummy") - count(&base, "dummy"), 8);
     assert_eq!(count(&base, "fluid") - count(&text, "fluid"), 64);
     assert!(text.contains("fluid cells left out where walls, gates or obstacles are: 64"), "{text}");
+}
+
+/// The messages a new user met (issue 11), each on one line, naming what is wrong.
+#[test]
+fn messages_name_what_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let one_line = |out: &Output, code: i32, what: &str| {
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        assert_eq!(out.status.code(), Some(code), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(err.contains(what), "'{err}' should say '{what}'");
+        err
+    };
+    // No case: the missing argument is named.
+    one_line(&emps(&["run"]), 2, "<CASE>");
+    let case = small_case(d, "");
+    // A negative end time is a value, refused as one.
+    one_line(&emps(&["run", s(&case), "--end-time", "-1"]), 2, "-1 is not a positive");
+    // Resuming from a folder that is not there: said once, and no folder is made.
+    let missing = d.join("missing");
+    let err = one_line(&emps(&["run", s(&case), "--resume", s(&missing)]), 1, "is not a folder");
+    assert!(!err.contains("No such file"), "{err}");
+    assert!(!missing.exists());
+    // A text file is not taken for a binary STL.
+    std::fs::write(d.join("notes.stl"), "These are my notes about the tank, not a mesh.\n".repeat(4)).unwrap();
+    one_line(&emps(&["voxelize", s(&d.join("notes.stl")), "--spacing", "0.01"]), 1, "text but not an STL");
+    // A non-empty output folder is refused, then replaced with --force; the case is copied.
+    let out = d.join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet", "--end-time", "0.02"]));
+    assert_eq!(std::fs::read_to_string(out.join("case.toml")).unwrap(), std::fs::read_to_string(&case).unwrap());
+    let before = std::fs::read(out.join("log.csv")).unwrap();
+    one_line(&emps(&["run", s(&case), "-o", s(&out), "--quiet"]), 1, "--force");
+    assert_eq!(std::fs::read(out.join("log.csv")).unwrap(), before, "the earlier run's outputs were touched");
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet", "--force", "--end-time", "0.01"]));
+    assert!(std::fs::read_to_string(out.join("log.csv")).unwrap().lines().count() < before.iter().filter(|&&b| b == b'\n').count());
+    assert_eq!(std::fs::read_to_string(out.join("notes.txt")).unwrap(), "mine");
+    one_line(&emps(&["run", s(&case), "--resume", s(&out), "--force"]), 2, "--force");
+}
+
+/// A body name with a comma is quoted in bodies.csv, and `emps plot` reads it back.
+#[test]
+fn a_body_name_with_a_comma_is_quoted() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = body_case(dir.path(), "name = \"block, \\\"A\\\"\"\nfile = \"box.stl\"\ntranslate = [0.08, 0.03, 0.06]\ndensity = 500.0");
+    let out = dir.path().join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    let csv = std::fs::read_to_string(out.join("bodies.csv")).unwrap();
+    let header_columns = csv.lines().next().unwrap().split(',').count();
+    let row = csv.lines().nth(1).unwrap();
+    assert!(row.contains(",\"block, \"\"A\"\"\","), "{row}");
+    // Outside the quotes, the row has the header's columns.
+    let mut quoted = false;
+    let commas = row.chars().filter(|&c| {
+        if c == '"' {
+            quoted = !quoted;
+        }
+        c == ',' && !quoted
+    });
+    assert_eq!(commas.count() + 1, header_columns);
+    let png = dir.path().join("t.png");
+    ok(emps(&["plot", s(&out), "-o", s(&png)]));
+}
+
+/// An obstacle taller than the tank's walls (a building rising above the open top) is taken:
+/// the part above the walls stands in the air.
+#[test]
+fn an_obstacle_may_rise_above_the_walls() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = body_case(dir.path(), "file = \"box.stl\"\ntranslate = [0.02, 0.03, 0.02]\ndensity = 500.0");
+    let tall = emps_geometry::to_binary_stl(&emps_geometry::shapes::box_soup(emps_geometry::DVec3::new(0.04, 0.04, 0.2)), "tower");
+    std::fs::write(dir.path().join("tower.stl"), tall).unwrap();
+    // The tank is 0.15 m deep; the tower, standing on the floor, is 0.2 m tall.
+    let text = std::fs::read_to_string(&case)
+        .unwrap()
+        .replace("[[body]]", "[[obstacle]]")
+        .replace("\"box.stl\"", "\"tower.stl\"")
+        .replace("translate = [0.02, 0.03, 0.02]", "translate = [0.12, 0.05, 0.1]")
+        .replace("density = 500.0", "");
+    std::fs::write(&case, text).unwrap();
+    ok(emps(&["run", s(&case), "-o", s(&dir.path().join("out")), "--quiet"]));
+    // Through a side wall it is still refused.
+    let text = std::fs::read_to_string(&case).unwrap().replace("translate = [0.12, 0.05, 0.1]", "translate = [0.19, 0.05, 0.1]");
+    std::fs::write(&case, text).unwrap();
+    let out = emps(&["check", s(&case)]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("outside the tank's walls"));
 }

@@ -57,6 +57,8 @@ pub enum StlParseError {
     UnexpectedEof { line: usize },
     #[error("line {line}: the text is not valid UTF-8 / ASCII (expected ASCII STL)")]
     NotText { line: usize },
+    #[error("the file is text but not an STL: ASCII STL starts with 'solid', this starts with '{start}' (and it is no binary STL either)")]
+    TextNotStl { start: String },
 }
 
 /// Parses STL bytes of either encoding.
@@ -73,10 +75,22 @@ pub fn parse_stl(bytes: &[u8]) -> Result<Stl, StlParseError> {
     if looks_like_ascii(bytes) {
         return parse_ascii(bytes);
     }
+    if is_text(bytes) {
+        let line = String::from_utf8_lossy(bytes).lines().map(str::trim).find(|l| !l.is_empty()).unwrap_or("").to_string();
+        let start: String = line.chars().take(40).collect();
+        return Err(StlParseError::TextNotStl { start: if start.len() < line.len() { format!("{start}...") } else { start } });
+    }
     if bytes.len() < 84 {
         return Err(StlParseError::TooShort { actual: bytes.len() });
     }
     parse_binary(bytes)
+}
+
+/// Printable ASCII text (tabs, line ends) in the first kilobyte: a binary STL whose size does not
+/// match its header has float bytes there.
+fn is_text(bytes: &[u8]) -> bool {
+    let head = &bytes[..bytes.len().min(1024)];
+    head.iter().all(|&b| b == b'\t' || b == b'\n' || b == b'\r' || b == 0x0c || (0x20..0x7f).contains(&b))
 }
 
 /// An ASCII STL starts with `solid` (after optional white space) and has no NUL or other control
@@ -87,8 +101,7 @@ fn looks_like_ascii(bytes: &[u8]) -> bool {
     if rest.len() < 5 || !rest[..5].eq_ignore_ascii_case(b"solid") {
         return false;
     }
-    let head = &bytes[..bytes.len().min(1024)];
-    head.iter().all(|&b| b == b'\t' || b == b'\n' || b == b'\r' || b == 0x0c || (0x20..0x7f).contains(&b))
+    is_text(bytes)
 }
 
 fn parse_binary(bytes: &[u8]) -> Result<Stl, StlParseError> {
@@ -396,7 +409,8 @@ mod tests {
         assert_eq!(parse_stl(bad.as_bytes()), Err(StlParseError::BadNumber { line: 4, text: "banana".into() }));
         let cut = "solid x\nfacet normal 0 0 1\nouter loop\nvertex 1 2 3\n";
         assert_eq!(parse_stl(cut.as_bytes()), Err(StlParseError::UnexpectedEof { line: 2 }));
-        assert!(matches!(parse_stl(b"hello world"), Err(StlParseError::TooShort { .. })));
+        assert!(matches!(parse_stl(b"hello world"), Err(StlParseError::TextNotStl { .. })));
+        assert!(matches!(parse_stl(b"\x00\x01\x02 short binary"), Err(StlParseError::TooShort { .. })));
         let mut bin = to_binary_stl(&tri(), "x");
         bin[84 + 12..84 + 16].copy_from_slice(&f32::INFINITY.to_le_bytes());
         assert!(matches!(parse_stl(&bin), Err(StlParseError::NonFiniteBinary { index: 0, .. })));
