@@ -262,11 +262,35 @@ pub struct OutputSection {
     /// not only once in `boundary.vtu` (default false).
     #[serde(default)]
     pub wall_pressure: bool,
+    /// Floating-point values of the snapshots: "float32" (default) or "float64".
+    #[serde(default = "default_precision")]
+    pub precision: Precision,
+    /// zlib-compress the snapshots (default true).
+    #[serde(default = "default_true")]
+    pub compress: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    Float32,
+    Float64,
+}
+
+fn default_precision() -> Precision {
+    Precision::Float32
 }
 
 impl Default for OutputSection {
     fn default() -> Self {
-        OutputSection { interval: None, checkpoint_interval: None, snapshots: true, wall_pressure: false }
+        OutputSection {
+            interval: None,
+            checkpoint_interval: None,
+            snapshots: true,
+            wall_pressure: false,
+            precision: Precision::Float32,
+            compress: true,
+        }
     }
 }
 

@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use emps_io::checkpoint::{read_checkpoint, write_checkpoint, Header};
 use emps_io::instruments::InstrumentObserver;
-use emps_io::{write_atomic, write_points, write_pvd, Field, PointCloud};
+use emps_io::{write_atomic, write_pvd, Field, PointCloud};
 use emps_solver::{Particles, RigidBody, Simulation};
 use serde_json::json;
 
@@ -90,7 +90,22 @@ fn is_static(p: &Particles, i: usize) -> bool {
 }
 
 /// Snapshot of (a selection of) the particles as VTU, with the particles ordered by id.
-pub fn write_snapshot(path: &Path, p: &Particles, selection: Selection) -> Result<()> {
+/// How snapshots are stored, and n0 for the `number_density_ratio` field.
+#[derive(Clone, Copy, Debug)]
+pub struct SnapshotFormat {
+    pub float64: bool,
+    pub compress: bool,
+    pub n0: f64,
+}
+
+impl SnapshotFormat {
+    fn of(case: &Case, n0: f64) -> SnapshotFormat {
+        let o = &case.parsed.output;
+        SnapshotFormat { float64: o.precision == crate::case::Precision::Float64, compress: o.compress, n0 }
+    }
+}
+
+pub fn write_snapshot(path: &Path, p: &Particles, selection: Selection, format: SnapshotFormat, time: f64) -> Result<()> {
     let mut keep: Vec<usize> = (0..p.len())
         .filter(|&i| match selection {
             Selection::All => true,
@@ -105,16 +120,18 @@ pub fn write_snapshot(path: &Path, p: &Particles, selection: Selection) -> Resul
     let id: Vec<i32> = keep.iter().map(|&i| p.id[i] as i32).collect();
     let group: Vec<i32> = keep.iter().map(|&i| p.group[i] as i32).collect();
     let pressure: Vec<f64> = keep.iter().map(|&i| p.pressure[i]).collect();
-    let n: Vec<f64> = keep.iter().map(|&i| p.number_density[i]).collect();
+    // n / n0 (n0 is in summary.json): 1 in the bulk of still water, below it at the surface.
+    let ratio: Vec<f64> = keep.iter().map(|&i| p.number_density[i] / format.n0).collect();
     let fields = [
         ("kind", Field::U8(&kind)),
         ("velocity", Field::Vec3(&vel)),
         ("pressure", Field::F64(&pressure)),
-        ("number_density", Field::F64(&n)),
+        ("number_density_ratio", Field::F64(&ratio)),
         ("id", Field::I32(&id)),
         ("group", Field::I32(&group)),
     ];
-    write_points(path, &PointCloud { points: &points, fields: &fields })?;
+    let options = emps_io::VtuOptions { float32: !format.float64, compress: format.compress, time: Some(time) };
+    emps_io::write_vtu_with(path, &PointCloud { points: &points, fields: &fields }, options)?;
     Ok(())
 }
 
@@ -177,6 +194,7 @@ struct Outputs {
     bodies: Vec<(u64, String)>,
     /// Snapshots hold the walls too (no separate boundary part).
     walls_in_snapshots: bool,
+    format: SnapshotFormat,
 }
 
 impl Outputs {
@@ -238,6 +256,8 @@ impl Outputs {
                 &self.dir.join(&name),
                 &sim.particles,
                 if self.walls_in_snapshots { Selection::All } else { Selection::Moving },
+                self.format,
+                sim.time(),
             )?;
             self.pvd.push((sim.step, sim.time(), name));
             self.next_snapshot += 1;
@@ -266,7 +286,7 @@ impl Outputs {
     /// The driver state of a checkpoint, keeping only the outputs on the schedule (every
     /// `every` steps): a run stopped between outputs wrote one extra at its end, which the
     /// uninterrupted run does not have.
-    fn restore(dir: &Path, v: &serde_json::Value, every: u64, walls_in_snapshots: bool) -> Result<Outputs> {
+    fn restore(dir: &Path, v: &serde_json::Value, every: u64, walls_in_snapshots: bool, format: SnapshotFormat) -> Result<Outputs> {
         let mut log: Vec<(u64, String)> = serde_json::from_value(v["log"].clone()).context("checkpoint: driver state")?;
         let mut pvd: Vec<(u64, f64, String)> = serde_json::from_value(v["pvd"].clone()).context("checkpoint: driver state")?;
         let mut bodies: Vec<(u64, String)> = serde_json::from_value(v["bodies"].clone()).unwrap_or_default();
@@ -274,7 +294,7 @@ impl Outputs {
         pvd.retain(|e| e.0 % every == 0);
         bodies.retain(|e| e.0 % every == 0);
         let next_snapshot = pvd.len() as u64;
-        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots })
+        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots, format })
     }
 }
 
@@ -434,7 +454,8 @@ pub fn run(a: RunArgs) -> Result<()> {
         sim.step = h.step;
         sim.removed = h.removed;
         let every = ((case.output_interval / h.params.dt).round() as u64).max(1);
-        let outputs = Outputs::restore(&dir, &h.extra, every, case.parsed.output.wall_pressure)?;
+        let format = SnapshotFormat::of(&case, sim.reference.n0);
+        let outputs = Outputs::restore(&dir, &h.extra, every, case.parsed.output.wall_pressure, format)?;
         let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
         let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
         observer_state = h.extra["instruments"].clone();
@@ -452,6 +473,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             next_snapshot: 0,
             bodies: Vec::new(),
             walls_in_snapshots: case.parsed.output.wall_pressure,
+            format: SnapshotFormat::of(&case, sim.reference.n0),
         };
         let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
         let initial_state = match &report.hydrostatic {
@@ -476,7 +498,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     if sim.step == 0 {
         observer.observe(&sim)?;
         if snapshots && !walls_in_snapshots {
-            write_snapshot(&dir.join("snapshots/boundary.vtu"), &sim.particles, Selection::Static)?;
+            write_snapshot(&dir.join("snapshots/boundary.vtu"), &sim.particles, Selection::Static, outputs.format, sim.time())?;
         }
         outputs.record(&sim, snapshots)?;
     }
@@ -541,6 +563,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         "acoustic_courant": sim.params.acoustic_courant(),
         "velocity_courant": sim.params.velocity_courant(),
         "bytes_per_particle": sim.bytes_per_particle(),
+        "reference": { "n0": sim.reference.n0, "n0_grad": sim.reference.n0_grad, "lambda0_m2": sim.reference.lambda0, "lattice_neighbours": sim.reference.neighbours },
         "stage_seconds": timers,
         "final": d,
         "wall_pressure_unreached": sim.unreached,
@@ -572,7 +595,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         summary["error"] = json!(e.to_string());
         {
             let LastGood { step, particles, removed, bodies, instruments } = &last_good;
-            write_snapshot(&dir.join("snapshots/last_good.vtu"), particles, Selection::All)?;
+            write_snapshot(&dir.join("snapshots/last_good.vtu"), particles, Selection::All, outputs.format, *step as f64 * sim.params.dt)?;
             let mut h = header(&sim, &outputs);
             h.step = *step;
             h.removed = *removed;

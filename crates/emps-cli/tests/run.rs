@@ -64,6 +64,33 @@ fn a_run_writes_snapshots_log_checkpoint_and_summary() {
     assert_eq!(pvd.matches("part=\"0\"").count(), 7);
     assert!(out.join("snapshots/boundary.vtu").exists() && out.join("snapshots/particles_00006.vtu").exists());
     assert!(out.join("checkpoint.bin").exists());
+    let reference = &summary["reference"];
+    assert!((reference["n0"].as_f64().unwrap() - 5.6695).abs() < 1e-4 && (reference["n0_grad"].as_f64().unwrap() - 23.1676).abs() < 1e-4);
+    assert!((reference["lambda0_m2"].as_f64().unwrap() / 1e-4 - 1.4478).abs() < 1e-4);
+    // The last snapshot (t = 0.06 s, the checkpoint's state) reads back in a VTU reader with the
+    // run's positions and velocities in Float32, its time, and n / n0 (the checkpoint keeps no
+    // pressures: for fluid they follow from n / n0 by the equation of state).
+    let (h, particles, _) = emps_io::checkpoint::read_checkpoint(&out.join("checkpoint.bin")).unwrap();
+    let snap = emps_io::vtu_read::read_vtu(&out.join("snapshots/particles_00006.vtu")).unwrap();
+    assert_eq!(snap.time, Some(h.step as f64 * h.params.dt));
+    assert!(pvd.contains(&format!("timestep=\"{}\"", snap.time.unwrap())), "{pvd}");
+    let ids = &snap.array("id").unwrap().values;
+    let pressure = &snap.array("pressure").unwrap().values;
+    let ratio = &snap.array("number_density_ratio").unwrap().values;
+    let vel = &snap.array("velocity").unwrap().values;
+    let c2 = h.params.sound_speed * h.params.sound_speed * h.params.density;
+    assert_eq!(snap.array("pressure").unwrap().vtk_type, "Float32");
+    let mut checked = 0;
+    for i in 0..particles.len() {
+        let Some(k) = ids.iter().position(|&v| v == particles.id[i] as f64) else { continue };
+        let p = particles.pos[i];
+        assert_eq!(snap.points[k], [p.x as f32 as f64, p.y as f32 as f64, p.z as f32 as f64]);
+        let u = particles.vel[i];
+        assert_eq!(&vel[3 * k..3 * k + 3], &[u.x as f32 as f64, u.y as f32 as f64, u.z as f32 as f64]);
+        assert!((pressure[k] - c2 * (ratio[k] - 1.0).max(0.0)).abs() < 1e-6 * c2, "{} against {}", pressure[k], c2 * (ratio[k] - 1.0));
+        checked += 1;
+    }
+    assert_eq!(checked, 192, "every fluid particle is in the snapshot");
     // No temporary file is left anywhere.
     for entry in std::fs::read_dir(&out).unwrap().chain(std::fs::read_dir(out.join("snapshots")).unwrap()) {
         let name = entry.unwrap().file_name().to_string_lossy().to_string();

@@ -10,6 +10,8 @@ use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
+pub mod vtu_read;
+
 #[non_exhaustive]
 #[derive(Debug, Error)]
 pub enum IoError {
@@ -109,9 +111,69 @@ pub fn write_points(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
     }
 }
 
-/// VTK XML unstructured grid, binary appended raw data with UInt64 headers, one vertex cell per
-/// point (so ParaView shows the points without a filter).
+/// How a VTU file stores its arrays.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VtuOptions {
+    /// Floating-point arrays (points, vectors, scalars) as Float32 instead of Float64.
+    pub float32: bool,
+    /// zlib-compressed appended data (`vtkZLibDataCompressor`, blocks of 32 KiB).
+    pub compress: bool,
+    /// The simulated time, written as the field `TimeValue` that ParaView reads.
+    pub time: Option<f64>,
+}
+
+impl VtuOptions {
+    /// Float64, uncompressed, no time: what `write_vtu` writes.
+    pub const RAW: VtuOptions = VtuOptions { float32: false, compress: false, time: None };
+    /// The snapshots' default: Float32, compressed, with the time.
+    pub fn compact(time: f64) -> VtuOptions {
+        VtuOptions { float32: true, compress: true, time: Some(time) }
+    }
+}
+
+/// Block size of the compressed data (VTK's default).
+const BLOCK: usize = 1 << 15;
+
+/// The bytes of one appended array: a UInt64 size header and the data, or VTK's compression
+/// header (blocks, block size, size of a partial last block or 0, compressed sizes) and the
+/// zlib-compressed blocks (compressed in parallel, each on its own, so the bytes do not depend
+/// on the thread count).
+fn appended_block(data: Vec<u8>, compress: bool) -> Vec<u8> {
+    if !compress {
+        let mut out = Vec::with_capacity(8 + data.len());
+        out.extend((data.len() as u64).to_le_bytes());
+        out.extend(data);
+        return out;
+    }
+    use rayon::prelude::*;
+    let blocks: Vec<Vec<u8>> = data
+        .par_chunks(BLOCK)
+        .map(|chunk| {
+            let mut e = flate2::write::ZlibEncoder::new(Vec::with_capacity(chunk.len() / 2), flate2::Compression::fast());
+            e.write_all(chunk).and_then(|_| e.finish()).unwrap_or_default()
+        })
+        .collect();
+    let mut out = Vec::new();
+    out.extend((blocks.len() as u64).to_le_bytes());
+    out.extend((BLOCK as u64).to_le_bytes());
+    out.extend(((data.len() % BLOCK) as u64).to_le_bytes());
+    for b in &blocks {
+        out.extend((b.len() as u64).to_le_bytes());
+    }
+    for b in blocks {
+        out.extend(b);
+    }
+    out
+}
+
+/// VTK XML unstructured grid, binary appended raw data with UInt64 headers, Float64, one vertex
+/// cell per point (so ParaView shows the points without a filter).
 pub fn write_vtu(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
+    write_vtu_with(path, cloud, VtuOptions::RAW)
+}
+
+/// [`write_vtu`] with the storage of `options`.
+pub fn write_vtu_with(path: &Path, cloud: &PointCloud, options: VtuOptions) -> Result<(), IoError> {
     cloud.check(path)?;
     let n = cloud.points.len();
     let mut blocks: Vec<Vec<u8>> = Vec::new();
@@ -121,28 +183,58 @@ pub fn write_vtu(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
         xml.push_str(&format!(
             "        <DataArray type=\"{ty}\" Name=\"{name}\" NumberOfComponents=\"{comps}\" format=\"appended\" offset=\"{offset}\"/>\n"
         ));
-        offset += 8 + data.len();
-        blocks.push(data);
+        let block = appended_block(data, options.compress);
+        offset += block.len();
+        blocks.push(block);
     };
-    xml.push_str(
-        "<?xml version=\"1.0\"?>\n<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\">\n",
-    );
-    xml.push_str(&format!("  <UnstructuredGrid>\n    <Piece NumberOfPoints=\"{n}\" NumberOfCells=\"{n}\">\n      <PointData>\n"));
+    let floats = |v: &mut dyn Iterator<Item = f64>| -> Vec<u8> {
+        if options.float32 {
+            v.flat_map(|x| (x as f32).to_le_bytes()).collect()
+        } else {
+            v.flat_map(|x| x.to_le_bytes()).collect()
+        }
+    };
+    let float_type = if options.float32 { "Float32" } else { "Float64" };
+    xml.push_str(&format!(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\"{}>\n",
+        if options.compress { " compressor=\"vtkZLibDataCompressor\"" } else { "" }
+    ));
+    xml.push_str("  <UnstructuredGrid>\n");
+    if let Some(t) = options.time {
+        xml.push_str(&format!(
+            "    <FieldData>\n      <DataArray type=\"Float64\" Name=\"TimeValue\" NumberOfTuples=\"1\" format=\"ascii\">{t:?}</DataArray>\n    </FieldData>\n"
+        ));
+    }
+    xml.push_str(&format!("    <Piece NumberOfPoints=\"{n}\" NumberOfCells=\"{n}\">\n      <PointData>\n"));
     for (name, f) in cloud.fields {
         let (ty, comps) = f.vtk_type();
-        array(&mut xml, name, ty, comps, f.bytes());
+        match f {
+            Field::F64(v) => array(&mut xml, name, float_type, comps, floats(&mut v.iter().copied())),
+            Field::Vec3(v) => array(&mut xml, name, float_type, comps, floats(&mut v.iter().flatten().copied())),
+            _ => array(&mut xml, name, ty, comps, f.bytes()),
+        }
     }
     xml.push_str("      </PointData>\n      <Points>\n");
-    array(&mut xml, "Points", "Float64", 3, cloud.points.iter().flatten().flat_map(|x| x.to_le_bytes()).collect());
+    array(&mut xml, "Points", float_type, 3, floats(&mut cloud.points.iter().flatten().copied()));
     xml.push_str("      </Points>\n      <Cells>\n");
-    array(&mut xml, "connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
-    array(&mut xml, "offsets", "Int64", 1, (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect());
+    if options.float32 || options.compress {
+        // Int32 cell arrays where the count allows (half the bytes).
+        if n < i32::MAX as usize {
+            array(&mut xml, "connectivity", "Int32", 1, (0..n as i32).flat_map(|i| i.to_le_bytes()).collect());
+            array(&mut xml, "offsets", "Int32", 1, (1..=n as i32).flat_map(|i| i.to_le_bytes()).collect());
+        } else {
+            array(&mut xml, "connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
+            array(&mut xml, "offsets", "Int64", 1, (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect());
+        }
+    } else {
+        array(&mut xml, "connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
+        array(&mut xml, "offsets", "Int64", 1, (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect());
+    }
     array(&mut xml, "types", "UInt8", 1, vec![1u8; n]);
     xml.push_str("      </Cells>\n    </Piece>\n  </UnstructuredGrid>\n  <AppendedData encoding=\"raw\">\n   _");
     write_atomic(path, |w| {
         w.write_all(xml.as_bytes())?;
         for b in &blocks {
-            w.write_all(&(b.len() as u64).to_le_bytes())?;
             w.write_all(b)?;
         }
         w.write_all(b"\n  </AppendedData>\n</VTKFile>\n")
@@ -242,6 +334,40 @@ mod tests {
         assert_eq!(f64::from_le_bytes(bytes[points_at + 8 + 24..points_at + 8 + 32].try_into().unwrap()), 3.0);
         // No temporary file is left behind.
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn compact_vtu_reads_back_with_its_values_and_time() {
+        let dir = tempfile::tempdir().unwrap();
+        // Enough points for several compressed blocks of 32 KiB.
+        let n = 20_000;
+        let pts: Vec<[f64; 3]> = (0..n).map(|i| [i as f64 * 0.001, (i % 7) as f64 * 0.1 + 1e-9, 0.5 - i as f64 * 1e-5]).collect();
+        let vel: Vec<[f64; 3]> = (0..n).map(|i| [0.1 * (i as f64).sin(), 0.0, -1.0 / 3.0]).collect();
+        let p: Vec<f64> = (0..n).map(|i| 1000.0 + i as f64 / 7.0).collect();
+        let kind: Vec<u8> = (0..n).map(|i| (i % 4) as u8).collect();
+        let id: Vec<i32> = (0..n as i32).rev().collect();
+        let fields = [("kind", Field::U8(&kind)), ("velocity", Field::Vec3(&vel)), ("pressure", Field::F64(&p)), ("id", Field::I32(&id))];
+        let cloud = PointCloud { points: &pts, fields: &fields };
+        let (raw, compact) = (dir.path().join("raw.vtu"), dir.path().join("compact.vtu"));
+        write_vtu(&raw, &cloud).unwrap();
+        write_vtu_with(&compact, &cloud, VtuOptions::compact(0.125)).unwrap();
+        let r = vtu_read::read_vtu(&raw).unwrap();
+        let c = vtu_read::read_vtu(&compact).unwrap();
+        assert_eq!((r.time, c.time), (None, Some(0.125)));
+        assert_eq!(r.points, pts);
+        let f32_of = |v: f64| v as f32 as f64;
+        assert!(c.points.iter().zip(&pts).all(|(a, b)| (0..3).all(|k| a[k] == f32_of(b[k]))));
+        assert_eq!(c.array("pressure").unwrap().vtk_type, "Float32");
+        assert!(c.array("pressure").unwrap().values.iter().zip(&p).all(|(a, b)| *a == f32_of(*b)));
+        assert_eq!(c.array("velocity").unwrap().values.len(), 3 * n);
+        assert_eq!(c.array("velocity").unwrap().values[3 * 5 + 2], f32_of(-1.0 / 3.0));
+        assert_eq!(c.array("kind").unwrap().values, r.array("kind").unwrap().values);
+        assert_eq!(c.array("id").unwrap().values, id.iter().map(|&v| v as f64).collect::<Vec<_>>());
+        let (a, b) = (std::fs::metadata(&raw).unwrap().len(), std::fs::metadata(&compact).unwrap().len());
+        assert!(b * 3 < a, "compact {b} bytes against raw {a}");
+        // A file cut short is an error, not a panic.
+        let bytes = std::fs::read(&compact).unwrap();
+        assert!(vtu_read::parse_vtu(&bytes[..bytes.len() / 2]).is_err());
     }
 
     #[test]
