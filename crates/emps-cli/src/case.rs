@@ -208,6 +208,9 @@ pub struct BodyInfo {
     pub particle_volume: f64,
     pub mass: f64,
     pub mass_from: String,
+    /// The CAD surface at t = 0 (world coordinates), drawn at each snapshot's pose.
+    #[serde(skip)]
+    pub mesh: emps_geometry::Mesh,
 }
 
 #[derive(Debug, Deserialize)]
@@ -622,6 +625,7 @@ impl Case {
                 particle_volume,
                 mass: if b.mass_from == MassFrom::Cad { cad.0 } else { particle_volume * b.density },
                 mass_from: format!("{:?}", b.mass_from).to_lowercase(),
+                mesh: mesh.clone(),
             });
             bodies.push(BodySpec {
                 name,

@@ -195,6 +195,25 @@ struct Outputs {
     /// Snapshots hold the walls too (no separate boundary part).
     walls_in_snapshots: bool,
     format: SnapshotFormat,
+    /// Each body's CAD surface with its pose at t = 0, drawn at each snapshot's pose (set after
+    /// construction; not part of the checkpoint, it comes from the case).
+    meshes: Vec<BodyMesh>,
+}
+
+/// A body's surface: vertices and triangles as placed at t = 0, when its pose was (x0, q0).
+struct BodyMesh {
+    x0: glam::DVec3,
+    q0: glam::DQuat,
+    vertices: Vec<glam::DVec3>,
+    triangles: Vec<[u32; 3]>,
+}
+
+impl BodyMesh {
+    /// The vertices at pose (x, q): x + q q0^-1 (v - x0).
+    fn at(&self, x: glam::DVec3, q: glam::DQuat) -> Vec<[f64; 3]> {
+        let r = q * self.q0.inverse();
+        self.vertices.iter().map(|v| (x + r * (*v - self.x0)).to_array()).collect()
+    }
 }
 
 impl Outputs {
@@ -259,6 +278,12 @@ impl Outputs {
                 self.format,
                 sim.time(),
             )?;
+            for (b, mesh) in self.meshes.iter().enumerate() {
+                let body = &sim.bodies[b];
+                let options = emps_io::VtuOptions { float32: !self.format.float64, compress: self.format.compress, time: Some(sim.time()) };
+                let path = self.dir.join(Self::body_file(b, self.next_snapshot));
+                emps_io::write_vtp(&path, &mesh.at(body.position, body.orientation), &mesh.triangles, options)?;
+            }
             self.pvd.push((sim.step, sim.time(), name));
             self.next_snapshot += 1;
             self.write_pvd()?;
@@ -266,13 +291,22 @@ impl Outputs {
         Ok(())
     }
 
-    /// Part 0: what moves, one file per time; part 1: the fixed walls, one file for all times.
+    /// Body b's surface at snapshot k.
+    fn body_file(b: usize, k: u64) -> String {
+        format!("snapshots/body{b}_{k:05}.vtp")
+    }
+
+    /// Part 0: what moves, one file per time; part 1: the fixed walls, one file for all times;
+    /// part 2 + b: body b's CAD surface at its pose.
     fn write_pvd(&self) -> Result<()> {
         let mut entries = Vec::new();
-        for (_, t, f) in &self.pvd {
+        for (k, (_, t, f)) in self.pvd.iter().enumerate() {
             entries.push((*t, f.clone(), 0));
             if !self.walls_in_snapshots {
                 entries.push((*t, "snapshots/boundary.vtu".to_string(), 1));
+            }
+            for b in 0..self.meshes.len() {
+                entries.push((*t, Self::body_file(b, k as u64), 2 + b as u32));
             }
         }
         write_pvd(&self.dir.join("particles.pvd"), &entries)?;
@@ -294,7 +328,7 @@ impl Outputs {
         pvd.retain(|e| e.0 % every == 0);
         bodies.retain(|e| e.0 % every == 0);
         let next_snapshot = pvd.len() as u64;
-        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots, format })
+        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots, format, meshes: Vec::new() })
     }
 }
 
@@ -474,6 +508,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             bodies: Vec::new(),
             walls_in_snapshots: case.parsed.output.wall_pressure,
             format: SnapshotFormat::of(&case, sim.reference.n0),
+            meshes: Vec::new(),
         };
         let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
         let initial_state = match &report.hydrostatic {
@@ -482,6 +517,14 @@ pub fn run(a: RunArgs) -> Result<()> {
         };
         (sim, outputs, report.counts, report.fluid_overlap_removed, initial_bodies, initial_state)
     };
+    if case.parsed.output.snapshots {
+        outputs.meshes = case
+            .body_info
+            .iter()
+            .zip(&initial_bodies)
+            .map(|(info, &(x0, q0))| BodyMesh { x0, q0, vertices: info.mesh.vertices.clone(), triangles: info.mesh.triangles.clone() })
+            .collect();
+    }
     for w in sim.params.warnings() {
         eprintln!("warning: {w}");
     }

@@ -187,6 +187,10 @@ fn check_prints_counts_and_time_step() {
     assert!(text.contains("Courant numbers: acoustic c dt / l0 = 0.400"), "{text}");
 }
 
+fn pvd_has_part(out: &Path, part: u32) -> bool {
+    std::fs::read_to_string(out.join("particles.pvd")).unwrap().contains(&format!("part=\"{part}\""))
+}
+
 /// A tank with water and a 4 cm box body from an STL file.
 fn body_case(dir: &Path, body: &str) -> PathBuf {
     let stl = emps_geometry::to_binary_stl(&emps_geometry::shapes::box_soup(emps_geometry::DVec3::splat(0.04)), "box");
@@ -235,6 +239,22 @@ fn a_body_case_writes_bodies_csv_and_a_plot() {
     assert!((b["mass"].as_f64().unwrap() / (500.0 * 0.04f64.powi(3)) - 1.0).abs() < 1e-6);
     // Water where the box is was left out: 4 x 4 x 2 cells below the surface at 8 cm.
     assert_eq!(summary["fluid_overlap_removed"], 32);
+    // The body's CAD surface at the last output's pose (bodies.csv), in the .pvd as part 2.
+    let last: Vec<f64> = csv.lines().last().unwrap().split(',').enumerate().filter(|(k, _)| *k != 2).map(|(_, v)| v.parse().unwrap()).collect();
+    let (x, q) = (glam::DVec3::new(last[2], last[3], last[4]), glam::DQuat::from_xyzw(last[6], last[7], last[8], last[5]));
+    assert!(q.angle_between(glam::DQuat::IDENTITY) > 0.0 || x != glam::DVec3::new(0.08, 0.03, 0.06), "the body should have moved");
+    let surface = emps_io::vtu_read::read_vtu(&out.join("snapshots/body0_00003.vtp")).unwrap();
+    assert_eq!(surface.time.unwrap(), last[0]);
+    let mut corners = 0;
+    for v in &surface.points {
+        let v = glam::DVec3::from_array(*v);
+        // Back in the body frame, every vertex is a corner of the 4 cm box.
+        let local = q.inverse() * (v - x);
+        assert!((local.abs() - glam::DVec3::splat(0.02)).abs().max_element() < 1e-6, "{local}");
+        corners += 1;
+    }
+    assert_eq!(corners, 8);
+    assert!(pvd_has_part(&out, 2));
     let png = dir.path().join("t.png");
     ok(emps(&["plot", s(&out), s(&out), "--labels", "a,b", "-o", s(&png)]));
     assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));

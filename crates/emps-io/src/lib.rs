@@ -241,6 +241,52 @@ pub fn write_vtu_with(path: &Path, cloud: &PointCloud, options: VtuOptions) -> R
     })
 }
 
+/// A triangle surface as VTK XML PolyData (`.vtp`), stored as `options` says.
+pub fn write_vtp(path: &Path, vertices: &[[f64; 3]], triangles: &[[u32; 3]], options: VtuOptions) -> Result<(), IoError> {
+    let mut blocks: Vec<Vec<u8>> = Vec::new();
+    let mut xml = String::new();
+    let mut offset = 0usize;
+    let mut array = |xml: &mut String, name: &str, ty: &str, comps: usize, data: Vec<u8>| {
+        xml.push_str(&format!(
+            "        <DataArray type=\"{ty}\" Name=\"{name}\" NumberOfComponents=\"{comps}\" format=\"appended\" offset=\"{offset}\"/>\n"
+        ));
+        let block = appended_block(data, options.compress);
+        offset += block.len();
+        blocks.push(block);
+    };
+    xml.push_str(&format!(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"PolyData\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\"{}>\n  <PolyData>\n",
+        if options.compress { " compressor=\"vtkZLibDataCompressor\"" } else { "" }
+    ));
+    if let Some(t) = options.time {
+        xml.push_str(&format!(
+            "    <FieldData>\n      <DataArray type=\"Float64\" Name=\"TimeValue\" NumberOfTuples=\"1\" format=\"ascii\">{t:?}</DataArray>\n    </FieldData>\n"
+        ));
+    }
+    xml.push_str(&format!(
+        "    <Piece NumberOfPoints=\"{}\" NumberOfVerts=\"0\" NumberOfLines=\"0\" NumberOfStrips=\"0\" NumberOfPolys=\"{}\">\n      <Points>\n",
+        vertices.len(),
+        triangles.len()
+    ));
+    let points: Vec<u8> = if options.float32 {
+        vertices.iter().flatten().flat_map(|x| (*x as f32).to_le_bytes()).collect()
+    } else {
+        vertices.iter().flatten().flat_map(|x| x.to_le_bytes()).collect()
+    };
+    array(&mut xml, "Points", if options.float32 { "Float32" } else { "Float64" }, 3, points);
+    xml.push_str("      </Points>\n      <Polys>\n");
+    array(&mut xml, "connectivity", "Int64", 1, triangles.iter().flatten().flat_map(|&i| (i as i64).to_le_bytes()).collect());
+    array(&mut xml, "offsets", "Int64", 1, (1..=triangles.len() as i64).flat_map(|k| (3 * k).to_le_bytes()).collect());
+    xml.push_str("      </Polys>\n    </Piece>\n  </PolyData>\n  <AppendedData encoding=\"raw\">\n   _");
+    write_atomic(path, |w| {
+        w.write_all(xml.as_bytes())?;
+        for b in &blocks {
+            w.write_all(b)?;
+        }
+        w.write_all(b"\n  </AppendedData>\n</VTKFile>\n")
+    })
+}
+
 /// CSV with a header line `x,y,z[,fields...]`; vectors as three columns `name_x,name_y,name_z`.
 pub fn write_csv(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
     cloud.check(path)?;

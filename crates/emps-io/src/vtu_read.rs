@@ -1,5 +1,6 @@
 //! Reading back the VTU files of a run (snapshots): the subset of VTK XML that ParaView's
-//! writers and ours use for point clouds: `UnstructuredGrid`, appended raw data with UInt32 or
+//! writers and ours use for point clouds: `UnstructuredGrid` (and the points of `PolyData`, the
+//! bodies' surfaces), appended raw data with UInt32 or
 //! UInt64 headers, uncompressed or `vtkZLibDataCompressor`, arrays of Float32, Float64, Int8 to
 //! Int64 and UInt8 to UInt64 (read as f64), and the `TimeValue` field. Written independently of
 //! the writer, from the VTK file-format documentation, so the tests check one against the other.
@@ -89,8 +90,8 @@ pub fn parse_vtu(bytes: &[u8]) -> Result<Vtu, String> {
     let underscore = bytes[at..].iter().position(|&b| b == b'_').ok_or("no '_' opening the appended data")?;
     let data = &bytes[at + underscore + 1..];
     let file_tag = head.split("<VTKFile").nth(1).and_then(|t| t.split('>').next()).ok_or("no <VTKFile> tag")?;
-    if attribute(file_tag, "type") != Some("UnstructuredGrid") {
-        return Err("not an UnstructuredGrid".into());
+    if !matches!(attribute(file_tag, "type"), Some("UnstructuredGrid") | Some("PolyData")) {
+        return Err("not an UnstructuredGrid or PolyData".into());
     }
     if attribute(file_tag, "byte_order").unwrap_or("LittleEndian") != "LittleEndian" {
         return Err("big-endian data".into());
@@ -138,7 +139,7 @@ pub fn parse_vtu(bytes: &[u8]) -> Result<Vtu, String> {
     for tag in head.split('<').skip(1) {
         let name = tag.split([' ', '>', '/', '\n']).next().unwrap_or("");
         match name {
-            "PointData" | "Points" | "Cells" | "FieldData" | "CellData" => section = name,
+            "PointData" | "Points" | "Cells" | "FieldData" | "CellData" | "Polys" => section = name,
             "DataArray" => {
                 let ty = attribute(tag, "type").ok_or("DataArray without a type")?.to_string();
                 let size = type_size(&ty).ok_or(format!("array type {ty}"))?;
