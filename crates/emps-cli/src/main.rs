@@ -3,6 +3,7 @@
 mod bench;
 mod case;
 mod plot;
+mod render;
 mod run;
 mod shape;
 mod voxelize;
@@ -26,6 +27,8 @@ enum Command {
     Run(run::RunArgs),
     /// Draw the rigid bodies' trajectories of one or more runs into one PNG.
     Plot(plot::PlotArgs),
+    /// Draw a run's snapshots as pictures (PNG, or an animated GIF), headless.
+    Render(render::RenderArgs),
     /// Validate a case file and print what it would create.
     Check(run::CheckArgs),
     /// Measure the solver's speed (particle-steps per second) on the standard 3D dam break.
@@ -71,6 +74,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run::run(args),
         Command::Check(args) => run::check(args),
         Command::Plot(args) => plot::run(args),
+        Command::Render(args) => render::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

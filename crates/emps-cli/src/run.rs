@@ -522,7 +522,13 @@ pub fn run(a: RunArgs) -> Result<()> {
             .body_info
             .iter()
             .zip(&initial_bodies)
-            .map(|(info, &(x0, q0))| BodyMesh { x0, q0, vertices: info.mesh.vertices.clone(), triangles: info.mesh.triangles.clone() })
+            .map(|(info, &(x0, q0))| {
+                // For display, lighter than the CAD (the built-in tetrapod has 177 636 triangles):
+                // vertices clustered on cells of max(l0 / 4, diagonal / 80).
+                let cell = (0.25 * sim.params.spacing).max(info.mesh.bounds().diagonal() / 80.0);
+                let light = info.mesh.clustered(cell);
+                BodyMesh { x0, q0, vertices: light.vertices, triangles: light.triangles }
+            })
             .collect();
     }
     for w in sim.params.warnings() {

@@ -396,3 +396,61 @@ fn an_obstacle_may_rise_above_the_walls() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("outside the tank's walls"));
 }
+
+/// `emps render`: a still column seen from the side lands where the camera says; a series and a
+/// GIF are written; bad options are refused.
+#[test]
+fn render_draws_the_water_where_the_camera_says() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = small_case(dir.path(), "");
+    let out = dir.path().join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    let png = dir.path().join("side.png");
+    ok(emps(&["render", s(&out), "--time", "0", "--view", "side", "--width", "400", "--height", "300", "-o", s(&png)]));
+    let img = image::open(&png).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (400, 300));
+    // The camera of the side view of the tank [0, 0.2] x [0, 0.04] x [0, 0.1] with its two wall
+    // layers (2 cm) below and around.
+    let (lo, hi) = (glam::DVec3::new(-0.02, -0.02, -0.02), glam::DVec3::new(0.22, 0.06, 0.1));
+    let cam = emps_io::render::Camera::fit_orthographic(lo, hi, glam::DVec3::Y, glam::DVec3::Z, 400, 300);
+    let at = |x: f64, z: f64| {
+        let q = cam.project(glam::DVec3::new(x, 0.02, z)).unwrap();
+        let p = img.get_pixel(q.x as u32, q.y as u32).0;
+        p
+    };
+    let blue = |p: [u8; 3]| p[2] as i32 > p[0] as i32 + 60;
+    // Water in the column (x < 0.06, z < 0.08) at t = 0, none beyond it; the back wall behind.
+    // (Points at particle centres: the corners between four spheres show the background.)
+    for (x, z) in [(0.015, 0.015), (0.035, 0.045), (0.055, 0.065)] {
+        assert!(blue(at(x, z)), "no water drawn at ({x}, {z}): {:?}", at(x, z));
+    }
+    for (x, z) in [(0.105, 0.025), (0.155, 0.055), (0.035, 0.095)] {
+        assert!(!blue(at(x, z)), "water drawn at ({x}, {z})");
+        assert_ne!(at(x, z), [255, 255, 255], "the back wall is missing at ({x}, {z})");
+    }
+    // Outside the tank: background.
+    let q = cam.project(glam::DVec3::new(0.1, 0.02, 0.125)).unwrap();
+    assert_eq!(img.get_pixel(q.x as u32, q.y as u32).0, [255, 255, 255]);
+    // A series, a GIF, a pressure picture with its colour bar.
+    ok(emps(&["render", s(&out), "--every", "3", "--width", "200", "--height", "150", "-o", s(&dir.path().join("f.png"))]));
+    for k in [0, 3, 6] {
+        assert!(dir.path().join(format!("f_{k:05}.png")).exists());
+    }
+    assert!(!dir.path().join("f_00001.png").exists());
+    let gif = dir.path().join("a.gif");
+    ok(emps(&["render", s(&out), "--gif", s(&gif), "--width", "200", "--height", "150", "--color", "speed"]));
+    assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+    ok(emps(&["render", s(&out), "--color", "pressure", "--range", "0,2000", "-o", s(&dir.path().join("p.png"))]));
+    for (args, what) in [
+        (vec!["--range", "5"], "MIN,MAX"),
+        (vec!["--width", "10"], "64 to 8192"),
+        (vec!["--every", "0"], "at least 1"),
+    ] {
+        let mut all = vec!["render", s(&out), "--color", "speed"];
+        all.extend(args);
+        let r = emps(&all);
+        assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains(what), "{all:?}");
+    }
+    let r = emps(&["render", s(&dir.path().join("nothing"))]);
+    assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains("particles.pvd"));
+}

@@ -83,6 +83,47 @@ impl Mesh {
     }
 }
 
+impl Mesh {
+    /// A lighter copy for display: vertices clustered on a grid of edge `cell` (each cluster
+    /// becomes the mean of its vertices, in vertex order), triangles that collapse dropped, and
+    /// repeated ones kept once. Orientation is kept; the shape moves by less than a cell.
+    pub fn clustered(&self, cell: f64) -> Mesh {
+        use std::collections::HashMap;
+        let mut index: HashMap<[i64; 3], u32> = HashMap::new();
+        let mut sums: Vec<(DVec3, f64)> = Vec::new();
+        let map: Vec<u32> = self
+            .vertices
+            .iter()
+            .map(|v| {
+                let c = (*v / cell).floor();
+                let key = [c.x as i64, c.y as i64, c.z as i64];
+                let k = *index.entry(key).or_insert_with(|| {
+                    sums.push((DVec3::ZERO, 0.0));
+                    (sums.len() - 1) as u32
+                });
+                sums[k as usize].0 += *v;
+                sums[k as usize].1 += 1.0;
+                k
+            })
+            .collect();
+        let vertices = sums.iter().map(|(s, n)| *s / *n).collect();
+        let mut seen = std::collections::HashSet::new();
+        let mut triangles = Vec::new();
+        for t in &self.triangles {
+            let [a, b, c] = t.map(|k| map[k as usize]);
+            if a == b || b == c || a == c {
+                continue;
+            }
+            let mut key = [a, b, c];
+            key.sort_unstable();
+            if seen.insert(key) {
+                triangles.push([a, b, c]);
+            }
+        }
+        Mesh { vertices, triangles }
+    }
+}
+
 /// Options of [`repair`].
 #[derive(Clone, Copy, Debug)]
 pub struct RepairOptions {
@@ -444,6 +485,21 @@ fn signed_volume(mesh: &Mesh, members: &[u32]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn clustering_lightens_a_fine_sphere_and_keeps_its_shape() {
+        let (mesh, _) = repair(&crate::shapes::uv_sphere(DVec3::splat(0.3), 0.1, 96), RepairOptions::default());
+        let cell = 0.02;
+        let light = mesh.clustered(cell);
+        assert!(light.triangles.len() * 4 < mesh.triangles.len(), "{} of {}", light.triangles.len(), mesh.triangles.len());
+        for v in &light.vertices {
+            assert!(((*v - DVec3::splat(0.3)).length() - 0.1).abs() < cell * 3f64.sqrt(), "{v}");
+        }
+        // A box with corners farther apart than a cell is left as it is.
+        let (cube, _) = repair(&crate::shapes::box_soup(DVec3::ONE), RepairOptions::default());
+        let same = cube.clustered(0.1);
+        assert_eq!((same.vertices.len(), same.triangles.len()), (cube.vertices.len(), cube.triangles.len()));
+    }
 
     pub(crate) fn cube_soup(min: DVec3, size: f64) -> Vec<Triangle> {
         let p = |i: u32| min + size * DVec3::new((i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64);

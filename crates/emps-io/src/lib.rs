@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
+pub mod render;
 pub mod vtu_read;
 
 #[non_exhaustive]
@@ -277,6 +278,7 @@ pub fn write_vtp(path: &Path, vertices: &[[f64; 3]], triangles: &[[u32; 3]], opt
     xml.push_str("      </Points>\n      <Polys>\n");
     array(&mut xml, "connectivity", "Int64", 1, triangles.iter().flatten().flat_map(|&i| (i as i64).to_le_bytes()).collect());
     array(&mut xml, "offsets", "Int64", 1, (1..=triangles.len() as i64).flat_map(|k| (3 * k).to_le_bytes()).collect());
+    // (Int64: a surface is small next to the particles; VTK reads either.)
     xml.push_str("      </Polys>\n    </Piece>\n  </PolyData>\n  <AppendedData encoding=\"raw\">\n   _");
     write_atomic(path, |w| {
         w.write_all(xml.as_bytes())?;

@@ -34,6 +34,8 @@ pub struct Vtu {
     pub points: Vec<[f64; 3]>,
     pub point_data: Vec<Array>,
     pub time: Option<f64>,
+    /// The triangles of a PolyData surface (its `Polys`, each of three points).
+    pub triangles: Vec<[u32; 3]>,
 }
 
 impl Vtu {
@@ -136,6 +138,7 @@ pub fn parse_vtu(bytes: &[u8]) -> Result<Vtu, String> {
     };
     let mut vtu = Vtu::default();
     let mut section = "";
+    let mut polys: (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     for tag in head.split('<').skip(1) {
         let name = tag.split([' ', '>', '/', '\n']).next().unwrap_or("");
         match name {
@@ -151,7 +154,7 @@ pub fn parse_vtu(bytes: &[u8]) -> Result<Vtu, String> {
                     }
                     continue;
                 }
-                if section != "PointData" && section != "Points" {
+                if section != "PointData" && section != "Points" && section != "Polys" {
                     continue;
                 }
                 if attribute(tag, "format") != Some("appended") {
@@ -161,7 +164,13 @@ pub fn parse_vtu(bytes: &[u8]) -> Result<Vtu, String> {
                 let components: usize = attribute(tag, "NumberOfComponents").and_then(|v| v.parse().ok()).unwrap_or(1);
                 let raw = raw_bytes(offset)?;
                 let values: Vec<f64> = raw.chunks_exact(size).map(|b| decode(&ty, b)).collect();
-                if section == "Points" {
+                if section == "Polys" {
+                    match array_name.as_str() {
+                        "connectivity" => polys.0 = values,
+                        "offsets" => polys.1 = values,
+                        _ => {}
+                    }
+                } else if section == "Points" {
                     if components != 3 || values.len() % 3 != 0 {
                         return Err("points are not triples".into());
                     }
@@ -172,6 +181,19 @@ pub fn parse_vtu(bytes: &[u8]) -> Result<Vtu, String> {
             }
             _ => {}
         }
+    }
+    let mut start = 0usize;
+    for &end in &polys.1 {
+        let end = end as usize;
+        if end != start + 3 || end > polys.0.len() {
+            return Err("a polygon that is not a triangle".into());
+        }
+        let c = &polys.0[start..end];
+        if c.iter().any(|&k| k < 0.0 || k as usize >= vtu.points.len()) {
+            return Err("a triangle's point is out of range".into());
+        }
+        vtu.triangles.push([c[0] as u32, c[1] as u32, c[2] as u32]);
+        start = end;
     }
     for a in &vtu.point_data {
         if a.values.len() != a.components * vtu.points.len() {
