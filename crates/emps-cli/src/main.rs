@@ -6,6 +6,7 @@ mod plot;
 mod render;
 mod run;
 mod shape;
+mod surface;
 mod voxelize;
 
 use std::process::ExitCode;
@@ -29,6 +30,8 @@ enum Command {
     Plot(plot::PlotArgs),
     /// Draw a run's snapshots as pictures (PNG, or an animated GIF), headless.
     Render(render::RenderArgs),
+    /// Reconstruct the water's free surface of a run's snapshots (splashsurf), for ParaView and render.
+    Surface(surface::SurfaceArgs),
     /// Validate a case file and print what it would create.
     Check(run::CheckArgs),
     /// Measure the solver's speed (particle-steps per second) on the standard 3D dam break.
@@ -75,6 +78,7 @@ fn main() -> ExitCode {
         Command::Check(args) => run::check(args),
         Command::Plot(args) => plot::run(args),
         Command::Render(args) => render::run(args),
+        Command::Surface(args) => surface::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -69,6 +69,9 @@ pub struct RenderArgs {
     /// Colour range "MIN,MAX" for speed or pressure (default: 0 to the snapshot's largest).
     #[arg(long, allow_hyphen_values = true)]
     pub range: Option<String>,
+    /// Draw the water as its reconstructed surface (from `emps surface RUN`) instead of particles.
+    #[arg(long)]
+    pub surface: bool,
     /// Picture size in pixels.
     #[arg(long, default_value_t = 1280)]
     pub width: u32,
@@ -77,12 +80,12 @@ pub struct RenderArgs {
 }
 
 /// One time of the .pvd: its time and the file of each part.
-struct Frame {
-    time: f64,
-    files: Vec<(u32, PathBuf)>,
+pub(crate) struct Frame {
+    pub(crate) time: f64,
+    pub(crate) files: Vec<(u32, PathBuf)>,
 }
 
-fn read_pvd(run: &Path) -> Result<Vec<Frame>> {
+pub(crate) fn read_pvd(run: &Path) -> Result<Vec<Frame>> {
     let path = run.join("particles.pvd");
     let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read (is {} the output folder of a run with snapshots?)", path.display(), run.display()))?;
     let mut frames: Vec<Frame> = Vec::new();
@@ -107,7 +110,7 @@ fn read_pvd(run: &Path) -> Result<Vec<Frame>> {
 }
 
 /// The tank interior, the spacing and the walls' thickness, from the run's copy of its case.
-fn tank_of(run: &Path) -> Result<Tank> {
+pub(crate) fn tank_of(run: &Path) -> Result<Tank> {
     let path = run.join("case.toml");
     let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read the run's case (runs write it since this version)", path.display()))?;
     let v: toml::Value = toml::from_str(&text).with_context(|| format!("{}: not TOML", path.display()))?;
@@ -157,10 +160,19 @@ struct Scene {
     moving: Vtu,
     boundary: Option<Vtu>,
     bodies: Vec<Vtu>,
+    surface: Option<Vtu>,
 }
 
-fn load(frame: &Frame) -> Result<Scene> {
-    let mut scene = Scene { time: frame.time, moving: Vtu::default(), boundary: None, bodies: Vec::new() };
+/// The snapshots of `frame` (the k-th of the run), and its water surface with `surface`.
+fn load(run: &Path, k: usize, frame: &Frame, surface: bool) -> Result<Scene> {
+    let mut scene = Scene { time: frame.time, moving: Vtu::default(), boundary: None, bodies: Vec::new(), surface: None };
+    if surface {
+        let path = run.join(crate::surface::surface_file(k));
+        if !path.exists() {
+            bail!("{}: no surface for t = {} s (run `emps surface {}` first)", path.display(), frame.time, run.display());
+        }
+        scene.surface = Some(read_vtu(&path)?);
+    }
     for (part, file) in &frame.files {
         let v = read_vtu(file)?;
         match part {
@@ -186,7 +198,7 @@ fn range(a: &RenderArgs, values: &[f64]) -> Result<(f64, f64)> {
 }
 
 /// The tank interior (min, max), the spacing and the walls' thickness.
-type Tank = (DVec3, DVec3, f64, f64);
+pub(crate) type Tank = (DVec3, DVec3, f64, f64);
 
 /// Draws one picture into an RGB buffer; gives the colour range used.
 fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64)>) -> Result<(Vec<u8>, Option<(f64, f64)>)> {
@@ -234,6 +246,7 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
     for (i, p) in m.points.iter().enumerate() {
         let k = kind.get(i).copied().unwrap_or(0.0);
         let colour = match k as u8 {
+            0 if scene.surface.is_some() => continue,
             0 => match (&values, span) {
                 (Some(v), Some((a0, a1))) => viridis((v[i] - a0) / (a1 - a0)),
                 _ => WATER,
@@ -244,6 +257,12 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
             _ => continue,
         };
         canvas.sphere(&cam, DVec3::from_array(*p), l0, colour);
+    }
+    if let Some(surface) = &scene.surface {
+        for t in &surface.triangles {
+            let v = t.map(|k| DVec3::from_array(surface.points[k as usize]));
+            canvas.triangle(&cam, v, WATER);
+        }
     }
     for body in &scene.bodies {
         for t in &body.triangles {
@@ -335,10 +354,10 @@ pub fn run(a: RenderArgs) -> Result<()> {
         enc.set_repeat(image::codecs::gif::Repeat::Infinite)?;
         let delay = image::Delay::from_numer_denom_ms((1000.0 / a.fps.max(0.1)).round() as u32, 1);
         // One colour range for the whole animation: the last frame's (the first is often at rest).
-        let last = load(frames.last().unwrap_or(&frames[0]))?;
+        let last = load(&a.run, frames.len() - 1, frames.last().unwrap_or(&frames[0]), a.surface)?;
         let (_, span) = draw(&a, &last, tank, None)?;
-        for f in frames.iter().step_by(every) {
-            let (rgb, _) = draw(&a, &load(f)?, tank, span)?;
+        for (k, f) in frames.iter().enumerate().step_by(every) {
+            let (rgb, _) = draw(&a, &load(&a.run, k, f, a.surface)?, tank, span)?;
             let rgba = image::RgbaImage::from_fn(a.width, a.height, |x, y| {
                 let k = 3 * (y as usize * a.width as usize + x as usize);
                 image::Rgba([rgb[k], rgb[k + 1], rgb[k + 2], 255])
@@ -354,16 +373,16 @@ pub fn run(a: RenderArgs) -> Result<()> {
     if let Some(every) = a.every {
         let stem = output.with_extension("");
         for (k, f) in frames.iter().enumerate().step_by(every) {
-            let (rgb, _) = draw(&a, &load(f)?, tank, None)?;
+            let (rgb, _) = draw(&a, &load(&a.run, k, f, a.surface)?, tank, None)?;
             save_png(&PathBuf::from(format!("{}_{k:05}.png", stem.display())), &rgb, a.width, a.height)?;
         }
         return Ok(());
     }
-    let frame = match a.time {
-        None => frames.last().unwrap_or(&frames[0]),
-        Some(t) => frames.iter().min_by(|x, y| (x.time - t).abs().total_cmp(&(y.time - t).abs())).unwrap_or(&frames[0]),
+    let k = match a.time {
+        None => frames.len() - 1,
+        Some(t) => (0..frames.len()).min_by(|&x, &y| (frames[x].time - t).abs().total_cmp(&(frames[y].time - t).abs())).unwrap_or(0),
     };
-    let (rgb, _) = draw(&a, &load(frame)?, tank, None)?;
+    let (rgb, _) = draw(&a, &load(&a.run, k, &frames[k], a.surface)?, tank, None)?;
     save_png(&output, &rgb, a.width, a.height)?;
     Ok(())
 }

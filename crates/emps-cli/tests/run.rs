@@ -454,3 +454,54 @@ fn render_draws_the_water_where_the_camera_says() {
     let r = emps(&["render", s(&dir.path().join("nothing"))]);
     assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains("particles.pvd"));
 }
+
+/// `emps surface`: the surface of a still box of water (0.2 x 0.2 x 0.1 m, l0 = 1 cm, on the
+/// lattice) has the box's volume within 3 % and its area within 5 % (the reconstruction rounds
+/// the box's edges by about l0 / 2); it is the same on a second run; `emps render --surface`
+/// draws it.
+#[test]
+fn the_surface_of_a_still_box_has_its_area_and_volume() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = r#"
+[simulation]
+spacing = 0.01
+end_time = 0.001
+initial_state = "lattice"
+
+[output]
+interval = 0.001
+checkpoint_interval = 0
+
+[tank]
+min = [0.0, 0.0, 0.0]
+max = [0.2, 0.2, 0.15]
+
+[[fluid]]
+min = [0.0, 0.0, 0.0]
+max = [0.2, 0.2, 0.1]
+"#;
+    let case = dir.path().join("box.toml");
+    std::fs::write(&case, text).unwrap();
+    let out = dir.path().join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    ok(emps(&["surface", s(&out)]));
+    let file = out.join("snapshots/surface_00000.vtp");
+    let first = std::fs::read(&file).unwrap();
+    let v = emps_io::vtu_read::read_vtu(&file).unwrap();
+    assert_eq!(v.time, Some(0.0));
+    let (mut area, mut volume) = (0.0, 0.0);
+    for t in &v.triangles {
+        let [a, b, c] = t.map(|k| glam::DVec3::from_array(v.points[k as usize]));
+        area += 0.5 * (b - a).cross(c - a).length();
+        volume += a.dot(b.cross(c)) / 6.0;
+    }
+    eprintln!("surface of the still box: area {area:.5} m^2 (box 0.16), volume {volume:.6} m^3 (box 0.004)");
+    assert!((volume / 0.004 - 1.0).abs() < 0.03, "volume {volume}");
+    assert!((area / 0.16 - 1.0).abs() < 0.05, "area {area}");
+    assert!(std::fs::read_to_string(out.join("surface.pvd")).unwrap().contains("surface_00000.vtp"));
+    ok(emps(&["surface", s(&out)]));
+    assert!(std::fs::read(&file).unwrap() == first, "a second reconstruction differs");
+    ok(emps(&["render", s(&out), "--surface", "--time", "0", "-o", s(&dir.path().join("s.png")), "--width", "200", "--height", "150"]));
+    let r = emps(&["surface", s(&out), "--cube", "3"]);
+    assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains("--cube"));
+}
