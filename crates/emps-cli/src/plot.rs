@@ -1,11 +1,14 @@
-//! `emps plot DIR [DIR...] -o FILE.png`: the rigid bodies' trajectories of one or more runs in one
-//! picture (displacement of the centre of mass and rotation angle against time).
+//! `emps plot DIR [DIR...] -o FILE.png|FILE.svg`: the rigid bodies' motion in one or more runs,
+//! in one picture: the centre of mass's displacement along x, y (sideways) and z, the rotation
+//! angle, and the fluid and contact forces' magnitudes against time, with one legend and a
+//! dashed line where each run's gates start to move.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use glam::DQuat;
+use glam::{DQuat, DVec3};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 
 #[derive(Args)]
@@ -13,7 +16,7 @@ pub struct PlotArgs {
     /// Output folders of runs (each with a bodies.csv).
     #[arg(required = true)]
     pub runs: Vec<PathBuf>,
-    /// PNG file to write.
+    /// PNG or SVG file to write (by its extension).
     #[arg(long, short)]
     pub output: PathBuf,
     /// Legend labels, one per run, comma-separated (default: the folder names).
@@ -21,10 +24,17 @@ pub struct PlotArgs {
     pub labels: Option<String>,
 }
 
-/// (time, body name, x, y, z, quaternion) rows of a bodies.csv.
-type Track = Vec<(f64, String, [f64; 3], DQuat)>;
+/// One row of a bodies.csv: time, body name, position, quaternion, fluid force, contact force.
+struct Row {
+    t: f64,
+    name: String,
+    x: DVec3,
+    q: DQuat,
+    fluid: DVec3,
+    contact: DVec3,
+}
 
-fn read_bodies(dir: &Path) -> Result<Track> {
+fn read_bodies(dir: &Path) -> Result<Vec<Row>> {
     let path = dir.join("bodies.csv");
     let mut reader = csv::ReaderBuilder::new()
         .has_headers(true)
@@ -35,13 +45,21 @@ fn read_bodies(dir: &Path) -> Result<Track> {
     for (n, record) in reader.records().enumerate() {
         let line = n + 2;
         let c = record.with_context(|| format!("{}:{line}: not a CSV row", path.display()))?;
-        if c.len() < 10 {
-            bail!("{}:{line}: expected at least 10 columns (time,body,name,x,y,z,qw,qx,qy,qz,...)", path.display());
+        if c.len() < 25 {
+            bail!("{}:{line}: expected 25 columns (time,body,name,x,y,z,qw,qx,qy,qz,...,contact_fz)", path.display());
         }
         let num = |k: usize| -> Result<f64> {
             c[k].parse::<f64>().with_context(|| format!("{}:{line}: column {} is not a number", path.display(), k + 1))
         };
-        out.push((num(0)?, c[2].to_string(), [num(3)?, num(4)?, num(5)?], DQuat::from_xyzw(num(7)?, num(8)?, num(9)?, num(6)?)));
+        let v = |k: usize| -> Result<DVec3> { Ok(DVec3::new(num(k)?, num(k + 1)?, num(k + 2)?)) };
+        out.push(Row {
+            t: num(0)?,
+            name: c[2].to_string(),
+            x: v(3)?,
+            q: DQuat::from_xyzw(num(7)?, num(8)?, num(9)?, num(6)?),
+            fluid: v(16)?,
+            contact: v(22)?,
+        });
     }
     if out.is_empty() {
         bail!("{}: no rows", path.display());
@@ -49,9 +67,72 @@ fn read_bodies(dir: &Path) -> Result<Track> {
     Ok(out)
 }
 
+/// When the run's gates start to move, from its copy of the case (none without one).
+fn gate_times(dir: &Path) -> Vec<f64> {
+    let Ok(text) = std::fs::read_to_string(dir.join("case.toml")) else { return Vec::new() };
+    let Ok(v) = toml::from_str::<toml::Value>(&text) else { return Vec::new() };
+    v.get("gate")
+        .and_then(|g| g.as_array())
+        .map(|gates| gates.iter().filter_map(|g| g.get("start_time").and_then(|t| t.as_float().or(t.as_integer().map(|i| i as f64)))).collect())
+        .unwrap_or_default()
+}
+
+/// Per point: t, dx, dy, dz, rotation (degrees), |fluid force|, |contact force|.
+type Point = [f64; 7];
+
+const PANELS: [&str; 6] = ["x displacement (m)", "y displacement, sideways (m)", "z displacement (m)", "rotation (degrees)", "fluid force (N)", "contact force (N)"];
+
+fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, series: &[(String, Vec<Point>)], gates: &[f64]) -> Result<(), Box<dyn std::error::Error>>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let t_max = series.iter().flat_map(|s| s.1.iter().map(|p| p[0])).fold(0.0, f64::max).max(1e-6);
+    let colours = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189), RGBColor(255, 127, 14)];
+    let panels = root.split_evenly((3, 2));
+    for (k, panel) in panels.iter().enumerate() {
+        let f = |p: &Point| p[k + 1];
+        let (lo, hi) = series.iter().flat_map(|s| s.1.iter().map(f)).fold((0.0f64, 0.0f64), |a, v| (a.0.min(v), a.1.max(v)));
+        let pad = 0.05 * (hi - lo).max(1e-3);
+        let (lo, hi) = (lo - pad, hi + pad);
+        let mut chart = ChartBuilder::on(panel)
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(70)
+            .caption(PANELS[k], ("sans-serif", 20))
+            .build_cartesian_2d(0.0..t_max, lo..hi)?;
+        chart.configure_mesh().x_desc("time (s)").label_style(("sans-serif", 14)).draw()?;
+        for &g in gates {
+            let grey = RGBColor(110, 110, 110);
+            let dashes = (0..40).map(|i| lo + (hi - lo) * i as f64 / 40.0).collect::<Vec<_>>();
+            chart.draw_series(dashes.chunks(2).filter(|c| c.len() == 2).map(|c| PathElement::new(vec![(g, c[0]), (g, c[1])], grey.stroke_width(1))))?;
+        }
+        for (n, (label, pts)) in series.iter().enumerate() {
+            let c = colours[n % colours.len()];
+            let s = chart.draw_series(LineSeries::new(pts.iter().map(|p| (p[0], f(p))), c.stroke_width(2)))?;
+            // One legend, in the first panel.
+            if k == 0 {
+                s.label(label.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            }
+        }
+        if k == 0 {
+            if !gates.is_empty() {
+                chart
+                    .draw_series(std::iter::once(PathElement::new(vec![(0.0, lo), (0.0, lo)], RGBColor(110, 110, 110).stroke_width(1))))?
+                    .label("gate starts to move")
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(110, 110, 110).stroke_width(1)));
+            }
+            chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 14)).draw()?;
+        }
+    }
+    root.present()?;
+    Ok(())
+}
+
 pub fn run(a: PlotArgs) -> Result<()> {
-    if a.output.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref() != Some("png") {
-        bail!("{}: the output must be a .png file", a.output.display());
+    let ext = a.output.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
+    if !matches!(ext.as_deref(), Some("png") | Some("svg")) {
+        bail!("{}: the output must be a .png or .svg file", a.output.display());
     }
     let labels: Vec<String> = match &a.labels {
         Some(l) => l.split(',').map(|s| s.trim().to_string()).collect(),
@@ -60,66 +141,39 @@ pub fn run(a: PlotArgs) -> Result<()> {
     if labels.len() != a.runs.len() {
         bail!("--labels has {} names for {} runs", labels.len(), a.runs.len());
     }
-    // Series: (label, [(t, dx, dz, angle)]) per run and body.
-    let mut series = Vec::new();
+    let mut series: Vec<(String, Vec<Point>)> = Vec::new();
+    let mut gates: Vec<f64> = Vec::new();
     for (run, label) in a.runs.iter().zip(&labels) {
         let rows = read_bodies(run)?;
-        let mut names: Vec<String> = rows.iter().map(|r| r.1.clone()).collect();
-        names.dedup();
+        gates.extend(gate_times(run));
+        let mut names: Vec<String> = rows.iter().map(|r| r.name.clone()).collect();
         names.sort();
         names.dedup();
-        for name in names {
-            let mine: Vec<_> = rows.iter().filter(|r| r.1 == name).collect();
-            let (x0, q0) = (mine[0].2, mine[0].3);
-            let pts: Vec<(f64, f64, f64, f64)> = mine
+        for name in &names {
+            let mine: Vec<&Row> = rows.iter().filter(|r| &r.name == name).collect();
+            let (x0, q0) = (mine[0].x, mine[0].q);
+            let pts = mine
                 .iter()
                 .map(|r| {
-                    let turn = (r.3 * q0.inverse()).normalize();
-                    (r.0, r.2[0] - x0[0], r.2[2] - x0[2], 2.0 * turn.w.abs().min(1.0).acos().to_degrees())
+                    let turn = (r.q * q0.inverse()).normalize();
+                    let d = r.x - x0;
+                    [r.t, d.x, d.y, d.z, 2.0 * turn.w.abs().min(1.0).acos().to_degrees(), r.fluid.length(), r.contact.length()]
                 })
                 .collect();
-            let l = if mine.len() == rows.len() { label.clone() } else { format!("{label} {name}") };
+            let l = if names.len() == 1 { label.clone() } else { format!("{label} {name}") };
             series.push((l, pts));
         }
     }
+    gates.sort_by(f64::total_cmp);
+    gates.dedup();
     plotters::style::register_font("sans-serif", FontStyle::Normal, epaint_default_fonts::UBUNTU_LIGHT)
         .map_err(|_| anyhow::anyhow!("cannot load the built-in font"))?;
-    let t_max = series.iter().flat_map(|s| s.1.iter().map(|p| p.0)).fold(0.0, f64::max).max(1e-6);
-    let span = |f: &dyn Fn(&(f64, f64, f64, f64)) -> f64| {
-        let (lo, hi) = series.iter().flat_map(|s| s.1.iter().map(f)).fold((0.0f64, 0.0f64), |a, v| (a.0.min(v), a.1.max(v)));
-        let pad = 0.05 * (hi - lo).max(1e-3);
-        (lo - pad, hi + pad)
+    let size = (1400, 1100);
+    let result = if ext.as_deref() == Some("svg") {
+        draw(SVGBackend::new(&a.output, size).into_drawing_area(), &series, &gates)
+    } else {
+        draw(BitMapBackend::new(&a.output, size).into_drawing_area(), &series, &gates)
     };
-    let draw = || -> Result<(), Box<dyn std::error::Error>> {
-        let root = BitMapBackend::new(&a.output, (1000, 900)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let panels = root.split_evenly((3, 1));
-        let colours =
-            [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189), RGBColor(255, 127, 14)];
-        let specs: [(&str, &dyn Fn(&(f64, f64, f64, f64)) -> f64); 3] =
-            [("x displacement (m)", &|p| p.1), ("z displacement (m)", &|p| p.2), ("rotation (degrees)", &|p| p.3)];
-        for (panel, (title, f)) in panels.iter().zip(specs) {
-            let (lo, hi) = span(f);
-            let mut chart = ChartBuilder::on(panel)
-                .margin(12)
-                .x_label_area_size(36)
-                .y_label_area_size(70)
-                .caption(title, ("sans-serif", 20))
-                .build_cartesian_2d(0.0..t_max, lo..hi)?;
-            chart.configure_mesh().x_desc("time (s)").label_style(("sans-serif", 14)).draw()?;
-            for (k, (label, pts)) in series.iter().enumerate() {
-                let c = colours[k % colours.len()];
-                chart
-                    .draw_series(LineSeries::new(pts.iter().map(|p| (p.0, f(p))), c.stroke_width(2)))?
-                    .label(label.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-            }
-            chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 14)).draw()?;
-        }
-        root.present()?;
-        Ok(())
-    };
-    draw().map_err(|e| anyhow::anyhow!("{}: cannot draw: {e}", a.output.display()))?;
-    println!("wrote {}", a.output.display());
+    result.map_err(|e| anyhow::anyhow!("{}: cannot draw: {e}", a.output.display()))?;
     Ok(())
 }

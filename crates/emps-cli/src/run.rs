@@ -524,8 +524,9 @@ pub fn run(a: RunArgs) -> Result<()> {
             .zip(&initial_bodies)
             .map(|(info, &(x0, q0))| {
                 // For display, lighter than the CAD (the built-in tetrapod has 177 636 triangles):
-                // vertices clustered on cells of max(l0 / 4, diagonal / 80).
-                let cell = (0.25 * sim.params.spacing).max(info.mesh.bounds().diagonal() / 80.0);
+                // vertices clustered on cells of max(l0 / 2, diagonal / 80), finer than the
+                // particles that carry the body.
+                let cell = (0.5 * sim.params.spacing).max(info.mesh.bounds().diagonal() / 80.0);
                 let light = info.mesh.clustered(cell);
                 BodyMesh { x0, q0, vertices: light.vertices, triangles: light.triangles }
             })

@@ -206,7 +206,11 @@ pub fn write_vtu_with(path: &Path, cloud: &PointCloud, options: VtuOptions) -> R
             "    <FieldData>\n      <DataArray type=\"Float64\" Name=\"TimeValue\" NumberOfTuples=\"1\" format=\"ascii\">{t:?}</DataArray>\n    </FieldData>\n"
         ));
     }
-    xml.push_str(&format!("    <Piece NumberOfPoints=\"{n}\" NumberOfCells=\"{n}\">\n      <PointData>\n"));
+    // Compact files hold one poly-vertex cell of all points (no per-point offsets and types);
+    // raw ones a vertex cell per point, as they always have.
+    let compact = options.float32 || options.compress;
+    let cells = if !compact { n } else { usize::from(n > 0) };
+    xml.push_str(&format!("    <Piece NumberOfPoints=\"{n}\" NumberOfCells=\"{cells}\">\n      <PointData>\n"));
     for (name, f) in cloud.fields {
         let (ty, comps) = f.vtk_type();
         match f {
@@ -218,20 +222,21 @@ pub fn write_vtu_with(path: &Path, cloud: &PointCloud, options: VtuOptions) -> R
     xml.push_str("      </PointData>\n      <Points>\n");
     array(&mut xml, "Points", float_type, 3, floats(&mut cloud.points.iter().flatten().copied()));
     xml.push_str("      </Points>\n      <Cells>\n");
-    if options.float32 || options.compress {
-        // Int32 cell arrays where the count allows (half the bytes).
+    if compact {
         if n < i32::MAX as usize {
             array(&mut xml, "connectivity", "Int32", 1, (0..n as i32).flat_map(|i| i.to_le_bytes()).collect());
-            array(&mut xml, "offsets", "Int32", 1, (1..=n as i32).flat_map(|i| i.to_le_bytes()).collect());
+            array(&mut xml, "offsets", "Int32", 1, if n > 0 { (n as i32).to_le_bytes().to_vec() } else { Vec::new() });
         } else {
             array(&mut xml, "connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
-            array(&mut xml, "offsets", "Int64", 1, (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect());
+            array(&mut xml, "offsets", "Int64", 1, (n as i64).to_le_bytes().to_vec());
         }
+        // VTK_POLY_VERTEX
+        array(&mut xml, "types", "UInt8", 1, if n > 0 { vec![2u8] } else { Vec::new() });
     } else {
         array(&mut xml, "connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
         array(&mut xml, "offsets", "Int64", 1, (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect());
+        array(&mut xml, "types", "UInt8", 1, vec![1u8; n]);
     }
-    array(&mut xml, "types", "UInt8", 1, vec![1u8; n]);
     xml.push_str("      </Cells>\n    </Piece>\n  </UnstructuredGrid>\n  <AppendedData encoding=\"raw\">\n   _");
     write_atomic(path, |w| {
         w.write_all(xml.as_bytes())?;
