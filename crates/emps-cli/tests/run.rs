@@ -258,6 +258,15 @@ fn a_body_case_writes_bodies_csv_and_a_plot() {
     let png = dir.path().join("t.png");
     ok(emps(&["plot", s(&out), s(&out), "--labels", "a,b", "-o", s(&png)]));
     assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    // SVG too, with one legend (each label once) over the six panels.
+    let svg = dir.path().join("t.svg");
+    ok(emps(&["plot", s(&out), "--labels", "run-one", "-o", s(&svg)]));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.contains("<svg"));
+    assert_eq!(text.matches("run-one").count(), 1);
+    for title in ["sideways", "fluid force", "contact force"] {
+        assert!(text.contains(title), "no {title} panel");
+    }
 }
 
 #[test]
