@@ -72,6 +72,9 @@ pub struct RenderArgs {
     /// Draw the water as its reconstructed surface (from `emps surface RUN`) instead of particles.
     #[arg(long)]
     pub surface: bool,
+    /// Opacity of the water (1: opaque; below 1 the bodies and walls show through it).
+    #[arg(long, default_value_t = 1.0)]
+    pub water_opacity: f64,
     /// Picture size in pixels.
     #[arg(long, default_value_t = 1280)]
     pub width: u32,
@@ -243,6 +246,8 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
         (Some(_), None) => Some(range(a, &fluid_values)?),
     };
     let draw_rigid = scene.bodies.is_empty();
+    // The water goes on its own layer, laid over the rest with its opacity.
+    let mut water = Canvas::new(a.width, a.height, [255, 255, 255]);
     for (i, p) in m.points.iter().enumerate() {
         let k = kind.get(i).copied().unwrap_or(0.0);
         let colour = match k as u8 {
@@ -256,12 +261,13 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
             1 => GATE,
             _ => continue,
         };
-        canvas.sphere(&cam, DVec3::from_array(*p), l0, colour);
+        let target = if k == 0.0 { &mut water } else { &mut canvas };
+        target.sphere(&cam, DVec3::from_array(*p), l0, colour);
     }
     if let Some(surface) = &scene.surface {
         for t in &surface.triangles {
             let v = t.map(|k| DVec3::from_array(surface.points[k as usize]));
-            canvas.triangle(&cam, v, WATER);
+            water.triangle(&cam, v, WATER);
         }
     }
     for body in &scene.bodies {
@@ -270,6 +276,7 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
             canvas.triangle(&cam, v, BODY);
         }
     }
+    canvas.composite(&water, a.water_opacity);
     let mut rgb = canvas.rgb;
     overlay(a, &mut rgb, scene.time, &cam, span)?;
     Ok((rgb, span))
@@ -336,6 +343,9 @@ pub fn run(a: RenderArgs) -> Result<()> {
     }
     if let Some(0) = a.every {
         bail!("--every must be at least 1");
+    }
+    if !(a.water_opacity > 0.0 && a.water_opacity <= 1.0) {
+        bail!("--water-opacity must be above 0 and at most 1, got {}", a.water_opacity);
     }
     if !(a.fov > 1.0 && a.fov < 170.0) {
         bail!("--fov must be between 1 and 170 degrees, got {}", a.fov);

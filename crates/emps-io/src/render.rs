@@ -126,6 +126,23 @@ impl Canvas {
         }
     }
 
+    /// Lays `layer` (drawn with the same camera) over this picture with opacity `alpha`, where it
+    /// is nearer than what is drawn here: one translucent layer (the water over the bodies).
+    pub fn composite(&mut self, layer: &Canvas, alpha: f64) {
+        let a = alpha.clamp(0.0, 1.0);
+        for k in 0..self.depth.len() {
+            if layer.depth[k] < self.depth[k] {
+                for c in 0..3 {
+                    let (w, o) = (layer.rgb[3 * k + c] as f64, self.rgb[3 * k + c] as f64);
+                    self.rgb[3 * k + c] = (a * w + (1.0 - a) * o).round() as u8;
+                }
+                if a >= 1.0 {
+                    self.depth[k] = layer.depth[k];
+                }
+            }
+        }
+    }
+
     /// The colour at pixel (x, y).
     pub fn pixel(&self, x: u32, y: u32) -> [u8; 3] {
         let k = 3 * (y as usize * self.width as usize + x as usize);
@@ -250,6 +267,25 @@ mod tests {
             let q = cam.project(v).unwrap();
             assert!(q.x >= 0.0 && q.x <= 300.0 && q.y >= 0.0 && q.y <= 200.0, "{v} at {q:?}");
         }
+    }
+
+    #[test]
+    fn a_translucent_layer_lets_what_is_behind_show() {
+        let cam = Camera::fit_orthographic(DVec3::ZERO, DVec3::ONE, DVec3::Y, DVec3::Z, 50, 50);
+        let mut back = Canvas::new(50, 50, [255, 255, 255]);
+        back.sphere(&cam, DVec3::splat(0.5), 0.2, [255, 0, 0]);
+        let mut front = Canvas::new(50, 50, [255, 255, 255]);
+        front.sphere(&cam, DVec3::new(0.5, 0.2, 0.5), 0.2, [0, 0, 255]);
+        let behind = Canvas::new(50, 50, [0, 0, 0]);
+        let before = back.pixel(25, 25);
+        back.composite(&front, 0.5);
+        let after = back.pixel(25, 25);
+        // Half red, half blue where the blue sphere is in front.
+        assert!(after[0] > 0 && after[0] < before[0] && after[2] > 0, "{before:?} -> {after:?}");
+        // An empty layer changes nothing.
+        let same = back.pixel(10, 10);
+        back.composite(&behind, 0.5);
+        assert_eq!(back.pixel(10, 10), same);
     }
 
     #[test]
