@@ -198,7 +198,14 @@ struct Outputs {
     /// Each body's CAD surface with its pose at t = 0, drawn at each snapshot's pose (set after
     /// construction; not part of the checkpoint, it comes from the case).
     meshes: Vec<BodyMesh>,
+    /// Per snapshot (its step), per body: the index of the surface file it shows and the pose
+    /// that file was written at. A body that has moved by less than [`SAME_SURFACE`] since its
+    /// last file was written shows that file again (a block at rest costs nothing more).
+    body_files: Vec<(u64, Vec<(u64, [f64; 7])>)>,
 }
+
+/// Vertex displacement (m) below which a body's surface file is reused.
+const SAME_SURFACE: f64 = 1e-6;
 
 /// A body's surface: vertices and triangles as placed at t = 0, when its pose was (x0, q0).
 struct BodyMesh {
@@ -278,12 +285,27 @@ impl Outputs {
                 self.format,
                 sim.time(),
             )?;
+            let mut files = Vec::new();
             for (b, mesh) in self.meshes.iter().enumerate() {
                 let body = &sim.bodies[b];
-                let options = emps_io::VtuOptions { float32: !self.format.float64, compress: self.format.compress, time: Some(sim.time()) };
-                let path = self.dir.join(Self::body_file(b, self.next_snapshot));
-                emps_io::write_vtp(&path, &mesh.at(body.position, body.orientation), &mesh.triangles, options)?;
+                let now = mesh.at(body.position, body.orientation);
+                let last = self.body_files.last().and_then(|(_, f)| f.get(b).copied());
+                let reuse = last.filter(|(_, pose)| {
+                    let (x, q) = (glam::DVec3::new(pose[0], pose[1], pose[2]), glam::DQuat::from_xyzw(pose[4], pose[5], pose[6], pose[3]));
+                    mesh.at(x, q).iter().zip(&now).all(|(a, b)| (0..3).all(|k| (a[k] - b[k]).abs() < SAME_SURFACE))
+                });
+                let entry = match reuse {
+                    Some(e) => e,
+                    None => {
+                        let options = emps_io::VtuOptions { float32: !self.format.float64, compress: self.format.compress, time: Some(sim.time()) };
+                        emps_io::write_vtp(&self.dir.join(Self::body_file(b, self.next_snapshot)), &now, &mesh.triangles, options)?;
+                        let (x, q) = (body.position, body.orientation);
+                        (self.next_snapshot, [x.x, x.y, x.z, q.w, q.x, q.y, q.z])
+                    }
+                };
+                files.push(entry);
             }
+            self.body_files.push((sim.step, files));
             self.pvd.push((sim.step, sim.time(), name));
             self.next_snapshot += 1;
             self.write_pvd()?;
@@ -306,7 +328,8 @@ impl Outputs {
                 entries.push((*t, "snapshots/boundary.vtu".to_string(), 1));
             }
             for b in 0..self.meshes.len() {
-                entries.push((*t, Self::body_file(b, k as u64), 2 + b as u32));
+                let file = self.body_files.get(k).and_then(|(_, f)| f.get(b)).map(|e| e.0).unwrap_or(k as u64);
+                entries.push((*t, Self::body_file(b, file), 2 + b as u32));
             }
         }
         write_pvd(&self.dir.join("particles.pvd"), &entries)?;
@@ -314,7 +337,7 @@ impl Outputs {
     }
 
     fn state(&self) -> serde_json::Value {
-        json!({ "log": self.log, "pvd": self.pvd, "next_snapshot": self.next_snapshot, "bodies": self.bodies })
+        json!({ "log": self.log, "pvd": self.pvd, "next_snapshot": self.next_snapshot, "bodies": self.bodies, "body_files": self.body_files })
     }
 
     /// The driver state of a checkpoint, keeping only the outputs on the schedule (every
@@ -327,8 +350,14 @@ impl Outputs {
         log.retain(|e| e.0 % every == 0);
         pvd.retain(|e| e.0 % every == 0);
         bodies.retain(|e| e.0 % every == 0);
+        // Checkpoints from before surfaces were reused: each snapshot its own file.
+        let mut body_files: Vec<(u64, Vec<(u64, [f64; 7])>)> = serde_json::from_value(v["body_files"].clone()).unwrap_or_default();
+        body_files.retain(|e| e.0 % every == 0);
+        if body_files.len() != pvd.len() {
+            body_files = pvd.iter().map(|e| (e.0, Vec::new())).collect();
+        }
         let next_snapshot = pvd.len() as u64;
-        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots, format, meshes: Vec::new() })
+        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots, format, meshes: Vec::new(), body_files })
     }
 }
 
@@ -509,6 +538,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             walls_in_snapshots: case.parsed.output.wall_pressure,
             format: SnapshotFormat::of(&case, sim.reference.n0),
             meshes: Vec::new(),
+            body_files: Vec::new(),
         };
         let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
         let initial_state = match &report.hydrostatic {

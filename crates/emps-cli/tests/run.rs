@@ -514,3 +514,31 @@ max = [0.2, 0.2, 0.1]
     let r = emps(&["surface", s(&out), "--cube", "3"]);
     assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains("--cube"));
 }
+
+/// With a body: a resumed run writes the same bodies.csv, .pvd and body surfaces as the
+/// uninterrupted one, and a body at rest shows its last surface file again instead of a new one.
+#[test]
+fn a_resumed_run_with_a_body_equals_the_uninterrupted_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = body_case(dir.path(), "file = \"box.stl\"\ntranslate = [0.08, 0.03, 0.06]\ndensity = 500.0");
+    let whole = dir.path().join("whole");
+    ok(emps(&["run", s(&case), "-o", s(&whole), "--quiet"]));
+    let part = dir.path().join("part");
+    ok(emps(&["run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.015"]));
+    ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
+    for f in ["bodies.csv", "particles.pvd", "log.csv", "snapshots/body0_00003.vtp", "snapshots/particles_00003.vtu"] {
+        assert!(std::fs::read(whole.join(f)).unwrap() == std::fs::read(part.join(f)).unwrap(), "{f} differs after the resume");
+    }
+    // A box in an empty tank settles on the floor within 0.2 s and then shows the same surface
+    // file at every later time.
+    let dry = dir.path().join("dry.toml");
+    let text = "[simulation]\nspacing = 0.01\nend_time = 0.5\nmax_speed = 1.0\n\n[output]\ninterval = 0.05\n\n[tank]\nmin = [0.0, 0.0, 0.0]\nmax = [0.2, 0.1, 0.15]\n\n[[body]]\nfile = \"box.stl\"\ntranslate = [0.08, 0.03, 0.02]\ndensity = 500.0\n";
+    std::fs::write(&dry, text).unwrap();
+    let out = dir.path().join("dry");
+    ok(emps(&["run", s(&dry), "-o", s(&out), "--quiet"]));
+    let pvd = std::fs::read_to_string(out.join("particles.pvd")).unwrap();
+    let files: Vec<&str> = pvd.lines().filter(|l| l.contains("part=\"2\"")).map(|l| l.split("file=").nth(1).unwrap()).collect();
+    assert_eq!(files.len(), 11);
+    assert!(files[5..].iter().all(|f| *f == files[4]), "{files:?}");
+    assert!(!out.join("snapshots/body0_00008.vtp").exists());
+}
