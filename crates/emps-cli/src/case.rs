@@ -244,7 +244,7 @@ pub struct SimulationSection {
 }
 
 fn default_initial_state() -> InitialState {
-    InitialState::Hydrostatic
+    InitialState::Lattice
 }
 
 fn default_wall_pressure() -> WallPressure {
