@@ -202,55 +202,81 @@ pub fn repair(soup: &[Triangle], options: RepairOptions) -> (Mesh, MeshReport) {
     (mesh, report)
 }
 
-/// Grid-hash welding: each corner joins the first earlier vertex within `distance`, else starts
-/// a new one. Sequential, so the result does not depend on threads.
+/// Grid-hash welding: each corner joins the lowest-numbered earlier vertex within `distance`,
+/// else starts a new one. Sequential, so the result does not depend on threads.
+///
+/// Corners with the same bits always end on the same vertex (the first of them either joins a
+/// vertex, which stays the lowest within reach of the later ones since new vertices only get
+/// higher numbers, or becomes one, at distance 0 of the later ones), so the exact duplicates
+/// (in an STL every corner appears about six times) are merged first by their bits, and only the
+/// distinct points, in the order they first appear, go through the grid: the same vertices as
+/// welding every corner, at a sixth of the cost.
 fn weld(soup: &[Triangle], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
-    let mut vertices: Vec<DVec3> = Vec::with_capacity(soup.len() / 2 + 3);
-    let mut ids = Vec::with_capacity(soup.len() * 3);
-    if distance <= 0.0 {
-        let mut exact: HashMap<[u64; 3], u32> = HashMap::new();
-        for p in soup.iter().flatten() {
-            let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
-            let id = *exact.entry(key).or_insert_with(|| {
-                vertices.push(*p);
-                (vertices.len() - 1) as u32
-            });
-            ids.push(id);
-        }
-        return (vertices, ids);
-    }
-    let inv = 1.0 / distance;
-    let cell = |p: DVec3| -> [i64; 3] { [(p.x * inv).floor() as i64, (p.y * inv).floor() as i64, (p.z * inv).floor() as i64] };
-    let mut grid: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
-    let d2 = distance * distance;
+    use rustc_hash::FxHashMap;
+    let mut exact: FxHashMap<[u64; 3], u32> = FxHashMap::default();
+    exact.reserve(soup.len() / 2 + 3);
+    let mut points: Vec<DVec3> = Vec::with_capacity(soup.len() / 2 + 3);
+    let mut ids: Vec<u32> = Vec::with_capacity(soup.len() * 3);
     for p in soup.iter().flatten() {
-        let c = cell(*p);
-        // The lowest id within reach, so the result does not depend on the hash map's order.
-        let mut found: Option<u32> = None;
-        for dz in -1..=1 {
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let Some(list) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
-                        continue;
-                    };
-                    for &v in list {
-                        if vertices[v as usize].distance_squared(*p) <= d2 && found.map_or(true, |f| v < f) {
-                            found = Some(v);
+        let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
+        let id = *exact.entry(key).or_insert_with(|| {
+            points.push(*p);
+            (points.len() - 1) as u32
+        });
+        ids.push(id);
+    }
+    drop(exact);
+    if distance <= 0.0 {
+        return (points, ids);
+    }
+    // Cells of edge 2 d: a ball of radius d around a point reaches its own cell and, along each
+    // axis, the neighbour on the side of the cell's half it lies in (both near the middle).
+    let inv = 0.5 / distance;
+    let d2 = distance * distance;
+    let mut head: FxHashMap<[i64; 3], u32> = FxHashMap::default();
+    let mut next: Vec<u32> = Vec::with_capacity(points.len());
+    let mut vertices: Vec<DVec3> = Vec::with_capacity(points.len());
+    let mut map: Vec<u32> = Vec::with_capacity(points.len());
+    const NONE: u32 = u32::MAX;
+    for p in &points {
+        let s = *p * inv;
+        let c = [s.x.floor() as i64, s.y.floor() as i64, s.z.floor() as i64];
+        let side = |v: f64, c: i64| -> (i64, i64) {
+            let f = v - c as f64;
+            if f < 0.5 - 1e-9 {
+                (-1, 0)
+            } else if f > 0.5 + 1e-9 {
+                (0, 1)
+            } else {
+                (-1, 1)
+            }
+        };
+        let (sx, sy, sz) = (side(s.x, c[0]), side(s.y, c[1]), side(s.z, c[2]));
+        let mut found = NONE;
+        for dz in sz.0..=sz.1 {
+            for dy in sy.0..=sy.1 {
+                for dx in sx.0..=sx.1 {
+                    let mut v = head.get(&[c[0] + dx, c[1] + dy, c[2] + dz]).copied().unwrap_or(NONE);
+                    while v != NONE {
+                        if v < found && vertices[v as usize].distance_squared(*p) <= d2 {
+                            found = v;
                         }
+                        v = next[v as usize];
                     }
                 }
             }
         }
-        let id = match found {
-            Some(v) => v,
-            None => {
-                vertices.push(*p);
-                let v = (vertices.len() - 1) as u32;
-                grid.entry(c).or_default().push(v);
-                v
-            }
-        };
-        ids.push(id);
+        if found == NONE {
+            found = vertices.len() as u32;
+            vertices.push(*p);
+            let h = head.entry(c).or_insert(NONE);
+            next.push(*h);
+            *h = found;
+        }
+        map.push(found);
+    }
+    for id in &mut ids {
+        *id = map[*id as usize];
     }
     (vertices, ids)
 }
@@ -271,7 +297,9 @@ fn remove_duplicates(triangles: Vec<[u32; 3]>, report: &mut MeshReport) -> Vec<[
             (i as u32, s, same)
         })
         .collect();
-    order.sort_unstable_by(|a, b| a.1.cmp(&b.1).then(a.0.cmp(&b.0)));
+    // Distinct keys (the index breaks ties): the same order from the parallel sort.
+    use rayon::slice::ParallelSliceMut;
+    order.par_sort_unstable_by(|a, b| a.1.cmp(&b.1).then(a.0.cmp(&b.0)));
     let mut keep = vec![true; triangles.len()];
     let mut i = 0;
     while i < order.len() {
@@ -315,7 +343,10 @@ impl Edges {
                 entries.push((a.min(b), a.max(b), t as u32, a < b));
             }
         }
-        entries.sort_unstable();
+        // Every entry is distinct (a triangle walks an edge once), so the sorted order is the
+        // same whatever the sort: the parallel one gives the same bits on any thread count.
+        use rayon::slice::ParallelSliceMut;
+        entries.par_sort_unstable();
         Edges { entries }
     }
 
@@ -337,8 +368,14 @@ impl Edges {
 fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
     let n = mesh.triangles.len();
     let edges = Edges::new(mesh);
-    // Adjacency through manifold edges: (neighbour, same direction along the edge).
-    let mut adjacency: Vec<Vec<(u32, bool)>> = vec![Vec::new(); n];
+    // Adjacency through manifold edges: (neighbour, same direction along the edge); a triangle
+    // has at most three, one per edge.
+    let mut adjacency: Vec<[(u32, bool); 3]> = vec![[(u32::MAX, false); 3]; n];
+    let mut degree: Vec<u8> = vec![0; n];
+    let mut link = |a: usize, b: u32, same: bool| {
+        adjacency[a][degree[a] as usize] = (b, same);
+        degree[a] += 1;
+    };
     let mut open_tris = vec![false; n];
     edges.groups(|g| match g.len() {
         1 => {
@@ -347,8 +384,8 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
         }
         2 => {
             let same = g[0].3 == g[1].3;
-            adjacency[g[0].2 as usize].push((g[1].2, same));
-            adjacency[g[1].2 as usize].push((g[0].2, same));
+            link(g[0].2 as usize, g[1].2, same);
+            link(g[1].2 as usize, g[0].2, same);
         }
         _ => {
             report.non_manifold_edges += 1;
@@ -374,7 +411,7 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
         body[seed] = id;
         queue.push_back(seed as u32);
         while let Some(t) = queue.pop_front() {
-            for &(u, same) in &adjacency[t as usize] {
+            for &(u, same) in &adjacency[t as usize][..degree[t as usize] as usize] {
                 // Two triangles agree when they walk their shared edge in opposite directions.
                 let want = flip[t as usize] ^ same;
                 if body[u as usize] == u32::MAX {
@@ -421,8 +458,18 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
     }
 
     // Closed bodies nested inside an odd number of other closed bodies are cavities.
-    let boxes: Vec<Aabb> =
-        bodies.iter().map(|m| Aabb::of_points(m.iter().flat_map(|&t| mesh.corners(t as usize)).collect::<Vec<_>>().iter())).collect();
+    let boxes: Vec<Aabb> = bodies
+        .iter()
+        .map(|m| {
+            let mut b = Aabb::of_points(std::iter::once(&mesh.vertices[mesh.triangles[m[0] as usize][0] as usize]));
+            for &t in m {
+                for v in mesh.triangles[t as usize] {
+                    b.grow(mesh.vertices[v as usize]);
+                }
+            }
+            b
+        })
+        .collect();
     let closed_ids: Vec<usize> = (0..bodies.len()).filter(|&b| closed[b]).collect();
     if closed_ids.len() > 1 {
         let mut sub_meshes: HashMap<usize, (Mesh, Bvh)> = HashMap::new();
@@ -485,6 +532,57 @@ fn signed_volume(mesh: &Mesh, members: &[u32]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The definition, corner by corner over every vertex made so far.
+    fn weld_brute_force(soup: &[Triangle], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
+        let mut vertices: Vec<DVec3> = Vec::new();
+        let mut ids = Vec::new();
+        for p in soup.iter().flatten() {
+            let hit = vertices.iter().position(|v| v.distance_squared(*p) <= distance * distance);
+            ids.push(match hit {
+                Some(v) => v as u32,
+                None => {
+                    vertices.push(*p);
+                    (vertices.len() - 1) as u32
+                }
+            });
+        }
+        (vertices, ids)
+    }
+
+    #[test]
+    fn welding_matches_the_brute_force_definition() {
+        // Corners repeated exactly, nudged within and beyond the distance, near cell borders.
+        let d = 1e-3;
+        let mut seed = 12345u64;
+        let mut rnd = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let base: Vec<DVec3> = (0..60).map(|_| DVec3::new(rnd(), rnd(), rnd()) * 0.02).collect();
+        for trial in 0..20 {
+            let mut soup = Vec::new();
+            for _ in 0..200 {
+                let mut corner = || {
+                    let b = base[(rnd() * base.len() as f64) as usize];
+                    match (rnd() * 4.0) as u32 {
+                        0 => b,
+                        1 => b + DVec3::new(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5) * 1.1 * d,
+                        2 => (b / (2.0 * d)).round() * 2.0 * d + DVec3::splat(d * (rnd() - 0.5) * 1e-6),
+                        _ => b + DVec3::new(rnd(), rnd(), rnd()) * 3.0 * d,
+                    }
+                };
+                soup.push([corner(), corner(), corner()]);
+            }
+            let (fast, fast_ids) = weld(&soup, d);
+            let (slow, slow_ids) = weld_brute_force(&soup, d);
+            assert_eq!(fast, slow, "trial {trial}");
+            assert_eq!(fast_ids, slow_ids, "trial {trial}");
+        }
+        // Exact welding (distance 0): identical bits only.
+        let soup = vec![[DVec3::ZERO, DVec3::X, DVec3::Y], [DVec3::X, DVec3::ZERO, DVec3::new(1e-300, 0.0, 0.0)]];
+        assert_eq!(weld(&soup, 0.0).1, vec![0, 1, 2, 1, 0, 3]);
+    }
 
     #[test]
     fn clustering_lightens_a_fine_sphere_and_keeps_its_shape() {
