@@ -199,13 +199,15 @@ struct Outputs {
     /// construction; not part of the checkpoint, it comes from the case).
     meshes: Vec<BodyMesh>,
     /// Per snapshot (its step), per body: the index of the surface file it shows and the pose
-    /// that file was written at. A body that has moved by less than [`SAME_SURFACE`] since its
+    /// that file was written at. A body that has moved by less than [`SAME_SURFACE`] l0 since its
     /// last file was written shows that file again (a block at rest costs nothing more).
     body_files: Vec<(u64, Vec<(u64, [f64; 7])>)>,
 }
 
-/// Vertex displacement (m) below which a body's surface file is reused.
-const SAME_SURFACE: f64 = 1e-6;
+/// Vertex displacement, as a fraction of l0, below which a body's surface file is shown again:
+/// l0 / 100 is below a pixel in any picture of the tank, and a block creeping under sloshing
+/// water moves by more than a micrometre between outputs.
+const SAME_SURFACE: f64 = 0.01;
 
 /// A body's surface: vertices and triangles as placed at t = 0, when its pose was (x0, q0).
 struct BodyMesh {
@@ -292,7 +294,8 @@ impl Outputs {
                 let last = self.body_files.last().and_then(|(_, f)| f.get(b).copied());
                 let reuse = last.filter(|(_, pose)| {
                     let (x, q) = (glam::DVec3::new(pose[0], pose[1], pose[2]), glam::DQuat::from_xyzw(pose[4], pose[5], pose[6], pose[3]));
-                    mesh.at(x, q).iter().zip(&now).all(|(a, b)| (0..3).all(|k| (a[k] - b[k]).abs() < SAME_SURFACE))
+                    let tolerance = SAME_SURFACE * sim.params.spacing;
+                    mesh.at(x, q).iter().zip(&now).all(|(a, b)| (0..3).all(|k| (a[k] - b[k]).abs() < tolerance))
                 });
                 let entry = match reuse {
                     Some(e) => e,

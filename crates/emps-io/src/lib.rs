@@ -167,6 +167,65 @@ fn appended_block(data: Vec<u8>, compress: bool) -> Vec<u8> {
     out
 }
 
+/// A VTK XML file being assembled: the XML of its arrays and their appended blocks.
+struct VtkXml {
+    xml: String,
+    blocks: Vec<Vec<u8>>,
+    offset: usize,
+    options: VtuOptions,
+}
+
+impl VtkXml {
+    /// The file header for a data set of `kind` ("UnstructuredGrid", "PolyData"), with the time.
+    fn new(kind: &str, options: VtuOptions) -> VtkXml {
+        let mut xml = format!(
+            "<?xml version=\"1.0\"?>\n<VTKFile type=\"{kind}\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\"{}>\n  <{kind}>\n",
+            if options.compress { " compressor=\"vtkZLibDataCompressor\"" } else { "" }
+        );
+        if let Some(t) = options.time {
+            xml.push_str(&format!(
+                "    <FieldData>\n      <DataArray type=\"Float64\" Name=\"TimeValue\" NumberOfTuples=\"1\" format=\"ascii\">{t:?}</DataArray>\n    </FieldData>\n"
+            ));
+        }
+        VtkXml { xml, blocks: Vec::new(), offset: 0, options }
+    }
+
+    fn text(&mut self, s: &str) {
+        self.xml.push_str(s);
+    }
+
+    fn array(&mut self, name: &str, ty: &str, comps: usize, data: Vec<u8>) {
+        self.xml.push_str(&format!(
+            "        <DataArray type=\"{ty}\" Name=\"{name}\" NumberOfComponents=\"{comps}\" format=\"appended\" offset=\"{}\"/>\n",
+            self.offset
+        ));
+        let block = appended_block(data, self.options.compress);
+        self.offset += block.len();
+        self.blocks.push(block);
+    }
+
+    /// Floating-point values in the file's precision, and that precision's type name.
+    fn floats(&self, v: &mut dyn Iterator<Item = f64>) -> (Vec<u8>, &'static str) {
+        if self.options.float32 {
+            (v.flat_map(|x| (x as f32).to_le_bytes()).collect(), "Float32")
+        } else {
+            (v.flat_map(|x| x.to_le_bytes()).collect(), "Float64")
+        }
+    }
+
+    /// Closes the data set `kind` and writes the file atomically.
+    fn write(mut self, path: &Path, kind: &str) -> Result<(), IoError> {
+        self.xml.push_str(&format!("    </Piece>\n  </{kind}>\n  <AppendedData encoding=\"raw\">\n   _"));
+        write_atomic(path, |w| {
+            w.write_all(self.xml.as_bytes())?;
+            for b in &self.blocks {
+                w.write_all(b)?;
+            }
+            w.write_all(b"\n  </AppendedData>\n</VTKFile>\n")
+        })
+    }
+}
+
 /// VTK XML unstructured grid, binary appended raw data with UInt64 headers, Float64, one vertex
 /// cell per point (so ParaView shows the points without a filter).
 pub fn write_vtu(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
@@ -177,121 +236,64 @@ pub fn write_vtu(path: &Path, cloud: &PointCloud) -> Result<(), IoError> {
 pub fn write_vtu_with(path: &Path, cloud: &PointCloud, options: VtuOptions) -> Result<(), IoError> {
     cloud.check(path)?;
     let n = cloud.points.len();
-    let mut blocks: Vec<Vec<u8>> = Vec::new();
-    let mut xml = String::new();
-    let mut offset = 0usize;
-    let mut array = |xml: &mut String, name: &str, ty: &str, comps: usize, data: Vec<u8>| {
-        xml.push_str(&format!(
-            "        <DataArray type=\"{ty}\" Name=\"{name}\" NumberOfComponents=\"{comps}\" format=\"appended\" offset=\"{offset}\"/>\n"
-        ));
-        let block = appended_block(data, options.compress);
-        offset += block.len();
-        blocks.push(block);
-    };
-    let floats = |v: &mut dyn Iterator<Item = f64>| -> Vec<u8> {
-        if options.float32 {
-            v.flat_map(|x| (x as f32).to_le_bytes()).collect()
-        } else {
-            v.flat_map(|x| x.to_le_bytes()).collect()
-        }
-    };
-    let float_type = if options.float32 { "Float32" } else { "Float64" };
-    xml.push_str(&format!(
-        "<?xml version=\"1.0\"?>\n<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\"{}>\n",
-        if options.compress { " compressor=\"vtkZLibDataCompressor\"" } else { "" }
-    ));
-    xml.push_str("  <UnstructuredGrid>\n");
-    if let Some(t) = options.time {
-        xml.push_str(&format!(
-            "    <FieldData>\n      <DataArray type=\"Float64\" Name=\"TimeValue\" NumberOfTuples=\"1\" format=\"ascii\">{t:?}</DataArray>\n    </FieldData>\n"
-        ));
-    }
+    let mut f = VtkXml::new("UnstructuredGrid", options);
     // Compact files hold one poly-vertex cell of all points (no per-point offsets and types);
     // raw ones a vertex cell per point, as they always have.
     let compact = options.float32 || options.compress;
     let cells = if !compact { n } else { usize::from(n > 0) };
-    xml.push_str(&format!("    <Piece NumberOfPoints=\"{n}\" NumberOfCells=\"{cells}\">\n      <PointData>\n"));
-    for (name, f) in cloud.fields {
-        let (ty, comps) = f.vtk_type();
-        match f {
-            Field::F64(v) => array(&mut xml, name, float_type, comps, floats(&mut v.iter().copied())),
-            Field::Vec3(v) => array(&mut xml, name, float_type, comps, floats(&mut v.iter().flatten().copied())),
-            _ => array(&mut xml, name, ty, comps, f.bytes()),
+    f.text(&format!("    <Piece NumberOfPoints=\"{n}\" NumberOfCells=\"{cells}\">\n      <PointData>\n"));
+    for (name, field) in cloud.fields {
+        let (ty, comps) = field.vtk_type();
+        match field {
+            Field::F64(v) => {
+                let (data, ty) = f.floats(&mut v.iter().copied());
+                f.array(name, ty, comps, data)
+            }
+            Field::Vec3(v) => {
+                let (data, ty) = f.floats(&mut v.iter().flatten().copied());
+                f.array(name, ty, comps, data)
+            }
+            _ => f.array(name, ty, comps, field.bytes()),
         }
     }
-    xml.push_str("      </PointData>\n      <Points>\n");
-    array(&mut xml, "Points", float_type, 3, floats(&mut cloud.points.iter().flatten().copied()));
-    xml.push_str("      </Points>\n      <Cells>\n");
-    if compact {
-        if n < i32::MAX as usize {
-            array(&mut xml, "connectivity", "Int32", 1, (0..n as i32).flat_map(|i| i.to_le_bytes()).collect());
-            array(&mut xml, "offsets", "Int32", 1, if n > 0 { (n as i32).to_le_bytes().to_vec() } else { Vec::new() });
-        } else {
-            array(&mut xml, "connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
-            array(&mut xml, "offsets", "Int64", 1, (n as i64).to_le_bytes().to_vec());
-        }
+    f.text("      </PointData>\n      <Points>\n");
+    let (data, ty) = f.floats(&mut cloud.points.iter().flatten().copied());
+    f.array("Points", ty, 3, data);
+    f.text("      </Points>\n      <Cells>\n");
+    if compact && n < i32::MAX as usize {
+        f.array("connectivity", "Int32", 1, (0..n as i32).flat_map(|i| i.to_le_bytes()).collect());
+        f.array("offsets", "Int32", 1, if n > 0 { (n as i32).to_le_bytes().to_vec() } else { Vec::new() });
         // VTK_POLY_VERTEX
-        array(&mut xml, "types", "UInt8", 1, if n > 0 { vec![2u8] } else { Vec::new() });
+        f.array("types", "UInt8", 1, if n > 0 { vec![2u8] } else { Vec::new() });
+    } else if compact {
+        f.array("connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
+        f.array("offsets", "Int64", 1, (n as i64).to_le_bytes().to_vec());
+        f.array("types", "UInt8", 1, vec![2u8]);
     } else {
-        array(&mut xml, "connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
-        array(&mut xml, "offsets", "Int64", 1, (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect());
-        array(&mut xml, "types", "UInt8", 1, vec![1u8; n]);
+        f.array("connectivity", "Int64", 1, (0..n as i64).flat_map(|i| i.to_le_bytes()).collect());
+        f.array("offsets", "Int64", 1, (1..=n as i64).flat_map(|i| i.to_le_bytes()).collect());
+        f.array("types", "UInt8", 1, vec![1u8; n]);
     }
-    xml.push_str("      </Cells>\n    </Piece>\n  </UnstructuredGrid>\n  <AppendedData encoding=\"raw\">\n   _");
-    write_atomic(path, |w| {
-        w.write_all(xml.as_bytes())?;
-        for b in &blocks {
-            w.write_all(b)?;
-        }
-        w.write_all(b"\n  </AppendedData>\n</VTKFile>\n")
-    })
+    f.text("      </Cells>\n");
+    f.write(path, "UnstructuredGrid")
 }
 
 /// A triangle surface as VTK XML PolyData (`.vtp`), stored as `options` says.
 pub fn write_vtp(path: &Path, vertices: &[[f64; 3]], triangles: &[[u32; 3]], options: VtuOptions) -> Result<(), IoError> {
-    let mut blocks: Vec<Vec<u8>> = Vec::new();
-    let mut xml = String::new();
-    let mut offset = 0usize;
-    let mut array = |xml: &mut String, name: &str, ty: &str, comps: usize, data: Vec<u8>| {
-        xml.push_str(&format!(
-            "        <DataArray type=\"{ty}\" Name=\"{name}\" NumberOfComponents=\"{comps}\" format=\"appended\" offset=\"{offset}\"/>\n"
-        ));
-        let block = appended_block(data, options.compress);
-        offset += block.len();
-        blocks.push(block);
-    };
-    xml.push_str(&format!(
-        "<?xml version=\"1.0\"?>\n<VTKFile type=\"PolyData\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\"{}>\n  <PolyData>\n",
-        if options.compress { " compressor=\"vtkZLibDataCompressor\"" } else { "" }
-    ));
-    if let Some(t) = options.time {
-        xml.push_str(&format!(
-            "    <FieldData>\n      <DataArray type=\"Float64\" Name=\"TimeValue\" NumberOfTuples=\"1\" format=\"ascii\">{t:?}</DataArray>\n    </FieldData>\n"
-        ));
-    }
-    xml.push_str(&format!(
+    let mut f = VtkXml::new("PolyData", options);
+    f.text(&format!(
         "    <Piece NumberOfPoints=\"{}\" NumberOfVerts=\"0\" NumberOfLines=\"0\" NumberOfStrips=\"0\" NumberOfPolys=\"{}\">\n      <Points>\n",
         vertices.len(),
         triangles.len()
     ));
-    let points: Vec<u8> = if options.float32 {
-        vertices.iter().flatten().flat_map(|x| (*x as f32).to_le_bytes()).collect()
-    } else {
-        vertices.iter().flatten().flat_map(|x| x.to_le_bytes()).collect()
-    };
-    array(&mut xml, "Points", if options.float32 { "Float32" } else { "Float64" }, 3, points);
-    xml.push_str("      </Points>\n      <Polys>\n");
-    array(&mut xml, "connectivity", "Int64", 1, triangles.iter().flatten().flat_map(|&i| (i as i64).to_le_bytes()).collect());
-    array(&mut xml, "offsets", "Int64", 1, (1..=triangles.len() as i64).flat_map(|k| (3 * k).to_le_bytes()).collect());
+    let (data, ty) = f.floats(&mut vertices.iter().flatten().copied());
+    f.array("Points", ty, 3, data);
+    f.text("      </Points>\n      <Polys>\n");
     // (Int64: a surface is small next to the particles; VTK reads either.)
-    xml.push_str("      </Polys>\n    </Piece>\n  </PolyData>\n  <AppendedData encoding=\"raw\">\n   _");
-    write_atomic(path, |w| {
-        w.write_all(xml.as_bytes())?;
-        for b in &blocks {
-            w.write_all(b)?;
-        }
-        w.write_all(b"\n  </AppendedData>\n</VTKFile>\n")
-    })
+    f.array("connectivity", "Int64", 1, triangles.iter().flatten().flat_map(|&i| (i as i64).to_le_bytes()).collect());
+    f.array("offsets", "Int64", 1, (1..=triangles.len() as i64).flat_map(|k| (3 * k).to_le_bytes()).collect());
+    f.text("      </Polys>\n");
+    f.write(path, "PolyData")
 }
 
 /// CSV with a header line `x,y,z[,fields...]`; vectors as three columns `name_x,name_y,name_z`.
