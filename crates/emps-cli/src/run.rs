@@ -9,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use emps_io::checkpoint::{read_checkpoint, write_checkpoint, Header};
 use emps_io::instruments::InstrumentObserver;
+use emps_io::series::SeriesFile;
 use emps_io::{write_atomic, write_pvd, Field, PointCloud};
 use emps_solver::{Particles, RigidBody, Simulation};
 use serde_json::json;
@@ -185,13 +186,13 @@ impl Progress {
 /// Everything the driver writes, kept together so a resumed run can extend it.
 struct Outputs {
     dir: PathBuf,
-    /// (step, CSV row)
-    log: Vec<(u64, String)>,
+    /// log.csv, appended at each output.
+    log: SeriesFile,
     /// (step, time, snapshot file)
     pvd: Vec<(u64, f64, String)>,
     next_snapshot: u64,
-    /// (step, CSV rows of the bodies)
-    bodies: Vec<(u64, String)>,
+    /// bodies.csv (with bodies), appended at each output.
+    bodies: Option<SeriesFile>,
     /// Snapshots hold the walls too (no separate boundary part).
     walls_in_snapshots: bool,
     format: SnapshotFormat,
@@ -226,36 +227,51 @@ impl BodyMesh {
 }
 
 impl Outputs {
-    fn log_header() -> &'static str {
-        "time,step,dt,kinetic_energy,potential_energy,max_speed,max_pressure,fluid_out,particles_out"
+    fn log_header() -> Vec<String> {
+        "time,step,dt,kinetic_energy,potential_energy,max_speed,max_pressure,fluid_out,particles_out".split(',').map(String::from).collect()
+    }
+
+    fn bodies_header() -> Vec<String> {
+        "time,body,name,x,y,z,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,fluid_fx,fluid_fy,fluid_fz,fluid_tx,fluid_ty,fluid_tz,contact_fx,contact_fy,contact_fz"
+            .split(',')
+            .map(String::from)
+            .collect()
+    }
+
+    /// New log.csv and (with bodies) bodies.csv, or, resuming from the checkpoint of `step`,
+    /// the run's files cut back to its outputs on the schedule (every `every` steps) up to it.
+    fn series(dir: &Path, with_bodies: bool, resume: Option<(u64, u64, f64)>) -> Result<(SeriesFile, Option<SeriesFile>)> {
+        let open = |name: &str, header: Vec<String>| -> Result<SeriesFile> {
+            let path = dir.join(name);
+            Ok(match resume {
+                None => SeriesFile::create(&path, &header)?,
+                Some((step, every, dt)) => SeriesFile::resume(&path, &header, |t| {
+                    let s = (t / dt).round() as u64;
+                    s <= step && s % every == 0
+                })?,
+            })
+        };
+        let log = open("log.csv", Self::log_header())?;
+        let bodies = if with_bodies { Some(open("bodies.csv", Self::bodies_header())?) } else { None };
+        Ok((log, bodies))
     }
 
     fn record(&mut self, sim: &Simulation, snapshots: bool) -> Result<()> {
         let d = sim.diagnostics();
-        self.log.push((
-            sim.step,
-            format!(
-                "{},{},{},{},{},{},{},{},{}",
-                d.time,
-                d.step,
-                sim.params.dt,
-                d.kinetic_energy,
-                d.potential_energy,
-                d.max_speed,
-                d.max_pressure,
-                d.fluid_out,
-                d.particles_out
-            ),
-        ));
-        write_atomic(&self.dir.join("log.csv"), |w| {
-            use std::io::Write;
-            writeln!(w, "{}", Self::log_header())?;
-            for (_, l) in &self.log {
-                writeln!(w, "{l}")?;
-            }
-            Ok(())
-        })?;
-        if !sim.bodies.is_empty() {
+        self.log.rows_text(&format!(
+            "{},{},{},{},{},{},{},{},{}\n",
+            d.time,
+            d.step,
+            sim.params.dt,
+            d.kinetic_energy,
+            d.potential_energy,
+            d.max_speed,
+            d.max_pressure,
+            d.fluid_out,
+            d.particles_out
+        ))?;
+        self.log.flush()?;
+        if let Some(file) = &mut self.bodies {
             // Through the csv crate, so a body name with a comma or a quote is quoted.
             let mut w = csv::WriterBuilder::new().has_headers(false).from_writer(Vec::new());
             for (b, body) in sim.bodies.iter().enumerate() {
@@ -268,15 +284,8 @@ impl Outputs {
                 w.write_record(&record).context("bodies.csv")?;
             }
             let rows = String::from_utf8(w.into_inner().context("bodies.csv")?).context("bodies.csv")?;
-            self.bodies.push((sim.step, rows));
-            write_atomic(&self.dir.join("bodies.csv"), |w| {
-                use std::io::Write;
-                writeln!(w, "time,body,name,x,y,z,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,fluid_fx,fluid_fy,fluid_fz,fluid_tx,fluid_ty,fluid_tz,contact_fx,contact_fy,contact_fz")?;
-                for (_, r) in &self.bodies {
-                    write!(w, "{r}")?;
-                }
-                Ok(())
-            })?;
+            file.rows_text(&rows)?;
+            file.flush()?;
         }
         if snapshots {
             let name = format!("snapshots/particles_{:05}.vtu", self.next_snapshot);
@@ -340,19 +349,17 @@ impl Outputs {
     }
 
     fn state(&self) -> serde_json::Value {
-        json!({ "log": self.log, "pvd": self.pvd, "next_snapshot": self.next_snapshot, "bodies": self.bodies, "body_files": self.body_files })
+        json!({ "pvd": self.pvd, "next_snapshot": self.next_snapshot, "body_files": self.body_files })
     }
 
     /// The driver state of a checkpoint, keeping only the outputs on the schedule (every
     /// `every` steps): a run stopped between outputs wrote one extra at its end, which the
     /// uninterrupted run does not have.
-    fn restore(dir: &Path, v: &serde_json::Value, every: u64, walls_in_snapshots: bool, format: SnapshotFormat) -> Result<Outputs> {
-        let mut log: Vec<(u64, String)> = serde_json::from_value(v["log"].clone()).context("checkpoint: driver state")?;
+    /// log.csv and bodies.csv are cut back the same way on disk (they are not in the checkpoint).
+    fn restore(dir: &Path, v: &serde_json::Value, every: u64, walls_in_snapshots: bool, format: SnapshotFormat, resume: (u64, f64, bool)) -> Result<Outputs> {
         let mut pvd: Vec<(u64, f64, String)> = serde_json::from_value(v["pvd"].clone()).context("checkpoint: driver state")?;
-        let mut bodies: Vec<(u64, String)> = serde_json::from_value(v["bodies"].clone()).unwrap_or_default();
-        log.retain(|e| e.0 % every == 0);
         pvd.retain(|e| e.0 % every == 0);
-        bodies.retain(|e| e.0 % every == 0);
+        let (log, bodies) = Self::series(dir, resume.2, Some((resume.0, every, resume.1)))?;
         // Checkpoints from before surfaces were reused: each snapshot its own file.
         let mut body_files: Vec<(u64, Vec<(u64, [f64; 7])>)> = serde_json::from_value(v["body_files"].clone()).unwrap_or_default();
         body_files.retain(|e| e.0 % every == 0);
@@ -521,7 +528,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         sim.removed = h.removed;
         let every = ((case.output_interval / h.params.dt).round() as u64).max(1);
         let format = SnapshotFormat::of(&case, sim.reference.n0);
-        let outputs = Outputs::restore(&dir, &h.extra, every, case.parsed.output.wall_pressure, format)?;
+        let outputs = Outputs::restore(&dir, &h.extra, every, case.parsed.output.wall_pressure, format, (h.step, h.params.dt, !sim.bodies.is_empty()))?;
         let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
         let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
         observer_state = h.extra["instruments"].clone();
@@ -532,12 +539,13 @@ pub fn run(a: RunArgs) -> Result<()> {
         let (particles, gates, bodies, report) = built;
         let mut sim = Simulation::new(case.params, particles, gates, bodies)?;
         sim.tank = case.spec.tank.map(|t| t.interior);
+        let (log, bodies) = Outputs::series(&dir, !sim.bodies.is_empty(), None)?;
         let outputs = Outputs {
             dir: dir.clone(),
-            log: Vec::new(),
+            log,
             pvd: Vec::new(),
             next_snapshot: 0,
-            bodies: Vec::new(),
+            bodies,
             walls_in_snapshots: case.parsed.output.wall_pressure,
             format: SnapshotFormat::of(&case, sim.reference.n0),
             meshes: Vec::new(),

@@ -76,6 +76,12 @@ impl SeriesFile {
         self.out.write_all(self.line.as_bytes()).map_err(|e| Self::err(&self.path, e))
     }
 
+    /// Appends rows already formatted as CSV text (each ending with a line break).
+    pub fn rows_text(&mut self, text: &str) -> Result<(), IoError> {
+        debug_assert!(text.is_empty() || text.ends_with('\n'));
+        self.out.write_all(text.as_bytes()).map_err(|e| Self::err(&self.path, e))
+    }
+
     /// Writes what is buffered to the file.
     pub fn flush(&mut self) -> Result<(), IoError> {
         self.out.flush().map_err(|e| Self::err(&self.path, e))
