@@ -213,10 +213,10 @@ pub fn repair(soup: &[Triangle], options: RepairOptions) -> (Mesh, MeshReport) {
 /// welding every corner, at a sixth of the cost.
 fn weld(soup: &[Triangle], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
     use rustc_hash::FxHashMap;
-    let mut exact: FxHashMap<[u64; 3], u32> = FxHashMap::default();
-    exact.reserve(soup.len() / 2 + 3);
     let mut points: Vec<DVec3> = Vec::with_capacity(soup.len() / 2 + 3);
     let mut ids: Vec<u32> = Vec::with_capacity(soup.len() * 3);
+    let mut exact: FxHashMap<[u64; 3], u32> = FxHashMap::default();
+    exact.reserve(soup.len() / 2 + 3);
     for p in soup.iter().flatten() {
         let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
         let id = *exact.entry(key).or_insert_with(|| {
@@ -336,17 +336,32 @@ struct Edges {
 
 impl Edges {
     fn new(mesh: &Mesh) -> Edges {
-        let mut entries = Vec::with_capacity(mesh.triangles.len() * 3);
+        // Sorted by (low, high, triangle, forward): a counting sort on the low vertex, then each
+        // vertex's few entries sorted (every entry is distinct, so this is the one sorted order).
+        let nv = mesh.vertices.len();
+        let mut start = vec![0u32; nv + 1];
+        for tri in &mesh.triangles {
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                start[a.min(b) as usize + 1] += 1;
+            }
+        }
+        for v in 0..nv {
+            start[v + 1] += start[v];
+        }
+        let mut fill = start.clone();
+        let mut entries = vec![(0u32, 0u32, 0u32, false); mesh.triangles.len() * 3];
         for (t, tri) in mesh.triangles.iter().enumerate() {
             for k in 0..3 {
                 let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                entries.push((a.min(b), a.max(b), t as u32, a < b));
+                let lo = a.min(b) as usize;
+                entries[fill[lo] as usize] = (a.min(b), a.max(b), t as u32, a < b);
+                fill[lo] += 1;
             }
         }
-        // Every entry is distinct (a triangle walks an edge once), so the sorted order is the
-        // same whatever the sort: the parallel one gives the same bits on any thread count.
-        use rayon::slice::ParallelSliceMut;
-        entries.par_sort_unstable();
+        for v in 0..nv {
+            entries[start[v] as usize..start[v + 1] as usize].sort_unstable();
+        }
         Edges { entries }
     }
 
