@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use emps_geometry::{
-    mesh_mass_properties, parse_stl, particle_mass_properties, repair, voxelize, DVec3, InsideMethod, Mesh, MeshReport, Placement,
+    mesh_mass_properties, parse_stl, particle_mass_properties_of, repair, voxelize, DVec3, InsideMethod, Mesh, MeshReport, Placement,
     RepairOptions, Stl, VoxelizeOptions,
 };
 use glam::{DMat3, DQuat};
@@ -158,13 +158,14 @@ pub fn run(a: VoxelizeArgs) -> Result<()> {
         bail!("--weld-tolerance must be zero or a positive number, got {}", a.weld_tolerance);
     }
     let t0 = Instant::now();
-    let stl = read_stl_file(&a.file)?;
+    let mut stl = read_stl_file(&a.file)?;
     let t_read = t0.elapsed().as_secs_f64();
 
     let s = a.unit.metres() * a.scale;
     let r = rotation(a.rotate.unwrap_or([0.0; 3]));
     let tr = DVec3::from_array(a.translate.unwrap_or([0.0; 3]));
-    let soup: Vec<_> = stl.triangles.iter().map(|t| t.map(|p| r * (p * s) + tr)).collect();
+    // Placed in the file's own buffer (a collect over the same element type reuses it).
+    let soup: Vec<_> = std::mem::take(&mut stl.triangles).into_iter().map(|t| t.map(|p| r * (p * s) + tr)).collect();
 
     let t1 = Instant::now();
     let (mesh, report) = repair(&soup, RepairOptions { weld_tolerance: a.weld_tolerance });
@@ -193,15 +194,14 @@ pub fn run(a: VoxelizeArgs) -> Result<()> {
     let t2 = Instant::now();
     let voxels = voxelize(&mesh, report.watertight, &options).with_context(|| format!("{file}: cannot voxelise"))?;
     let t_inside = t2.elapsed().as_secs_f64();
-    let positions = voxels.positions();
-
     if let Some(out) = &a.output {
-        let points: Vec<[f64; 3]> = positions.iter().map(|p| p.to_array()).collect();
+        let points: Vec<[f64; 3]> = voxels.indices.iter().map(|&i| voxels.lattice.point(i).to_array()).collect();
         emps_io::write_points(out, &emps_io::PointCloud { points: &points, fields: &[] })?;
     }
 
     let mesh_props = mesh_mass_properties(&mesh);
-    let particle_props = particle_mass_properties(&positions, a.spacing);
+    // From the lattice indices as they come (millions of positions need not be gathered first).
+    let particle_props = particle_mass_properties_of(voxels.indices.iter().map(|&i| voxels.lattice.point(i)), a.spacing);
     let volume_error = if mesh_props.volume != 0.0 { (voxels.particle_volume() - mesh_props.volume) / mesh_props.volume } else { f64::NAN };
     let bounds = mesh.bounds();
     let summary = json!({

@@ -22,7 +22,7 @@ pub mod tetrapod;
 pub mod voxelize;
 
 pub use bvh::{winding_number_brute_force, Bvh};
-pub use mass::{mesh_mass_properties, particle_mass_properties, MassProperties};
+pub use mass::{mesh_mass_properties, particle_mass_properties, particle_mass_properties_of, MassProperties};
 pub use mesh::{repair, Aabb, Mesh, MeshReport, RepairOptions};
 pub use stl::{parse_stl, to_ascii_stl, to_binary_stl, Stl, StlFormat, StlParseError, Triangle};
 pub use tetrapod::{tetrapod_mesh, TetrapodError, TetrapodParameters};

@@ -70,15 +70,23 @@ pub fn mesh_mass_properties(mesh: &Mesh) -> MassProperties {
 /// Mass properties of cubic particles of edge `spacing` centred on `positions`
 /// (each particle a full cube, so its own inertia `spacing^2 / 6` per unit mass is included).
 pub fn particle_mass_properties(positions: &[DVec3], spacing: f64) -> MassProperties {
+    particle_mass_properties_of(positions.iter().copied(), spacing)
+}
+
+/// [`particle_mass_properties`] of positions as they come (the same sums in the same order),
+/// so a caller need not gather millions of them first.
+pub fn particle_mass_properties_of(positions: impl IntoIterator<Item = DVec3>, spacing: f64) -> MassProperties {
     let cell = spacing * spacing * spacing;
-    let origin = positions.first().copied().unwrap_or(DVec3::ZERO);
-    let (mut first, mut second) = (DVec3::ZERO, DMat3::ZERO);
+    let mut positions = positions.into_iter().peekable();
+    let origin = positions.peek().copied().unwrap_or(DVec3::ZERO);
+    let (mut first, mut second, mut count) = (DVec3::ZERO, DMat3::ZERO, 0usize);
     for p in positions {
-        let q = *p - origin;
+        let q = p - origin;
         first += q;
         second += outer(q, q);
+        count += 1;
     }
-    let n = positions.len() as f64;
+    let n = count as f64;
     let own = DMat3::from_diagonal(DVec3::splat(n * spacing * spacing / 12.0));
     let mut m = MassProperties::from_moments(n * cell, first * cell, (second + own) * cell);
     m.centre_of_mass += origin;
