@@ -183,3 +183,14 @@ fn a_hydrostatic_start_begins_at_rest() {
     }
     assert!(peak[1] < 0.75 * peak[0], "kinetic energy {peak:?}");
 }
+
+/// The hydrostatic squeeze is the same bits on one and on two threads.
+#[test]
+fn the_hydrostatic_squeeze_does_not_depend_on_the_thread_count() {
+    let squeezed = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| still_water_from(0.01, 0.1, 0.1, GradientForm::Corrected, initial::InitialState::Hydrostatic).particles.pos.clone())
+    };
+    let (one, two) = (squeezed(1), squeezed(2));
+    assert!(one.iter().zip(&two).all(|(a, b)| a.to_array().map(f64::to_bits) == b.to_array().map(f64::to_bits)));
+}
