@@ -4,11 +4,11 @@
 use std::path::{Path, PathBuf};
 
 use emps_geometry::DVec3;
+use emps_solver::initial::{hydrostatic, InitialState};
 use emps_solver::{
     build_scene, BodySpec, Box3, Gate, GateSpec, GradientForm, Parameters, Particles, RigidBody, SceneReport, SceneSpec, SolidSpec,
     TankSpec, WallPressure,
 };
-use emps_solver::initial::{hydrostatic, InitialState};
 use serde::Deserialize;
 
 fn default_re() -> f64 {
@@ -693,7 +693,8 @@ impl Case {
 
     /// Builds the particles.
     pub fn build(&self) -> anyhow::Result<(Particles, Vec<Gate>, Vec<RigidBody>, SceneReport)> {
-        let (mut particles, gates, bodies, mut report) = build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?;
+        let (mut particles, gates, bodies, mut report) =
+            build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?;
         if self.parsed.simulation.initial_state == InitialState::Hydrostatic {
             report.hydrostatic = Some(hydrostatic(&mut particles, self.spec.origin, &self.params).map_err(|e| {
                 let line = locate(&self.text, "simulation", 0, Some("initial_state")).map(|l| format!(":{l}")).unwrap_or_default();
@@ -807,7 +808,9 @@ impl Case {
                 "-x" => -glam::DVec2::X,
                 "+y" => glam::DVec2::Y,
                 "-y" => -glam::DVec2::Y,
-                other => return Err(self.error_at("front", i, "direction", format!("'{other}' is not one of \"+x\", \"-x\", \"+y\", \"-y\""))),
+                other => {
+                    return Err(self.error_at("front", i, "direction", format!("'{other}' is not one of \"+x\", \"-x\", \"+y\", \"-y\"")))
+                }
             };
             // The line runs to the tank's wall.
             let length = match (dir.x, dir.y) {

@@ -73,16 +73,29 @@ fn gate_times(dir: &Path) -> Vec<f64> {
     let Ok(v) = toml::from_str::<toml::Value>(&text) else { return Vec::new() };
     v.get("gate")
         .and_then(|g| g.as_array())
-        .map(|gates| gates.iter().filter_map(|g| g.get("start_time").and_then(|t| t.as_float().or(t.as_integer().map(|i| i as f64)))).collect())
+        .map(|gates| {
+            gates.iter().filter_map(|g| g.get("start_time").and_then(|t| t.as_float().or(t.as_integer().map(|i| i as f64)))).collect()
+        })
         .unwrap_or_default()
 }
 
 /// Per point: t, dx, dy, dz, rotation (degrees), |fluid force|, |contact force|.
 type Point = [f64; 7];
 
-const PANELS: [&str; 6] = ["x displacement (m)", "y displacement, sideways (m)", "z displacement (m)", "rotation (degrees)", "fluid force (N)", "contact force (N)"];
+const PANELS: [&str; 6] = [
+    "x displacement (m)",
+    "y displacement, sideways (m)",
+    "z displacement (m)",
+    "rotation (degrees)",
+    "fluid force (N)",
+    "contact force (N)",
+];
 
-fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, series: &[(String, Vec<Point>)], gates: &[f64]) -> Result<(), Box<dyn std::error::Error>>
+fn draw<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    series: &[(String, Vec<Point>)],
+    gates: &[f64],
+) -> Result<(), Box<dyn std::error::Error>>
 where
     DB::ErrorType: 'static,
 {
@@ -105,7 +118,9 @@ where
         for &g in gates {
             let grey = RGBColor(110, 110, 110);
             let dashes = (0..40).map(|i| lo + (hi - lo) * i as f64 / 40.0).collect::<Vec<_>>();
-            chart.draw_series(dashes.chunks(2).filter(|c| c.len() == 2).map(|c| PathElement::new(vec![(g, c[0]), (g, c[1])], grey.stroke_width(1))))?;
+            chart.draw_series(
+                dashes.chunks(2).filter(|c| c.len() == 2).map(|c| PathElement::new(vec![(g, c[0]), (g, c[1])], grey.stroke_width(1))),
+            )?;
         }
         for (n, (label, pts)) in series.iter().enumerate() {
             let c = colours[n % colours.len()];

@@ -90,7 +90,8 @@ pub(crate) struct Frame {
 
 pub(crate) fn read_pvd(run: &Path) -> Result<Vec<Frame>> {
     let path = run.join("particles.pvd");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read (is {} the output folder of a run with snapshots?)", path.display(), run.display()))?;
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: cannot read (is {} the output folder of a run with snapshots?)", path.display(), run.display()))?;
     let mut frames: Vec<Frame> = Vec::new();
     for line in text.lines().filter(|l| l.contains("<DataSet")) {
         let attr = |key: &str| -> Option<String> {
@@ -115,7 +116,8 @@ pub(crate) fn read_pvd(run: &Path) -> Result<Vec<Frame>> {
 /// The tank interior, the spacing and the walls' thickness, from the run's copy of its case.
 pub(crate) fn tank_of(run: &Path) -> Result<Tank> {
     let path = run.join("case.toml");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read the run's case (runs write it since this version)", path.display()))?;
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: cannot read the run's case (runs write it since this version)", path.display()))?;
     let v: toml::Value = toml::from_str(&text).with_context(|| format!("{}: not TOML", path.display()))?;
     let triple = |key: &str| -> Option<DVec3> {
         let a = v.get("tank")?.get(key)?.as_array()?;
@@ -136,7 +138,15 @@ fn camera(a: &RenderArgs, lo: DVec3, hi: DVec3) -> Camera {
     let (w, h) = (a.width, a.height);
     if let Some(eye) = a.eye {
         let target = a.target.map(DVec3::from_array).unwrap_or(0.5 * (lo + hi));
-        return Camera { eye: DVec3::from_array(eye), target, up: DVec3::Z, fov_deg: Some(a.fov), metres_per_pixel: 0.0, width: w, height: h };
+        return Camera {
+            eye: DVec3::from_array(eye),
+            target,
+            up: DVec3::Z,
+            fov_deg: Some(a.fov),
+            metres_per_pixel: 0.0,
+            width: w,
+            height: h,
+        };
     }
     let mut cam = match a.view {
         View::Side => Camera::fit_orthographic(lo, hi, DVec3::Y, DVec3::Z, w, h),
@@ -190,7 +200,11 @@ fn load(run: &Path, k: usize, frame: &Frame, surface: bool) -> Result<Scene> {
 /// The colour range of speed or pressure.
 fn range(a: &RenderArgs, values: &[f64]) -> Result<(f64, f64)> {
     if let Some(r) = &a.range {
-        let p: Vec<f64> = r.split(',').map(|v| v.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| anyhow::anyhow!("--range '{r}': expected MIN,MAX"))?;
+        let p: Vec<f64> = r
+            .split(',')
+            .map(|v| v.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .map_err(|_| anyhow::anyhow!("--range '{r}': expected MIN,MAX"))?;
         if p.len() != 2 || p[0].partial_cmp(&p[1]) != Some(std::cmp::Ordering::Less) {
             bail!("--range '{r}': expected MIN,MAX with MIN < MAX");
         }
@@ -219,13 +233,8 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
                 continue;
             }
             let p = DVec3::from_array(*p);
-            let normals = [
-                (p.x < lo.x, -DVec3::X),
-                (p.x > hi.x, DVec3::X),
-                (p.y < lo.y, -DVec3::Y),
-                (p.y > hi.y, DVec3::Y),
-                (p.z < lo.z, -DVec3::Z),
-            ];
+            let normals =
+                [(p.x < lo.x, -DVec3::X), (p.x > hi.x, DVec3::X), (p.y < lo.y, -DVec3::Y), (p.y > hi.y, DVec3::Y), (p.z < lo.z, -DVec3::Z)];
             if normals.iter().any(|(outside, n)| *outside && n.dot(forward) < 0.0) {
                 continue;
             }
@@ -236,10 +245,13 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
     let kind = m.array("kind").map(|k| k.values.clone()).unwrap_or_default();
     let values: Option<Vec<f64>> = match a.colour {
         Colour::Kind => None,
-        Colour::Speed => m.array("velocity").map(|v| v.values.chunks_exact(3).map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).collect()),
+        Colour::Speed => {
+            m.array("velocity").map(|v| v.values.chunks_exact(3).map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).collect())
+        }
         Colour::Pressure => m.array("pressure").map(|v| v.values.clone()),
     };
-    let fluid_values: Vec<f64> = values.as_ref().map(|v| v.iter().zip(&kind).filter(|(_, k)| **k == 0.0).map(|(x, _)| *x).collect()).unwrap_or_default();
+    let fluid_values: Vec<f64> =
+        values.as_ref().map(|v| v.iter().zip(&kind).filter(|(_, k)| **k == 0.0).map(|(x, _)| *x).collect()).unwrap_or_default();
     let span = match (&values, fixed_range) {
         (None, _) => None,
         (Some(_), Some(r)) => Some(r),
@@ -286,7 +298,15 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
 fn nice(x: f64) -> f64 {
     let p = 10f64.powf(x.log10().floor());
     let m = x / p;
-    p * if m < 1.5 { 1.0 } else if m < 3.5 { 2.0 } else if m < 7.5 { 5.0 } else { 10.0 }
+    p * if m < 1.5 {
+        1.0
+    } else if m < 3.5 {
+        2.0
+    } else if m < 7.5 {
+        5.0
+    } else {
+        10.0
+    }
 }
 
 /// Time stamp, colour bar and scale bar, with the built-in font.

@@ -260,15 +260,7 @@ impl Outputs {
         let d = sim.diagnostics();
         self.log.rows_text(&format!(
             "{},{},{},{},{},{},{},{},{}\n",
-            d.time,
-            d.step,
-            sim.params.dt,
-            d.kinetic_energy,
-            d.potential_energy,
-            d.max_speed,
-            d.max_pressure,
-            d.fluid_out,
-            d.particles_out
+            d.time, d.step, sim.params.dt, d.kinetic_energy, d.potential_energy, d.max_speed, d.max_pressure, d.fluid_out, d.particles_out
         ))?;
         self.log.flush()?;
         if let Some(file) = &mut self.bodies {
@@ -278,7 +270,9 @@ impl Outputs {
                 let (x, q, v, wv) = (body.position, body.orientation, body.velocity, body.angular_velocity);
                 let (f, t, fc) = (body.fluid_force, body.fluid_torque, body.contact_force);
                 let mut record = vec![sim.time().to_string(), b.to_string(), body.name.clone()];
-                for value in [x.x, x.y, x.z, q.w, q.x, q.y, q.z, v.x, v.y, v.z, wv.x, wv.y, wv.z, f.x, f.y, f.z, t.x, t.y, t.z, fc.x, fc.y, fc.z] {
+                for value in
+                    [x.x, x.y, x.z, q.w, q.x, q.y, q.z, v.x, v.y, v.z, wv.x, wv.y, wv.z, f.x, f.y, f.z, t.x, t.y, t.z, fc.x, fc.y, fc.z]
+                {
                     record.push(value.to_string());
                 }
                 w.write_record(&record).context("bodies.csv")?;
@@ -309,7 +303,8 @@ impl Outputs {
                 let entry = match reuse {
                     Some(e) => e,
                     None => {
-                        let options = emps_io::VtuOptions { float32: !self.format.float64, compress: self.format.compress, time: Some(sim.time()) };
+                        let options =
+                            emps_io::VtuOptions { float32: !self.format.float64, compress: self.format.compress, time: Some(sim.time()) };
                         emps_io::write_vtp(&self.dir.join(Self::body_file(b, self.next_snapshot)), &now, &mesh.triangles, options)?;
                         let (x, q) = (body.position, body.orientation);
                         (self.next_snapshot, [x.x, x.y, x.z, q.w, q.x, q.y, q.z])
@@ -356,7 +351,14 @@ impl Outputs {
     /// `every` steps): a run stopped between outputs wrote one extra at its end, which the
     /// uninterrupted run does not have.
     /// log.csv and bodies.csv are cut back the same way on disk (they are not in the checkpoint).
-    fn restore(dir: &Path, v: &serde_json::Value, every: u64, walls_in_snapshots: bool, format: SnapshotFormat, resume: (u64, f64, bool)) -> Result<Outputs> {
+    fn restore(
+        dir: &Path,
+        v: &serde_json::Value,
+        every: u64,
+        walls_in_snapshots: bool,
+        format: SnapshotFormat,
+        resume: (u64, f64, bool),
+    ) -> Result<Outputs> {
         let mut pvd: Vec<(u64, f64, String)> = serde_json::from_value(v["pvd"].clone()).context("checkpoint: driver state")?;
         pvd.retain(|e| e.0 % every == 0);
         let (log, bodies) = Self::series(dir, resume.2, Some((resume.0, every, resume.1)))?;
@@ -528,7 +530,14 @@ pub fn run(a: RunArgs) -> Result<()> {
         sim.removed = h.removed;
         let every = ((case.output_interval / h.params.dt).round() as u64).max(1);
         let format = SnapshotFormat::of(&case, sim.reference.n0);
-        let outputs = Outputs::restore(&dir, &h.extra, every, case.parsed.output.wall_pressure, format, (h.step, h.params.dt, !sim.bodies.is_empty()))?;
+        let outputs = Outputs::restore(
+            &dir,
+            &h.extra,
+            every,
+            case.parsed.output.wall_pressure,
+            format,
+            (h.step, h.params.dt, !sim.bodies.is_empty()),
+        )?;
         let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
         let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
         observer_state = h.extra["instruments"].clone();
@@ -553,7 +562,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         };
         let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
         let initial_state = match &report.hydrostatic {
-            Some(r) => json!({ "kind": "hydrostatic", "water_bodies": r.water_bodies, "max_pressure": r.max_pressure, "max_shift": r.max_shift }),
+            Some(r) => {
+                json!({ "kind": "hydrostatic", "water_bodies": r.water_bodies, "max_pressure": r.max_pressure, "max_shift": r.max_shift })
+            }
             None => json!({ "kind": "lattice" }),
         };
         (sim, outputs, report.counts, report.fluid_overlap_removed, initial_bodies, initial_state)

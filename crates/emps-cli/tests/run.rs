@@ -240,7 +240,8 @@ fn a_body_case_writes_bodies_csv_and_a_plot() {
     // Water where the box is was left out: 4 x 4 x 2 cells below the surface at 8 cm.
     assert_eq!(summary["fluid_overlap_removed"], 32);
     // The body's CAD surface at the last output's pose (bodies.csv), in the .pvd as part 2.
-    let last: Vec<f64> = csv.lines().last().unwrap().split(',').enumerate().filter(|(k, _)| *k != 2).map(|(_, v)| v.parse().unwrap()).collect();
+    let last: Vec<f64> =
+        csv.lines().last().unwrap().split(',').enumerate().filter(|(k, _)| *k != 2).map(|(_, v)| v.parse().unwrap()).collect();
     let (x, q) = (glam::DVec3::new(last[2], last[3], last[4]), glam::DQuat::from_xyzw(last[6], last[7], last[8], last[5]));
     assert!(q.angle_between(glam::DQuat::IDENTITY) > 0.0 || x != glam::DVec3::new(0.08, 0.03, 0.06), "the body should have moved");
     let surface = emps_io::vtu_read::read_vtu(&out.join("snapshots/body0_00003.vtp")).unwrap();
@@ -450,11 +451,7 @@ fn render_draws_the_water_where_the_camera_says() {
     ok(emps(&["render", s(&out), "--gif", s(&gif), "--width", "200", "--height", "150", "--color", "speed"]));
     assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
     ok(emps(&["render", s(&out), "--color", "pressure", "--range", "0,2000", "-o", s(&dir.path().join("p.png"))]));
-    for (args, what) in [
-        (vec!["--range", "5"], "MIN,MAX"),
-        (vec!["--width", "10"], "64 to 8192"),
-        (vec!["--every", "0"], "at least 1"),
-    ] {
+    for (args, what) in [(vec!["--range", "5"], "MIN,MAX"), (vec!["--width", "10"], "64 to 8192"), (vec!["--every", "0"], "at least 1")] {
         let mut all = vec!["render", s(&out), "--color", "speed"];
         all.extend(args);
         let r = emps(&all);

@@ -71,11 +71,16 @@ impl Camera {
     pub fn fit_orthographic(lo: DVec3, hi: DVec3, dir: DVec3, up: DVec3, width: u32, height: u32) -> Camera {
         let centre = 0.5 * (lo + hi);
         let diag = (hi - lo).length().max(1e-9);
-        let mut cam = Camera { eye: centre - dir.normalize() * 2.0 * diag, target: centre, up, fov_deg: None, metres_per_pixel: 1.0, width, height };
+        let mut cam =
+            Camera { eye: centre - dir.normalize() * 2.0 * diag, target: centre, up, fov_deg: None, metres_per_pixel: 1.0, width, height };
         let (right, up, _) = cam.frame();
         let (mut w, mut h) = (0.0f64, 0.0f64);
         for k in 0..8 {
-            let c = DVec3::new(if k & 1 == 0 { lo.x } else { hi.x }, if k & 2 == 0 { lo.y } else { hi.y }, if k & 4 == 0 { lo.z } else { hi.z });
+            let c = DVec3::new(
+                if k & 1 == 0 { lo.x } else { hi.x },
+                if k & 2 == 0 { lo.y } else { hi.y },
+                if k & 4 == 0 { lo.z } else { hi.z },
+            );
             w = w.max((c - centre).dot(right).abs());
             h = h.max((c - centre).dot(up).abs());
         }
@@ -92,7 +97,15 @@ impl Camera {
         let half = 0.5 * fov_deg.to_radians();
         let narrow = half.min((half.tan() * width as f64 / height as f64).atan());
         let distance = radius / narrow.sin() * 1.02;
-        Camera { eye: centre + eye_dir.normalize() * distance, target: centre, up, fov_deg: Some(fov_deg), metres_per_pixel: 0.0, width, height }
+        Camera {
+            eye: centre + eye_dir.normalize() * distance,
+            target: centre,
+            up,
+            fov_deg: Some(fov_deg),
+            metres_per_pixel: 0.0,
+            width,
+            height,
+        }
     }
 }
 

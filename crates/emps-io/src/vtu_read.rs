@@ -110,7 +110,11 @@ pub fn parse_vtu(bytes: &[u8]) -> Result<Vtu, String> {
     };
     let word = |pos: usize| -> Result<usize, String> {
         let b = data.get(pos..pos + header).ok_or("appended data cut short")?;
-        Ok(if header == 4 { u32::from_le_bytes(b.try_into().unwrap_or_default()) as usize } else { u64::from_le_bytes(b.try_into().unwrap_or_default()) as usize })
+        Ok(if header == 4 {
+            u32::from_le_bytes(b.try_into().unwrap_or_default()) as usize
+        } else {
+            u64::from_le_bytes(b.try_into().unwrap_or_default()) as usize
+        })
     };
     let raw_bytes = |offset: usize| -> Result<Vec<u8>, String> {
         if !compressed {

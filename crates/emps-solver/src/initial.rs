@@ -46,7 +46,9 @@ pub enum InitialStateError {
     GravityNotVertical([f64; 3]),
     #[error("fluid particle {0} is not on the lattice")]
     OffLattice(u32),
-    #[error("the hydrostatic pressure {pressure:.4e} Pa needs a compression of more than half the spacing (sound speed too low for the depth)")]
+    #[error(
+        "the hydrostatic pressure {pressure:.4e} Pa needs a compression of more than half the spacing (sound speed too low for the depth)"
+    )]
     TooDeep { pressure: f64 },
 }
 
@@ -113,7 +115,12 @@ pub fn hydrostatic(particles: &mut Particles, origin: DVec3, params: &Parameters
 /// Sweeps of the correction against the real number density.
 const ITERATIONS: usize = 12;
 
-fn squeeze(particles: &mut Particles, origin: DVec3, params: &Parameters, iterations: usize) -> Result<HydrostaticReport, InitialStateError> {
+fn squeeze(
+    particles: &mut Particles,
+    origin: DVec3,
+    params: &Parameters,
+    iterations: usize,
+) -> Result<HydrostaticReport, InitialStateError> {
     let g = params.gravity;
     if !(g.x == 0.0 && g.y == 0.0 && g.z < 0.0) {
         return Err(InitialStateError::GravityNotVertical(g.to_array()));
@@ -199,7 +206,11 @@ fn squeeze(particles: &mut Particles, origin: DVec3, params: &Parameters, iterat
     let n0 = ReferenceValues::cubic_lattice(1.0, params.effective_radius).n0;
     let stiffness = {
         let e = strain_for_pressure(0.5 * report.max_pressure.max(1e-9), params)?;
-        if e > 0.0 { 0.5 * report.max_pressure / e } else { c2rho }
+        if e > 0.0 {
+            0.5 * report.max_pressure / e
+        } else {
+            c2rho
+        }
     };
     let deep = (params.effective_radius).ceil() as i64;
     let re = params.re();
@@ -339,7 +350,10 @@ mod tests {
             assert_eq!((p.pos[i].x, p.pos[i].y), (before.pos[i].x, before.pos[i].y));
         }
         // Within a column, the squeezed spacing is l0 (1 - eps) of the pressures either side.
-        let col: Vec<f64> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid && before.pos[i].x < 0.06 && before.pos[i].x > 0.05).map(|i| p.pos[i].z).collect();
+        let col: Vec<f64> = (0..p.len())
+            .filter(|&i| p.kind[i] == Kind::Fluid && before.pos[i].x < 0.06 && before.pos[i].x > 0.05)
+            .map(|i| p.pos[i].z)
+            .collect();
         for w in col.windows(2) {
             assert!(w[1] - w[0] < l0 && w[1] - w[0] > 0.9 * l0);
         }

@@ -114,7 +114,8 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
         assert_eq!(fluid0, fluid1, "fluid particles were lost");
         // The gauge-based front probe follows the farthest particle while the surge is one body
         // (until the tip thins out into drops, late in the run).
-        let lead = fronts.farthest.iter().zip(&fronts.gauged).filter(|(f, _)| f.0 <= 2.0).map(|(f, g)| (f.1 - g.1).abs()).fold(0.0, f64::max);
+        let lead =
+            fronts.farthest.iter().zip(&fronts.gauged).filter(|(f, _)| f.0 <= 2.0).map(|(f, g)| (f.1 - g.1).abs()).fold(0.0, f64::max);
         eprintln!("front probe against the farthest particle, T <= 2: largest difference {lead:.3} a");
         assert!(lead < 0.1, "the gauged front differs from the farthest particle by {lead} a");
         let front = &fronts.gauged;
