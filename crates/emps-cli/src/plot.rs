@@ -69,8 +69,7 @@ fn read_bodies(dir: &Path) -> Result<Vec<Row>> {
 
 /// When the run's gates start to move, from its copy of the case (none without one).
 fn gate_times(dir: &Path) -> Vec<f64> {
-    let Ok(text) = std::fs::read_to_string(dir.join("case.toml")) else { return Vec::new() };
-    let Ok(v) = toml::from_str::<toml::Value>(&text) else { return Vec::new() };
+    let Ok(v) = crate::render::run_case(dir) else { return Vec::new() };
     v.get("gate")
         .and_then(|g| g.as_array())
         .map(|gates| {

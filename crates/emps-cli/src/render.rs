@@ -90,18 +90,11 @@ pub(crate) struct Frame {
 
 pub(crate) fn read_pvd(run: &Path) -> Result<Vec<Frame>> {
     let path = run.join("particles.pvd");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("{}: cannot read (is {} the output folder of a run with snapshots?)", path.display(), run.display()))?;
+    if !path.is_file() {
+        bail!("{}: cannot read (is {} the output folder of a run with snapshots?)", path.display(), run.display());
+    }
     let mut frames: Vec<Frame> = Vec::new();
-    for line in text.lines().filter(|l| l.contains("<DataSet")) {
-        let attr = |key: &str| -> Option<String> {
-            let pat = format!("{key}=\"");
-            let start = line.find(&pat)? + pat.len();
-            Some(line[start..start + line[start..].find('"')?].to_string())
-        };
-        let (Some(t), Some(part), Some(file)) = (attr("timestep"), attr("part"), attr("file")) else { continue };
-        let time: f64 = t.parse().with_context(|| format!("{}: timestep '{t}' is not a number", path.display()))?;
-        let part: u32 = part.parse().unwrap_or(0);
+    for (time, part, file) in emps_io::vtu_read::read_pvd(&path)? {
         match frames.last_mut() {
             Some(f) if f.time == time => f.files.push((part, run.join(file))),
             _ => frames.push(Frame { time, files: vec![(part, run.join(file))] }),
@@ -113,12 +106,18 @@ pub(crate) fn read_pvd(run: &Path) -> Result<Vec<Frame>> {
     Ok(frames)
 }
 
-/// The tank interior, the spacing and the walls' thickness, from the run's copy of its case.
-pub(crate) fn tank_of(run: &Path) -> Result<Tank> {
+/// The run's copy of its case (`case.toml`, written by `emps run`).
+pub(crate) fn run_case(run: &Path) -> Result<toml::Value> {
     let path = run.join("case.toml");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{}: cannot read the run's case (runs write it since this version)", path.display()))?;
-    let v: toml::Value = toml::from_str(&text).with_context(|| format!("{}: not TOML", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("{}: not TOML", path.display()))
+}
+
+/// The tank interior, the spacing and the walls' thickness, from the run's copy of its case.
+pub(crate) fn tank_of(run: &Path) -> Result<Tank> {
+    let v = run_case(run)?;
+    let path = run.join("case.toml");
     let triple = |key: &str| -> Option<DVec3> {
         let a = v.get("tank")?.get(key)?.as_array()?;
         let f = |k: usize| a.get(k).and_then(|x| x.as_float().or(x.as_integer().map(|i| i as f64)));
@@ -217,8 +216,27 @@ fn range(a: &RenderArgs, values: &[f64]) -> Result<(f64, f64)> {
 /// The tank interior (min, max), the spacing and the walls' thickness.
 pub(crate) type Tank = (DVec3, DVec3, f64, f64);
 
-/// Draws one picture into an RGB buffer; gives the colour range used.
-fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64)>) -> Result<(Vec<u8>, Option<(f64, f64)>)> {
+/// The value each moving particle is coloured by (None: by kind).
+fn colour_values(a: &RenderArgs, m: &Vtu) -> Option<Vec<f64>> {
+    match a.colour {
+        Colour::Kind => None,
+        Colour::Speed => {
+            m.array("velocity").map(|v| v.values.chunks_exact(3).map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).collect())
+        }
+        Colour::Pressure => m.array("pressure").map(|v| v.values.clone()),
+    }
+}
+
+/// The colour range of a snapshot's water (None: coloured by kind).
+fn colour_span(a: &RenderArgs, m: &Vtu) -> Result<Option<(f64, f64)>> {
+    let Some(values) = colour_values(a, m) else { return Ok(None) };
+    let kind = m.array("kind").map(|k| &k.values[..]).unwrap_or(&[]);
+    let fluid: Vec<f64> = values.iter().zip(kind).filter(|(_, k)| **k == 0.0).map(|(x, _)| *x).collect();
+    Ok(Some(range(a, &fluid)?))
+}
+
+/// Draws one picture into an RGB buffer, the water coloured over `span`.
+fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, span: Option<(f64, f64)>) -> Result<Vec<u8>> {
     let (lo, hi, l0, walls) = tank;
     // The picture holds the tank with its walls (below and around; the top is open).
     let grow = DVec3::new(walls, walls, 0.0);
@@ -243,20 +261,7 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
     }
     let m = &scene.moving;
     let kind = m.array("kind").map(|k| k.values.clone()).unwrap_or_default();
-    let values: Option<Vec<f64>> = match a.colour {
-        Colour::Kind => None,
-        Colour::Speed => {
-            m.array("velocity").map(|v| v.values.chunks_exact(3).map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).collect())
-        }
-        Colour::Pressure => m.array("pressure").map(|v| v.values.clone()),
-    };
-    let fluid_values: Vec<f64> =
-        values.as_ref().map(|v| v.iter().zip(&kind).filter(|(_, k)| **k == 0.0).map(|(x, _)| *x).collect()).unwrap_or_default();
-    let span = match (&values, fixed_range) {
-        (None, _) => None,
-        (Some(_), Some(r)) => Some(r),
-        (Some(_), None) => Some(range(a, &fluid_values)?),
-    };
+    let values = colour_values(a, m);
     let draw_rigid = scene.bodies.is_empty();
     // The water goes on its own layer, laid over the rest with its opacity.
     let mut water = Canvas::new(a.width, a.height, [255, 255, 255]);
@@ -291,7 +296,7 @@ fn draw(a: &RenderArgs, scene: &Scene, tank: Tank, fixed_range: Option<(f64, f64
     canvas.composite(&water, a.water_opacity);
     let mut rgb = canvas.rgb;
     overlay(a, &mut rgb, scene.time, &cam, span)?;
-    Ok((rgb, span))
+    Ok(rgb)
 }
 
 /// A round length near `x`: 1, 2 or 5 times a power of ten.
@@ -383,11 +388,15 @@ pub fn run(a: RenderArgs) -> Result<()> {
         let mut enc = image::codecs::gif::GifEncoder::new_with_speed(file, 20);
         enc.set_repeat(image::codecs::gif::Repeat::Infinite)?;
         let delay = image::Delay::from_numer_denom_ms((1000.0 / a.fps.max(0.1)).round() as u32, 1);
-        // One colour range for the whole animation: the last frame's (the first is often at rest).
-        let last = load(&a.run, frames.len() - 1, frames.last().unwrap_or(&frames[0]), a.surface)?;
-        let (_, span) = draw(&a, &last, tank, None)?;
+        // One colour range for the whole animation: the last frame's water (the first is often
+        // at rest).
+        let last = frames.last().and_then(|f| f.files.iter().find(|(part, _)| *part == 0)).map(|(_, file)| read_vtu(file)).transpose()?;
+        let span = match &last {
+            Some(m) => colour_span(&a, m)?,
+            None => None,
+        };
         for (k, f) in frames.iter().enumerate().step_by(every) {
-            let (rgb, _) = draw(&a, &load(&a.run, k, f, a.surface)?, tank, span)?;
+            let rgb = draw(&a, &load(&a.run, k, f, a.surface)?, tank, span)?;
             let rgba = image::RgbaImage::from_fn(a.width, a.height, |x, y| {
                 let k = 3 * (y as usize * a.width as usize + x as usize);
                 image::Rgba([rgb[k], rgb[k + 1], rgb[k + 2], 255])
@@ -403,7 +412,8 @@ pub fn run(a: RenderArgs) -> Result<()> {
     if let Some(every) = a.every {
         let stem = output.with_extension("");
         for (k, f) in frames.iter().enumerate().step_by(every) {
-            let (rgb, _) = draw(&a, &load(&a.run, k, f, a.surface)?, tank, None)?;
+            let scene = load(&a.run, k, f, a.surface)?;
+            let rgb = draw(&a, &scene, tank, colour_span(&a, &scene.moving)?)?;
             save_png(&PathBuf::from(format!("{}_{k:05}.png", stem.display())), &rgb, a.width, a.height)?;
         }
         return Ok(());
@@ -412,7 +422,8 @@ pub fn run(a: RenderArgs) -> Result<()> {
         None => frames.len() - 1,
         Some(t) => (0..frames.len()).min_by(|&x, &y| (frames[x].time - t).abs().total_cmp(&(frames[y].time - t).abs())).unwrap_or(0),
     };
-    let (rgb, _) = draw(&a, &load(&a.run, k, &frames[k], a.surface)?, tank, None)?;
+    let scene = load(&a.run, k, &frames[k], a.surface)?;
+    let rgb = draw(&a, &scene, tank, colour_span(&a, &scene.moving)?)?;
     save_png(&output, &rgb, a.width, a.height)?;
     Ok(())
 }

@@ -100,6 +100,11 @@ pub struct SnapshotFormat {
 }
 
 impl SnapshotFormat {
+    /// How a file of this run at `time` is stored.
+    fn options(&self, time: f64) -> emps_io::VtuOptions {
+        emps_io::VtuOptions { float32: !self.float64, compress: self.compress, time: Some(time) }
+    }
+
     fn of(case: &Case, n0: f64) -> SnapshotFormat {
         let o = &case.parsed.output;
         SnapshotFormat { float64: o.precision == crate::case::Precision::Float64, compress: o.compress, n0 }
@@ -131,8 +136,7 @@ pub fn write_snapshot(path: &Path, p: &Particles, selection: Selection, format: 
         ("id", Field::I32(&id)),
         ("group", Field::I32(&group)),
     ];
-    let options = emps_io::VtuOptions { float32: !format.float64, compress: format.compress, time: Some(time) };
-    emps_io::write_vtu_with(path, &PointCloud { points: &points, fields: &fields }, options)?;
+    emps_io::write_vtu_with(path, &PointCloud { points: &points, fields: &fields }, format.options(time))?;
     Ok(())
 }
 
@@ -303,9 +307,8 @@ impl Outputs {
                 let entry = match reuse {
                     Some(e) => e,
                     None => {
-                        let options =
-                            emps_io::VtuOptions { float32: !self.format.float64, compress: self.format.compress, time: Some(sim.time()) };
-                        emps_io::write_vtp(&self.dir.join(Self::body_file(b, self.next_snapshot)), &now, &mesh.triangles, options)?;
+                        let path = self.dir.join(Self::body_file(b, self.next_snapshot));
+                        emps_io::write_vtp(&path, &now, &mesh.triangles, self.format.options(sim.time()))?;
                         let (x, q) = (body.position, body.orientation);
                         (self.next_snapshot, [x.x, x.y, x.z, q.w, q.x, q.y, q.z])
                     }

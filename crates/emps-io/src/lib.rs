@@ -392,6 +392,18 @@ mod tests {
     }
 
     #[test]
+    fn a_pvd_reads_back_as_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.pvd");
+        let entries = vec![(0.0, "s/p_0.vtu".to_string(), 0), (0.0, "s/b.vtu".to_string(), 1), (0.125, "s/p_1.vtu".to_string(), 0)];
+        write_pvd(&path, &entries).unwrap();
+        let back = vtu_read::read_pvd(&path).unwrap();
+        assert_eq!(back, entries.iter().map(|(t, f, p)| (*t, *p, f.clone())).collect::<Vec<_>>());
+        std::fs::write(&path, "<VTKFile><Collection><DataSet timestep=\"x\" file=\"a\"/></Collection></VTKFile>").unwrap();
+        assert!(vtu_read::read_pvd(&path).is_err());
+    }
+
+    #[test]
     fn compact_vtu_reads_back_with_its_values_and_time() {
         let dir = tempfile::tempdir().unwrap();
         // Enough points for several compressed blocks of 32 KiB.

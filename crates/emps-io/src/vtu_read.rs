@@ -78,6 +78,21 @@ fn decode(ty: &str, b: &[u8]) -> f64 {
     }
 }
 
+/// The data sets of a ParaView collection (`.pvd`, as [`crate::write_pvd`] writes it):
+/// (time, part, file relative to the collection's folder), in file order.
+pub fn read_pvd(path: &Path) -> Result<Vec<(f64, u32, String)>, VtuReadError> {
+    let text = std::fs::read_to_string(path).map_err(|source| VtuReadError::Io { path: path.to_path_buf(), source })?;
+    let mut out = Vec::new();
+    for tag in text.split('<').filter(|t| t.starts_with("DataSet")) {
+        let bad = |what: &str| VtuReadError::Format { path: path.to_path_buf(), what: format!("a DataSet {what}") };
+        let time = attribute(tag, "timestep").and_then(|t| t.parse::<f64>().ok()).ok_or_else(|| bad("without a numeric timestep"))?;
+        let part = attribute(tag, "part").map(|p| p.parse::<u32>()).transpose().map_err(|_| bad("with a part that is not a number"))?;
+        let file = attribute(tag, "file").ok_or_else(|| bad("without a file"))?;
+        out.push((time, part.unwrap_or(0), file.to_string()));
+    }
+    Ok(out)
+}
+
 /// Reads a VTU file.
 pub fn read_vtu(path: &Path) -> Result<Vtu, VtuReadError> {
     let bytes = std::fs::read(path).map_err(|source| VtuReadError::Io { path: path.to_path_buf(), source })?;
