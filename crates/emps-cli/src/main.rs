@@ -61,7 +61,8 @@ fn main() -> ExitCode {
                 .map(|l| l.trim())
                 .filter(|l| !l.is_empty())
                 .collect();
-            let line = parts.join(" ").trim_start_matches("error: ").replace(": <", ": <").to_string();
+            let joined = parts.join(" ");
+            let line = joined.trim_start_matches("error: ");
             eprintln!("emps: error: {line}");
             return ExitCode::from(EXIT_USAGE);
         }

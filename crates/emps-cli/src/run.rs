@@ -206,8 +206,12 @@ struct Outputs {
     /// Per snapshot (its step), per body: the index of the surface file it shows and the pose
     /// that file was written at. A body that has moved by less than [`SAME_SURFACE`] l0 since its
     /// last file was written shows that file again (a block at rest costs nothing more).
-    body_files: Vec<(u64, Vec<(u64, [f64; 7])>)>,
+    body_files: Vec<BodyFiles>,
 }
+
+/// A snapshot's step and, per body, the surface file it shows with the pose it was written at
+/// (x, y, z, qw, qx, qy, qz).
+type BodyFiles = (u64, Vec<(u64, [f64; 7])>);
 
 /// Vertex displacement, as a fraction of l0, below which a body's surface file is shown again:
 /// l0 / 100 is below a pixel in any picture of the tank, and a block creeping under sloshing
@@ -251,7 +255,7 @@ impl Outputs {
                 None => SeriesFile::create(&path, &header)?,
                 Some((step, every, dt)) => SeriesFile::resume(&path, &header, |t| {
                     let s = (t / dt).round() as u64;
-                    s <= step && s % every == 0
+                    s <= step && s.is_multiple_of(every)
                 })?,
             })
         };
@@ -366,8 +370,8 @@ impl Outputs {
         pvd.retain(|e| e.0 % every == 0);
         let (log, bodies) = Self::series(dir, resume.2, Some((resume.0, every, resume.1)))?;
         // Checkpoints from before surfaces were reused: each snapshot its own file.
-        let mut body_files: Vec<(u64, Vec<(u64, [f64; 7])>)> = serde_json::from_value(v["body_files"].clone()).unwrap_or_default();
-        body_files.retain(|e| e.0 % every == 0);
+        let mut body_files: Vec<BodyFiles> = serde_json::from_value(v["body_files"].clone()).unwrap_or_default();
+        body_files.retain(|e| e.0.is_multiple_of(every));
         if body_files.len() != pvd.len() {
             body_files = pvd.iter().map(|e| (e.0, Vec::new())).collect();
         }

@@ -31,10 +31,13 @@ pub struct SurfaceArgs {
     pub threshold: f64,
 }
 
+/// Vertices and triangles.
+pub type Surface = (Vec<[f64; 3]>, Vec<[u32; 3]>);
+
 /// The surface of the points `fluid` (m) for particles of spacing `l0`: vertices and triangles.
 /// A particle stands for a volume l0^3 (its radius is that of the sphere of that volume).
 /// One thread, so the mesh is the same on every machine.
-pub fn reconstruct(fluid: &[[f64; 3]], l0: f64, support: f64, cube: f64, threshold: f64) -> Result<(Vec<[f64; 3]>, Vec<[u32; 3]>)> {
+pub fn reconstruct(fluid: &[[f64; 3]], l0: f64, support: f64, cube: f64, threshold: f64) -> Result<Surface> {
     if fluid.is_empty() {
         return Ok((Vec::new(), Vec::new()));
     }
