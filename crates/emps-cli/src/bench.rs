@@ -68,7 +68,7 @@ pub fn dam_break(l0: f64) -> Result<Simulation> {
     let spec = SceneSpec {
         spacing: l0,
         origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
         fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.1, 0.3, 0.2) }],
         gates: vec![],
         solids: vec![],

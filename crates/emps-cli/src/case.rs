@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use emps_geometry::DVec3;
 use emps_solver::initial::{hydrostatic, InitialState};
 use emps_solver::{
-    build_scene, BodySpec, Box3, Gate, GateSpec, GradientForm, Parameters, Particles, RigidBody, SceneReport, SceneSpec, SolidSpec,
-    TankSpec, WallPressure,
+    build_scene, BodySpec, Box3, Damping, Gate, GateSpec, GradientForm, Motion, Parameters, Particles, RigidBody, SceneReport, SceneSpec,
+    SolidSpec, TankSpec, WallPressure,
 };
 use serde::Deserialize;
 
@@ -56,6 +56,10 @@ pub struct CaseFile {
     pub fluid: Vec<BoxSection>,
     #[serde(default)]
     pub gate: Vec<GateSection>,
+    #[serde(default)]
+    pub paddle: Vec<crate::wavemaker::PaddleSection>,
+    #[serde(default)]
+    pub damping: Vec<crate::wavemaker::DampingSection>,
     #[serde(default)]
     pub obstacle: Vec<ObstacleSection>,
     #[serde(default)]
@@ -119,8 +123,10 @@ pub struct SensorSection {
     pub estimator: Option<String>,
     /// Carried by this body (its name) ...
     pub body: Option<String>,
-    /// ... or by this gate (index from 0).
+    /// ... or by this gate (index from 0) ...
     pub gate: Option<usize>,
+    /// ... or by this paddle (index from 0).
+    pub paddle: Option<usize>,
 }
 
 /// `[[probe]]`: pressure and velocity at a point in the water.
@@ -141,8 +147,10 @@ pub struct LoadSection {
     pub name: Option<String>,
     /// A tank face: "floor", "x_min", "x_max", "y_min", "y_max" ...
     pub face: Option<String>,
-    /// ... or a gate (index from 0), an obstacle (index from 0), or a body (its name).
+    /// ... or a gate (index from 0), a paddle (index from 0), an obstacle (index from 0), or a
+    /// body (its name).
     pub gate: Option<usize>,
+    pub paddle: Option<usize>,
     pub obstacle: Option<usize>,
     pub body: Option<String>,
     /// Point the moment is taken about (m; default: the part's centre at t = 0; bodies: their
@@ -306,6 +314,9 @@ pub struct TankSection {
     pub wall_layers: usize,
     #[serde(default = "default_layers")]
     pub dummy_layers: usize,
+    /// Axes along which the tank repeats (no walls across them): `["y"]` or none.
+    #[serde(default)]
+    pub periodic: Vec<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -410,6 +421,10 @@ pub struct Case {
     pub end_time: f64,
     pub output_interval: f64,
     pub checkpoint_interval: f64,
+    /// The damping zones (wave absorption).
+    pub damping: Vec<Damping>,
+    /// What each paddle makes (for the summary and `emps check`).
+    pub paddle_info: Vec<serde_json::Value>,
 }
 
 /// The section path and line an error at `offset` of `text` is in (for TOML parse errors).
@@ -501,6 +516,19 @@ impl Case {
             ));
         }
         let interior = Box3 { min: tmin, max: tmax };
+        let mut periodic_y = false;
+        for axis in &t.periodic {
+            match axis.as_str() {
+                "y" => periodic_y = true,
+                other => {
+                    return Err(err(
+                        at("tank", 0, "periodic"),
+                        "tank.periodic",
+                        format!("'{other}' cannot be periodic: only \"y\" (across the tank's width) is supported"),
+                    ))
+                }
+            }
+        }
 
         // Fluid blocks.
         if parsed.fluid.is_empty() && parsed.body.is_empty() {
@@ -551,11 +579,26 @@ impl Case {
                 return Err(err(at("gate", i, "velocity"), &format!("gate[{i}].velocity"), "is zero but travel is not".into()));
             }
             top = top.max(b.max.z + g.travel * v.z.abs() / v.length().max(1e-30));
-            gates.push(GateSpec { region: b, gate: Gate { velocity: v, start_time: g.start_time, travel: g.travel } });
+            gates.push(GateSpec { region: b, motion: Motion::Gate(Gate { velocity: v, start_time: g.start_time, travel: g.travel }) });
+        }
+
+        // Wave makers, after the gates (moving wall g + 1 of the particles' groups), and damping
+        // zones.
+        let water_level = fluids.iter().map(|b| b.max.z).fold(tmin.z + l0, f64::max);
+        let dir = file.parent().unwrap_or(Path::new("."));
+        let mut paddle_info = Vec::new();
+        for (i, p) in parsed.paddle.iter().enumerate() {
+            let built = crate::wavemaker::paddle(p, dir, &interior, water_level, l0, DVec3::from_array(s.gravity))
+                .map_err(|(key, m)| err(at("paddle", i, key), &format!("paddle[{i}].{key}"), m))?;
+            gates.push(GateSpec { region: built.region, motion: built.motion });
+            paddle_info.push(built.info);
+        }
+        let mut damping = Vec::new();
+        for (i, d) in parsed.damping.iter().enumerate() {
+            damping.push(crate::wavemaker::damping(d).map_err(|(key, m)| err(at("damping", i, key), &format!("damping[{i}].{key}"), m))?);
         }
 
         // Obstacles: voxelised on the scene lattice (cells from the tank's inner corner).
-        let dir = file.parent().unwrap_or(Path::new("."));
         let mut solids = Vec::new();
         for (i, o) in parsed.obstacle.iter().enumerate() {
             let path = dir.join(&o.file);
@@ -642,9 +685,33 @@ impl Case {
         let water_top = fluids.iter().map(|b| b.max.z).fold(tmin.z + l0, f64::max);
         let u_max = s.max_speed.unwrap_or_else(|| (2.0 * g.length() * (water_top - tmin.z)).sqrt());
         let layers = (t.wall_layers + t.dummy_layers + 3) as f64 * l0;
-        let domain_min = tmin - DVec3::splat(layers);
-        let domain_max = DVec3::new(tmax.x + layers, tmax.y + layers, top + (tmax.z - tmin.z) + layers);
+        let mut domain_min = tmin - DVec3::splat(layers);
+        let mut domain_max = DVec3::new(tmax.x + layers, tmax.y + layers, top + (tmax.z - tmin.z) + layers);
+        if periodic_y {
+            // One period: the tank's width exactly.
+            (domain_min.y, domain_max.y) = (tmin.y, tmax.y);
+            if !parsed.body.is_empty() {
+                return Err(err(at("body", 0, "name"), "body[0]", "rigid bodies in a periodic tank are not supported yet".into()));
+            }
+            if s.initial_state == InitialState::Hydrostatic {
+                return Err(err(
+                    at("simulation", 0, "initial_state"),
+                    "simulation.initial_state",
+                    "\"hydrostatic\" is not supported in a periodic tank yet; use \"lattice\"".into(),
+                ));
+            }
+            for (i, p) in parsed.paddle.iter().enumerate() {
+                if matches!(p.direction.as_deref(), Some("+y" | "-y")) {
+                    return Err(err(
+                        at("paddle", i, "direction"),
+                        &format!("paddle[{i}].direction"),
+                        "a paddle cannot push along the periodic y axis".into(),
+                    ));
+                }
+            }
+        }
         let mut params = Parameters::new(l0, u_max, domain_min, domain_max);
+        params.periodic_y = periodic_y;
         params.effective_radius = s.effective_radius;
         params.density = s.density;
         params.viscosity = s.viscosity;
@@ -656,6 +723,21 @@ impl Case {
         params.wall_pressure = s.wall_pressure;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| err(at("simulation", 0, "spacing"), "simulation", e.to_string()))?;
+        if periodic_y {
+            let reach = params.re() + 2.0 * params.skin * l0;
+            if tmax.y - tmin.y < 3.0 * reach {
+                return Err(err(
+                    at("tank", 0, "periodic"),
+                    "tank.periodic",
+                    format!(
+                        "a tank periodic in y must be at least three search reaches wide ({:.4} m, {} spacings); it is {:.4} m",
+                        3.0 * reach,
+                        (3.0 * reach / l0).ceil(),
+                        tmax.y - tmin.y
+                    ),
+                ));
+            }
+        }
 
         let output_interval = parsed.output.interval.unwrap_or(end_time / 50.0);
         if !(output_interval.is_finite() && output_interval > 0.0) {
@@ -672,7 +754,7 @@ impl Case {
         let spec = SceneSpec {
             spacing: l0,
             origin: tmin,
-            tank: Some(TankSpec { interior, wall_layers: t.wall_layers, dummy_layers: t.dummy_layers }),
+            tank: Some(TankSpec { interior, wall_layers: t.wall_layers, dummy_layers: t.dummy_layers, periodic_y }),
             fluids,
             gates,
             solids,
@@ -688,11 +770,13 @@ impl Case {
             end_time,
             output_interval,
             checkpoint_interval,
+            damping,
+            paddle_info,
         })
     }
 
     /// Builds the particles.
-    pub fn build(&self) -> anyhow::Result<(Particles, Vec<Gate>, Vec<RigidBody>, SceneReport)> {
+    pub fn build(&self) -> anyhow::Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport)> {
         let (mut particles, gates, bodies, mut report) =
             build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?;
         if self.parsed.simulation.initial_state == InitialState::Hydrostatic {
@@ -839,8 +923,26 @@ impl Case {
             }
             let diameter = positive("pressure_sensor", i, "diameter", s.diameter, l0)?;
             let every = every("pressure_sensor", i, s.interval)?;
-            let (mount, on) = match (&s.body, s.gate) {
-                (Some(_), Some(_)) => return Err(self.error_at("pressure_sensor", i, "gate", "give body or gate, not both".into())),
+            let gate_count = c.gate.len();
+            if s.gate.is_some() && s.paddle.is_some() {
+                return Err(self.error_at("pressure_sensor", i, "paddle", "give gate or paddle, not both".into()));
+            }
+            if let Some(k) = s.paddle {
+                if k >= c.paddle.len() {
+                    return Err(self.error_at(
+                        "pressure_sensor",
+                        i,
+                        "paddle",
+                        format!("the case has {} paddles (numbered from 0)", c.paddle.len()),
+                    ));
+                }
+            }
+            let moving = s.gate.or(s.paddle.map(|k| gate_count + k));
+            let what = |g: usize| if g < gate_count { format!("gate {g}") } else { format!("paddle {}", g - gate_count) };
+            let (mount, on) = match (&s.body, moving) {
+                (Some(_), Some(_)) => {
+                    return Err(self.error_at("pressure_sensor", i, "gate", "give body or gate (or paddle), not both".into()))
+                }
                 (Some(b), None) => {
                     let k = body_index("pressure_sensor", i, b)?;
                     let group = (k + 1) as u16;
@@ -860,12 +962,12 @@ impl Case {
                     (Mount::Body(k, body.orientation.inverse() * (x - body.position)), format!("body '{b}'"))
                 }
                 (None, Some(g)) => {
-                    if g >= self.spec.gates.len() {
+                    if s.gate.is_some() && g >= gate_count {
                         return Err(self.error_at(
                             "pressure_sensor",
                             i,
                             "gate",
-                            format!("the case has {} gates (numbered from 0)", self.spec.gates.len()),
+                            format!("the case has {gate_count} gates (numbered from 0)"),
                         ));
                     }
                     let group = (g + 1) as u16;
@@ -875,10 +977,10 @@ impl Case {
                             "pressure_sensor",
                             i,
                             "position",
-                            format!("{:?} is not on gate {g} (its nearest particle is {d:.4} m away; at most l0 = {l0} m)", s.position),
+                            format!("{:?} is not on {} (its nearest particle is {d:.4} m away; at most l0 = {l0} m)", s.position, what(g)),
                         ));
                     }
-                    (Mount::Gate(g, x), format!("gate {g}"))
+                    (Mount::Gate(g, x), what(g))
                 }
                 (None, None) => {
                     let d = nearest(x, &|j| particles.kind[j] == Kind::Wall && particles.group[j] == 0);
@@ -941,9 +1043,18 @@ impl Case {
         for (i, s) in c.load.iter().enumerate() {
             let name = name_of("load", i, &s.name, format!("load_{i}"))?;
             let every = every("load", i, s.interval)?;
-            let given = [s.face.is_some(), s.gate.is_some(), s.obstacle.is_some(), s.body.is_some()].iter().filter(|b| **b).count();
+            let given = [s.face.is_some(), s.gate.is_some(), s.paddle.is_some(), s.obstacle.is_some(), s.body.is_some()]
+                .iter()
+                .filter(|b| **b)
+                .count();
             if given != 1 {
-                return Err(self.error_at("load", i, "face", "give exactly one of face, gate, obstacle or body".into()));
+                return Err(self.error_at("load", i, "face", "give exactly one of face, gate, paddle, obstacle or body".into()));
+            }
+            let gate_count = c.gate.len();
+            if let Some(k) = s.paddle {
+                if k >= c.paddle.len() {
+                    return Err(self.error_at("load", i, "paddle", format!("the case has {} paddles (numbered from 0)", c.paddle.len())));
+                }
             }
             let about = match s.about {
                 Some(a) if DVec3::from_array(a).is_finite() => Some(DVec3::from_array(a)),
@@ -959,6 +1070,9 @@ impl Case {
                 let Some(&(face, _)) = Face::ALL.iter().find(|(_, n)| n == f) else {
                     return Err(self.error_at("load", i, "face", format!("'{f}' is not one of floor, x_min, x_max, y_min, y_max")));
                 };
+                if self.params.periodic_y && matches!(face, Face::YMin | Face::YMax) {
+                    return Err(self.error_at("load", i, "face", format!("the tank is periodic in y: it has no face {f}")));
+                }
                 let (lo, hi) = (interior.min, interior.max);
                 let mid = 0.5 * (lo + hi);
                 let centre = match face {
@@ -969,18 +1083,14 @@ impl Case {
                     Face::YMax => DVec3::new(mid.x, hi.y, mid.z),
                 };
                 (Measure::WallLoad { part: Part::Face(face, interior), about: about.unwrap_or(centre) }, format!("tank face {f}"))
-            } else if let Some(g) = s.gate {
-                if g >= self.spec.gates.len() {
-                    return Err(self.error_at(
-                        "load",
-                        i,
-                        "gate",
-                        format!("the case has {} gates (numbered from 0)", self.spec.gates.len()),
-                    ));
+            } else if let Some(g) = s.gate.or(s.paddle.map(|k| gate_count + k)) {
+                if s.gate.is_some() && g >= gate_count {
+                    return Err(self.error_at("load", i, "gate", format!("the case has {gate_count} gates (numbered from 0)")));
                 }
                 let group = (g + 1) as u16;
                 let centre = centre_of(&|k| !particles.kind[k].moves_freely() && particles.group[k] == group);
-                (Measure::WallLoad { part: Part::Gate(g), about: about.unwrap_or(centre) }, format!("gate {g}"))
+                let on = if g < gate_count { format!("gate {g}") } else { format!("paddle {}", g - gate_count) };
+                (Measure::WallLoad { part: Part::Gate(g), about: about.unwrap_or(centre) }, on)
             } else if let Some(o) = s.obstacle {
                 let Some(ids) = report.solid_ids.get(o) else {
                     return Err(self.error_at(

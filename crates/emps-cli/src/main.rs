@@ -8,6 +8,8 @@ mod run;
 mod shape;
 mod surface;
 mod voxelize;
+mod wavemaker;
+mod waves;
 
 use std::process::ExitCode;
 
@@ -32,6 +34,8 @@ enum Command {
     Render(render::RenderArgs),
     /// Reconstruct the water's free surface of a run's snapshots (splashsurf), for ParaView and render.
     Surface(surface::SurfaceArgs),
+    /// The waves a run's gauges saw: heights, periods, against the paddle's target; reflection.
+    Waves(waves::WavesArgs),
     /// Validate a case file and print what it would create.
     Check(run::CheckArgs),
     /// Measure the solver's speed (particle-steps per second) on the standard 3D dam break.
@@ -80,6 +84,7 @@ fn main() -> ExitCode {
         Command::Plot(args) => plot::run(args),
         Command::Render(args) => render::run(args),
         Command::Surface(args) => surface::run(args),
+        Command::Waves(args) => waves::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -408,7 +408,7 @@ fn header(sim: &Simulation, outputs: &Outputs) -> Header {
         removed: sim.removed,
         particles: sim.particles.len(),
         params: sim.params,
-        gates: sim.gates.clone(),
+        gates: sim.moving.clone(),
         bodies: sim.bodies.clone(),
         extra: outputs.state(),
         grid_drift: None,
@@ -441,6 +441,12 @@ pub fn check(a: CheckArgs) -> Result<()> {
             h.water_bodies, h.max_pressure, h.max_shift
         ),
         None => println!("  initial state: on the lattice at zero pressure"),
+    }
+    for (i, info) in case.paddle_info.iter().enumerate() {
+        println!("  paddle {i}: {info}");
+    }
+    for (i, d) in case.damping.iter().enumerate() {
+        println!("  damping zone {i}: from {:?} to {:?}, strength {} 1/s", d.start.to_array(), d.end.to_array(), d.strength);
     }
     println!("  u_max = {:.4} m/s, c = {:.4} m/s, dt = {:.4e} s", p.max_speed, p.sound_speed, p.dt);
     println!("  Courant numbers: acoustic c dt / l0 = {:.3}, velocity u_max dt / l0 = {:.3}", p.acoustic_courant(), p.velocity_courant());
@@ -531,8 +537,16 @@ pub fn run(a: RunArgs) -> Result<()> {
                 path.display()
             );
         }
+        if h.gates != built.1 {
+            bail!(
+                "{}: the case's gates or paddles differ from the checkpoint's in {}; resume with the case file the run started from",
+                a.case.display(),
+                path.display()
+            );
+        }
         let mut sim = Simulation::resume(h.params, particles, h.gates, h.bodies, grid)?;
         sim.tank = case.spec.tank.map(|t| t.interior);
+        sim.damping = case.damping.clone();
         sim.step = h.step;
         sim.removed = h.removed;
         let every = ((case.output_interval / h.params.dt).round() as u64).max(1);
@@ -555,6 +569,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         let (particles, gates, bodies, report) = built;
         let mut sim = Simulation::new(case.params, particles, gates, bodies)?;
         sim.tank = case.spec.tank.map(|t| t.interior);
+        sim.damping = case.damping.clone();
         let (log, bodies) = Outputs::series(&dir, !sim.bodies.is_empty(), None)?;
         let outputs = Outputs {
             dir: dir.clone(),
@@ -660,6 +675,8 @@ pub fn run(a: RunArgs) -> Result<()> {
         "particles_out": { "fluid": sim.removed[0], "wall": sim.removed[1], "dummy": sim.removed[2], "rigid": sim.removed[3] },
         "fluid_overlap_removed": overlap,
         "initial_state": initial_state,
+        "paddles": case.paddle_info,
+        "damping": case.damping,
         "steps": sim.step,
         "steps_this_run": steps_done,
         "simulated_time": sim.time(),

@@ -3,20 +3,9 @@
 //! before any step with the line and field.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn emps(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_emps")).args(args).output().unwrap()
-}
-
-fn ok(out: Output) -> Output {
-    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
-    out
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use common::{emps, ok, s};
 
 /// Still water 0.15 m deep in a 0.1 m x 0.1 m tank at l0 = 1 cm, with instruments.
 fn still_case(dir: &Path, end_time: f64, instruments: &str) -> PathBuf {

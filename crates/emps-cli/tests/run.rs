@@ -2,16 +2,10 @@
 //! blow-up handling and case-file errors.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn emps(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_emps")).args(args).output().unwrap()
-}
-
-fn ok(out: Output) -> Output {
-    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
-    out
-}
+use common::{emps, ok, s};
+use std::process::Output;
 
 /// A small dam break: 6 x 4 x 8 fluid particles at l0 = 1 cm.
 fn small_case(dir: &Path, extra: &str) -> PathBuf {
@@ -38,10 +32,6 @@ max = [0.06, 0.04, 0.08]
     let p = dir.join("small.toml");
     std::fs::write(&p, text).unwrap();
     p
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
 }
 
 #[test]

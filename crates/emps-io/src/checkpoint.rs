@@ -9,7 +9,7 @@
 use std::io::Write;
 use std::path::Path;
 
-use emps_solver::{Gate, GridState, Kind, Parameters, Particles, RigidBody};
+use emps_solver::{GridState, Kind, Motion, Parameters, Particles, RigidBody};
 use glam::DVec3;
 use thiserror::Error;
 
@@ -24,7 +24,8 @@ pub struct Header {
     pub removed: [u64; 4],
     pub particles: usize,
     pub params: Parameters,
-    pub gates: Vec<Gate>,
+    /// The walls with a prescribed motion (gates, paddles).
+    pub gates: Vec<Motion>,
     pub bodies: Vec<RigidBody>,
     /// Free-form state of the driver (output counters, rigid bodies' poses...), as JSON.
     pub extra: serde_json::Value,

@@ -122,11 +122,11 @@ impl Footprint {
     }
 }
 
-/// Where a point instrument is: fixed, or carried by a gate or a body.
+/// Where a point instrument is: fixed, or carried by a gate, a paddle or a body.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Mount {
     Fixed(DVec3),
-    /// Gate number and the position at t = 0.
+    /// Moving wall (gate or paddle) number and the position at t = 0.
     Gate(usize, DVec3),
     /// Body number and the offset in the body's frame from its centre of mass.
     Body(usize, DVec3),
@@ -136,7 +136,7 @@ impl Mount {
     pub fn position(&self, sim: &Simulation) -> DVec3 {
         match *self {
             Mount::Fixed(x) => x,
-            Mount::Gate(g, x) => x + sim.gates[g].displacement(sim.step, sim.params.dt),
+            Mount::Gate(g, x) => sim.moving[g].position(x, sim.step, sim.params.dt),
             Mount::Body(b, q) => {
                 let body = &sim.bodies[b];
                 body.position + body.orientation * q
@@ -150,7 +150,7 @@ impl Mount {
 pub enum Part {
     /// A face of the tank (its wall and dummy layers).
     Face(Face, Box3),
-    /// Gate number.
+    /// Moving wall (gate or paddle) number.
     Gate(usize),
     /// The particles with these ids (sorted): an obstacle.
     Ids(Vec<u32>),
@@ -323,18 +323,19 @@ impl InstrumentObserver {
                     let p = &sim.particles;
                     let member = |i: usize| part_holds(part, sim, i);
                     // The part's particles are re-indexed only when the grid is rebuilt (their
-                    // box is found again then) and move only with a gate.
+                    // box is found again then) and move only with a gate or paddle; the box of
+                    // a flap, which turns, is found again at every sample.
                     let shift = |sim: &Simulation| match part {
-                        Part::Gate(g) => sim.gates[*g].displacement(sim.step, sim.params.dt),
-                        _ => DVec3::ZERO,
+                        Part::Gate(g) => sim.moving[*g].translation(sim.step, sim.params.dt),
+                        _ => Some(DVec3::ZERO),
                     };
-                    let (lo, hi) = match self.members[k] {
-                        Some((s, lo, hi, at)) if s == sorts => (lo + shift(sim) - at, hi + shift(sim) - at),
+                    let (lo, hi) = match (self.members[k], shift(sim)) {
+                        (Some((s, lo, hi, at)), Some(now)) if s == sorts => (lo + now - at, hi + now - at),
                         _ => {
                             let (lo, hi) = (0..p.len())
                                 .filter(|&i| member(i))
                                 .fold((DVec3::INFINITY, DVec3::NEG_INFINITY), |(a, b), i| (a.min(p.pos[i]), b.max(p.pos[i])));
-                            self.members[k] = Some((sorts, lo, hi, shift(sim)));
+                            self.members[k] = Some((sorts, lo, hi, shift(sim).unwrap_or_default()));
                             (lo, hi)
                         }
                     };

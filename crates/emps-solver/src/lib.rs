@@ -8,13 +8,15 @@
 //!   the six-step order, one module each;
 //! - [`wall_pressure`]: wall, dummy and body pressures extrapolated from the fluid;
 //! - [`instruments`]: water level, pressure, velocity and loads read off the state;
-//! - [`gate`]: walls with prescribed motion; [`scene`]: building particles on the global lattice;
+//! - [`gate`]: walls with prescribed motion (the gate, wave makers), [`waves`]: wave theory,
+//!   [`damping`]: absorbing zones; [`scene`]: building particles on the global lattice;
 //! - [`simulation`]: the state and [`Simulation::advance`], one time step.
 //!
 //! Results are bitwise independent of the number of threads: every per-particle sum runs over its
 //! neighbours in a fixed order, and reductions use fixed chunks.
 
 pub mod collision;
+pub mod damping;
 pub mod gate;
 pub mod initial;
 pub mod instruments;
@@ -29,8 +31,10 @@ pub mod scene;
 pub mod simulation;
 pub mod viscosity;
 pub mod wall_pressure;
+pub mod waves;
 
-pub use gate::Gate;
+pub use damping::Damping;
+pub use gate::{Gate, Motion, Paddle, Signal};
 pub use kernel::ReferenceValues;
 pub use params::{GradientForm, ParameterError, Parameters, WallPressure};
 pub use particles::{Kind, Particles};

@@ -54,10 +54,24 @@ pub struct CellGrid {
     rows: Vec<isize>,
     /// The same for the 3 x 3 rows of 3 cells of the close scan.
     close_rows: Vec<isize>,
+    /// The y offset (in cells) of each row of `rows` and of `close_rows`.
+    row_dy: Vec<isize>,
+    close_row_dy: Vec<isize>,
     /// Whether the candidate filter uses AVX-512 (16 candidates per compare, masked loads so a
     /// short row needs no scalar remainder). Detected at run time; both filters pass exactly the
     /// same candidates in the same order, so results do not depend on it.
     wide: bool,
+    /// The y axis wraps: the grid's y range is one period (see [`CellGrid::new_periodic_y`]).
+    periodic_y: Option<PeriodicY>,
+}
+
+/// A periodic y axis: the unpadded cells `0..cells` cover `[min, min + length)`; a row of cells
+/// past either end continues at the other, its particles seen shifted by one period.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PeriodicY {
+    pub min: f64,
+    pub length: f64,
+    pub cells: usize,
 }
 
 /// Whether this CPU runs the AVX-512 filter (and `EMPS_NO_AVX512` is not set).
@@ -124,19 +138,48 @@ impl CellGrid {
     /// `per_reach[axis]` cells per reach along each axis (1 to 3). `skin` is the most a particle
     /// may move between rebuilds (the close scan uses it to leave out rows).
     pub fn new(min: DVec3, max: DVec3, reach: f64, skin: f64, per_reach: [usize; 3]) -> CellGrid {
+        Self::build(min, max, reach, skin, per_reach, false)
+    }
+
+    /// Like [`new`](Self::new), with the y axis periodic over `[min.y, max.y)`: its cells are
+    /// widened so that a whole number of them spans the period. Returns None where the period
+    /// holds fewer than `2 m_y + 1` cells of at least `reach / m_y` (a particle would meet
+    /// another's images more than once).
+    pub fn new_periodic_y(min: DVec3, max: DVec3, reach: f64, skin: f64, per_reach: [usize; 3]) -> Option<CellGrid> {
+        let my = per_reach[1].max(1);
+        let cells = ((max.y - min.y) / (reach / my as f64)).floor();
+        if !(cells >= (2 * my + 1) as f64) {
+            return None;
+        }
+        Some(Self::build(min, max, reach, skin, per_reach, true))
+    }
+
+    fn build(min: DVec3, max: DVec3, reach: f64, skin: f64, per_reach: [usize; 3], periodic_y: bool) -> CellGrid {
         let m = per_reach.map(|m| m.max(1));
-        let cell_size = DVec3::new(reach / m[0] as f64, reach / m[1] as f64, reach / m[2] as f64);
-        let n = ((max - min) / cell_size).ceil().max(DVec3::ONE);
+        let mut cell_size = DVec3::new(reach / m[0] as f64, reach / m[1] as f64, reach / m[2] as f64);
+        let mut periodic = None;
+        if periodic_y {
+            let length = max.y - min.y;
+            let cells = (length / cell_size.y).floor() as usize;
+            cell_size.y = length / cells as f64;
+            periodic = Some(PeriodicY { min: min.y, length, cells });
+        }
+        let mut n = ((max - min) / cell_size).ceil().max(DVec3::ONE);
+        if let Some(p) = periodic {
+            n.y = p.cells as f64;
+        }
         let dims = [n.x as usize + 2 * m[0], n.y as usize + 2 * m[1], n.z as usize + 2 * m[2]];
         let (gx, gxy) = (dims[0] as isize, (dims[0] * dims[1]) as isize);
         let mi = m.map(|m| m as isize);
-        let mut rows = Vec::new();
+        let (mut rows, mut row_dy) = (Vec::new(), Vec::new());
         for dz in -mi[2]..=mi[2] {
             for dy in -mi[1]..=mi[1] {
                 rows.push(dz * gxy + dy * gx - mi[0]);
+                row_dy.push(dy);
             }
         }
         let close_rows = (-1..=1).flat_map(|dz| (-1..=1).map(move |dy| dz * gxy + dy * gx - 1)).collect();
+        let close_row_dy = (-1..=1).flat_map(|_| -1..=1).collect();
         let block = m.map(|m| 2 * m);
         let block_dims = [0, 1, 2].map(|a| dims[a].div_ceil(block[a]));
         CellGrid {
@@ -156,8 +199,56 @@ impl CellGrid {
             skin,
             rows,
             close_rows,
+            row_dy,
+            close_row_dy,
             wide: wide_filter_available(),
+            periodic_y: periodic,
         }
+    }
+
+    /// The periodic y axis, where there is one.
+    pub fn periodic_y(&self) -> Option<PeriodicY> {
+        self.periodic_y
+    }
+
+    /// The first cell of a row `row` cells (offset) and `dy` cells (in y) from cell `c` at padded
+    /// y index `y`, and the y shift to add to the scanning particle's position so that
+    /// `pos[j] - shifted` is the distance to j's nearest image (0 unless the row wraps).
+    #[inline(always)]
+    fn row_start(&self, c: isize, row: isize, dy: isize, y: usize) -> (usize, f64) {
+        if let Some(p) = self.periodic_y {
+            let m = self.per_reach[1] as isize;
+            let yy = y as isize + dy;
+            let gx = self.dims[0] as isize;
+            if yy < m {
+                // Below the first row: the last rows, whose particles lie one period up.
+                return ((c + row + p.cells as isize * gx) as usize, p.length);
+            }
+            if yy >= m + p.cells as isize {
+                return ((c + row - p.cells as isize * gx) as usize, -p.length);
+            }
+        }
+        ((c + row) as usize, 0.0)
+    }
+
+    /// Brings a position's y into the period `[min, min + length)` (unchanged without one).
+    #[inline]
+    pub fn wrap(&self, p: DVec3) -> DVec3 {
+        let Some(q) = self.periodic_y else { return p };
+        let top = q.min + q.length;
+        let mut y = p.y;
+        if y < q.min {
+            y += q.length;
+            if y >= top {
+                y = q.min;
+            }
+        } else if y >= top {
+            y -= q.length;
+            if y < q.min {
+                y = q.min;
+            }
+        }
+        DVec3::new(p.x, y, p.z)
     }
 
     /// Whether the AVX-512 candidate filter is in use.
@@ -185,7 +276,13 @@ impl CellGrid {
     #[inline]
     pub fn cell_of(&self, p: DVec3) -> u32 {
         let q = (p - self.origin) / self.cell_size;
-        let (x, y, z) = (q.x.floor(), q.y.floor(), q.z.floor());
+        let (x, mut y, z) = (q.x.floor(), q.y.floor(), q.z.floor());
+        if let Some(per) = self.periodic_y {
+            // A wrapped position just below the period's top may round onto it.
+            if y >= per.cells as f64 && p.y < per.min + per.length {
+                y = (per.cells - 1) as f64;
+            }
+        }
         let m = self.per_reach;
         let inside = x >= 0.0
             && y >= 0.0
@@ -339,6 +436,12 @@ impl CellGrid {
         let [mx, my, mz] = self.per_reach;
         let [kx, ky, kz] = self.block;
         let [x, y, z] = self.coords(self.cell[i] as usize);
+        if let Some(p) = self.periodic_y {
+            // Rows that wrap reach blocks at the other end: assume they are busy.
+            if y < 2 * my || y + my >= my + p.cells {
+                return true;
+            }
+        }
         let (bx0, bx1) = ((x - mx) / kx, (x + mx) / kx);
         let (by0, by1) = ((y - my) / ky, (y + my) / ky);
         let (bz0, bz1) = ((z - mz) / kz, (z + mz) / kz);
@@ -370,14 +473,16 @@ impl CellGrid {
         let (y0, y1) = ((p.y - lo_y < reach) as usize, (lo_y + self.cell_size.y - p.y < reach) as usize);
         let (z0, z1) = ((p.z - lo_z < reach) as usize, (lo_z + self.cell_size.z - p.z < reach) as usize);
         let mut rows = [0isize; 9];
+        let mut dys = [0isize; 9];
         let mut n = 0;
         for dz in 1 - z0..=1 + z1 {
             for dy in 1 - y0..=1 + y1 {
                 rows[n] = self.close_rows[3 * dz + dy];
+                dys[n] = self.close_row_dy[3 * dz + dy];
                 n += 1;
             }
         }
-        self.scan(i, pos, r2max, &rows[..n], 3, f);
+        self.scan(i, pos, r2max, &rows[..n], &dys[..n], 3, f);
     }
 
     /// Copies the positions into the single-precision arrays the candidate filter reads. Call
@@ -405,18 +510,23 @@ impl CellGrid {
     /// double precision. The result is the same as testing every candidate in double precision.
     #[inline(always)]
     pub fn for_each_neighbour(&self, i: usize, pos: &[DVec3], r2max: f64, f: impl FnMut(usize, DVec3, f64)) {
-        self.scan(i, pos, r2max, &self.rows, 2 * self.per_reach[0] + 1, f);
+        self.scan(i, pos, r2max, &self.rows, &self.row_dy, 2 * self.per_reach[0] + 1, f);
     }
 
     /// The candidate filter over `rows` of `span` cells each (offsets of the first cell of each
-    /// row from particle i's cell).
+    /// row from particle i's cell, and their y offsets in cells `dys`, for a periodic y).
     #[inline(always)]
-    fn scan(&self, i: usize, pos: &[DVec3], r2max: f64, rows: &[isize], span: usize, mut f: impl FnMut(usize, DVec3, f64)) {
-        let pi = pos[i];
-        let (px, py, pz) = (self.xs[i], self.ys[i], self.zs[i]);
+    #[allow(clippy::too_many_arguments)]
+    fn scan(&self, i: usize, pos: &[DVec3], r2max: f64, rows: &[isize], dys: &[isize], span: usize, mut f: impl FnMut(usize, DVec3, f64)) {
+        let pi0 = pos[i];
+        let (px, py0, pz) = (self.xs[i], self.ys[i], self.zs[i]);
         let loose = r2max.sqrt() + 2.0 * self.filter_slack;
         let lim = (loose * loose * (1.0 + 1e-6)) as f32;
         let c = self.cell[i] as isize;
+        let yc = if self.periodic_y.is_some() { self.coords(c as usize)[1] } else { 0 };
+        // The scanning position, shifted by a period for the rows that wrap (set for each row).
+        #[allow(unused_assignments)]
+        let mut pi = pi0;
         // A macro, not a closure: it must be inlined at both call sites.
         macro_rules! exact {
             ($j:expr) => {{
@@ -434,9 +544,11 @@ impl CellGrid {
             // SAFETY: `wide` is only set when the CPU has what the wide filter needs; callers
             // compiled for it by `neighbour_pass!` inline it. Rows end within the arrays.
             unsafe {
-                let (vx, vy, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(py), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
-                for &row in rows {
-                    let first = (c + row) as usize;
+                let (vx, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
+                for (&row, &dy) in rows.iter().zip(dys) {
+                    let (first, shift) = self.row_start(c, row, dy, yc);
+                    pi = if shift == 0.0 { pi0 } else { DVec3::new(pi0.x, pi0.y + shift, pi0.z) };
+                    let vy = _mm512_set1_ps(if shift == 0.0 { py0 } else { pi.y as f32 });
                     let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
                     while a < b {
                         let mut mask = self.filter16(a, b, vx, vy, vz, vl) as u32;
@@ -451,8 +563,10 @@ impl CellGrid {
             }
             return;
         }
-        for &row in rows {
-            let first = (c + row) as usize;
+        for (&row, &dy) in rows.iter().zip(dys) {
+            let (first, shift) = self.row_start(c, row, dy, yc);
+            pi = if shift == 0.0 { pi0 } else { DVec3::new(pi0.x, pi0.y + shift, pi0.z) };
+            let py = if shift == 0.0 { py0 } else { pi.y as f32 };
             let (a, b) = (self.start[first] as usize, self.start[first + span] as usize);
             let (xs, ys, zs) = (&self.xs[a..b], &self.ys[a..b], &self.zs[a..b]);
             let n = b - a;
@@ -552,12 +666,13 @@ impl CellGrid {
         const FLUSH: usize = 64;
         /// Room for FLUSH + 16 packed entries plus the 8 a last group may touch beyond them.
         const ROOM: usize = FLUSH + 16 + 8;
-        let pi = pos[i];
-        let (px, py, pz) = (self.xs[i], self.ys[i], self.zs[i]);
+        let pi0 = pos[i];
+        let (px, py0, pz) = (self.xs[i], self.ys[i], self.zs[i]);
         let loose = r2max.sqrt() + 2.0 * self.filter_slack;
         let lim = (loose * loose * (1.0 + 1e-6)) as f32;
         let c = self.cell[i] as isize;
         let span = 2 * self.per_reach[0] + 1;
+        let yc = if self.periodic_y.is_some() { self.coords(c as usize)[1] } else { 0 };
         // Left uninitialised (clearing them cost more than a pass's arithmetic): every element
         // read below was written first, and the partial group is read with a masked load.
         let mut packed = [MaybeUninit::<u32>::uninit(); ROOM];
@@ -566,7 +681,11 @@ impl CellGrid {
         let mut js = [MaybeUninit::<u32>::uninit(); ROOM];
         let mut t = [[MaybeUninit::<f64>::uninit(); ROOM]; 6];
         let base = pos.as_ptr() as *const f64;
-        let (qx, qy, qz, vr2) = (_mm512_set1_pd(pi.x), _mm512_set1_pd(pi.y), _mm512_set1_pd(pi.z), _mm512_set1_pd(r2max));
+        let (qx, qz, vr2) = (_mm512_set1_pd(pi0.x), _mm512_set1_pd(pi0.z), _mm512_set1_pd(r2max));
+        // The y of the scanning position: shifted by a period for rows that wrap (the packed
+        // candidates are flushed before it changes).
+        let mut shift_now = 0.0f64;
+        let mut qy = _mm512_set1_pd(pi0.y);
         let (one, me, three_halves) = (_mm256_set1_epi32(1), _mm256_set1_epi32(i as i32), _mm512_set1_pd(1.5));
         // A macro, not a closure, so that it inlines into the AVX-512 caller. First every group
         // of eight is computed and its survivors packed (no data-dependent branch, so groups
@@ -611,10 +730,19 @@ impl CellGrid {
                 }
             }};
         }
-        let (vx, vy, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(py), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
+        let (vx, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
+        let mut vy = _mm512_set1_ps(py0);
         let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-        for &row in &self.rows {
-            let first = (c + row) as usize;
+        for (&row, &dy) in self.rows.iter().zip(&self.row_dy) {
+            let (first, shift) = self.row_start(c, row, dy, yc);
+            if shift != shift_now {
+                flush!();
+                len = 0;
+                shift_now = shift;
+                let y = if shift == 0.0 { pi0.y } else { pi0.y + shift };
+                qy = _mm512_set1_pd(y);
+                vy = _mm512_set1_ps(if shift == 0.0 { py0 } else { y as f32 });
+            }
             let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
             while a < b {
                 let mask = self.filter16(a, b, vx, vy, vz, vl);
@@ -636,17 +764,22 @@ impl CellGrid {
 mod tests {
     use super::*;
 
+    /// A small deterministic generator of numbers in [0, 1).
+    fn lcg(seed: u64) -> impl FnMut() -> f64 {
+        let mut state = seed;
+        move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
     /// The grid finds exactly the pairs all-pairs search finds, after particles moved by less
     /// than the skin.
     #[test]
     fn grid_search_matches_brute_force() {
         let re = 0.021;
         let skin = 0.003;
-        let mut state = 7u64;
-        let mut rnd = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rnd = lcg(7);
         let mut pts: Vec<DVec3> = (0..3000).map(|_| DVec3::new(rnd() * 0.2, rnd() * 0.1, rnd() * 0.15)).collect();
         // A dense cluster: hundreds of neighbours and rows longer than one 16-wide compare, so
         // the packed path flushes more than once per particle.
@@ -706,6 +839,87 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// With a periodic y axis the grid finds every pair within re of each other's nearest image,
+    /// with d the distance to that image, in the same order with either filter.
+    #[test]
+    fn periodic_search_matches_brute_force_with_images() {
+        let re = 0.021;
+        let skin = 0.003;
+        let mut rnd = lcg(11);
+        let (lo, hi) = (DVec3::new(0.0, -0.03, 0.0), DVec3::new(0.2, 0.052, 0.1));
+        let period = hi.y - lo.y;
+        let pts: Vec<DVec3> = (0..2500).map(|_| lo + (hi - lo) * DVec3::new(rnd(), rnd(), rnd())).collect();
+        let image = |d: DVec3| {
+            let mut d = d;
+            if d.y > 0.5 * period {
+                d.y -= period;
+            } else if d.y < -0.5 * period {
+                d.y += period;
+            }
+            d
+        };
+        for per_reach in [[1, 1, 1], [3, 1, 1], [2, 2, 2], [3, 3, 1]] {
+            let reach = re + 2.0 * skin;
+            let Some(mut grid) = CellGrid::new_periodic_y(lo, hi, reach, skin, per_reach) else {
+                // 0.082 m holds 2 m + 1 cells of reach / m only up to m = 2.
+                assert!(per_reach[1] == 3 && period < 7.0 * reach / 3.0);
+                continue;
+            };
+            let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
+            let mut perm = Vec::new();
+            grid.sort(&cells, &mut perm);
+            assert_eq!(perm.len(), pts.len());
+            // Moved by up to the skin, some across the period's ends (not wrapped until the next sort).
+            let moved: Vec<DVec3> =
+                perm.iter().map(|&o| pts[o as usize] + skin * 0.999 * (DVec3::new(rnd(), rnd(), rnd()) * 2.0 - 1.0).normalize()).collect();
+            grid.refresh_positions(&moved);
+            let mut wrapped_pairs = 0;
+            for i in 0..moved.len() {
+                let brute: Vec<usize> = (0..moved.len()).filter(|&j| j != i && image(moved[j] - moved[i]).length() < re).collect();
+                let mut found = Vec::new();
+                grid.for_each_neighbour(i, &moved, re * re, |j, d, _| {
+                    assert!((d - image(moved[j] - moved[i])).length() < 1e-12, "particle {i}, {j}: {d}");
+                    wrapped_pairs += (d.y - (moved[j] - moved[i]).y).abs().gt(&1e-9) as usize;
+                    found.push(j);
+                });
+                for wide in [false, true] {
+                    grid.set_wide_filter(wide);
+                    let mut pairs = Vec::new();
+                    let mut ds = Vec::new();
+                    grid.for_each_pair(i, &moved, re * re, |p| {
+                        pairs.push(p.j);
+                        ds.push(p.d);
+                    });
+                    assert_eq!(pairs, found, "particle {i}, wide filter {wide}");
+                    let mut again = Vec::new();
+                    grid.for_each_neighbour(i, &moved, re * re, |_, d, _| again.push(d));
+                    assert_eq!(ds, again, "particle {i}, wide filter {wide}: the same distance bits");
+                }
+                found.sort();
+                assert_eq!(found, brute, "particle {i}, cells per reach {per_reach:?}");
+                let close = 0.5 * grid.cell_size.min_element() - 2.0 * skin;
+                if close > 0.0 {
+                    let mut near = Vec::new();
+                    grid.for_each_close_neighbour(i, &moved, close * close, |j, _, _| near.push(j));
+                    near.sort();
+                    let brute: Vec<usize> = (0..moved.len()).filter(|&j| j != i && image(moved[j] - moved[i]).length() < close).collect();
+                    assert_eq!(near, brute, "particle {i}");
+                }
+            }
+            assert!(wrapped_pairs > 100, "{wrapped_pairs} pairs across the period's ends");
+        }
+        // Too narrow a period is refused.
+        assert!(
+            CellGrid::new_periodic_y(lo, DVec3::new(0.2, -0.03 + 2.5 * (re + 2.0 * skin), 0.1), re + 2.0 * skin, skin, [1, 1, 1]).is_none()
+        );
+        // Wrapping brings positions into the period.
+        let grid = CellGrid::new_periodic_y(lo, hi, re + 2.0 * skin, skin, [1, 1, 1]).unwrap();
+        for y in [-0.031, 0.0521, 0.01, -0.03, 0.052 - 1e-17] {
+            let w = grid.wrap(DVec3::new(0.1, y, 0.05));
+            assert!(w.y >= lo.y && w.y < hi.y && grid.cell_of(w) != OUTSIDE, "{y} -> {}", w.y);
         }
     }
 

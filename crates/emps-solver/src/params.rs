@@ -69,6 +69,11 @@ pub struct Parameters {
     pub cells_per_reach: [usize; 3],
     /// A speed above this multiple of `max_speed`, or a non-finite value, stops the run (default 10).
     pub blow_up_factor: f64,
+    /// The y axis is periodic over `[domain_min.y, domain_max.y)`: what leaves one side comes
+    /// back at the other, and particles near one side see those near the other as neighbours
+    /// (default false).
+    #[serde(default)]
+    pub periodic_y: bool,
 }
 
 /// The study's Mach number for the sound speed.
@@ -101,6 +106,7 @@ impl Parameters {
             skin: 0.1,
             cells_per_reach: [3, 1, 1],
             blow_up_factor: 10.0,
+            periodic_y: false,
         };
         p.dt = p.auto_dt();
         p

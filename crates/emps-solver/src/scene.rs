@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use glam::DVec3;
 use thiserror::Error;
 
-use crate::gate::Gate;
+use crate::gate::Motion;
 use crate::particles::{Kind, Particles};
 use crate::rigid_body::RigidBody;
 
@@ -36,13 +36,15 @@ pub struct TankSpec {
     pub interior: Box3,
     pub wall_layers: usize,
     pub dummy_layers: usize,
+    /// No side walls across y: the tank repeats across its width (a periodic y axis).
+    pub periodic_y: bool,
 }
 
-/// A plate of wall particles with a prescribed motion.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// A plate of wall particles with a prescribed motion (a gate or a wave maker).
+#[derive(Clone, Debug, PartialEq)]
 pub struct GateSpec {
     pub region: Box3,
-    pub gate: Gate,
+    pub motion: Motion,
 }
 
 /// A solid given as lattice cells (from the voxeliser): its outer `wall_layers` become wall
@@ -127,7 +129,7 @@ fn count_in_box(b: &Box3, l0: f64) -> f64 {
 
 /// Builds the particles and gates of `spec`. Order of precedence: tank walls, then solids, then
 /// gates, then fluid (fluid never overwrites anything; the overlap is counted).
-pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, Vec<RigidBody>, SceneReport), SceneError> {
+pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport), SceneError> {
     let l0 = spec.spacing;
     let o = spec.origin;
     let mut budget = 0.0;
@@ -158,7 +160,8 @@ pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, Vec<RigidB
         let lo = ((t.interior.min - o) / l0).round().as_i64vec3();
         let hi = ((t.interior.max - o) / l0).round().as_i64vec3() - glam::I64Vec3::ONE;
         for k in lo.z - layers..=hi.z {
-            for j in lo.y - layers..=hi.y + layers {
+            let side = if t.periodic_y { 0 } else { layers };
+            for j in lo.y - side..=hi.y + side {
                 for i in lo.x - layers..=hi.x + layers {
                     // Layer: how many cells outside the interior (max over the axes; no top wall).
                     let out = |v: i64, a: i64, b: i64| {
@@ -274,7 +277,7 @@ pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Gate>, Vec<RigidB
         }
         bodies.push(rb);
     }
-    Ok((particles, spec.gates.iter().map(|g| g.gate).collect(), bodies, report))
+    Ok((particles, spec.gates.iter().map(|g| g.motion.clone()).collect(), bodies, report))
 }
 
 /// Chebyshev layer (1 = touches the outside) of every cell of a solid, by breadth-first search.
@@ -318,7 +321,12 @@ mod tests {
         let spec = SceneSpec {
             spacing: l0,
             origin: DVec3::ZERO,
-            tank: Some(TankSpec { interior: Box3 { min: DVec3::ZERO, max: DVec3::new(0.1, 0.05, 0.1) }, wall_layers: 2, dummy_layers: 2 }),
+            tank: Some(TankSpec {
+                interior: Box3 { min: DVec3::ZERO, max: DVec3::new(0.1, 0.05, 0.1) },
+                wall_layers: 2,
+                dummy_layers: 2,
+                periodic_y: false,
+            }),
             fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.04, 0.05, 0.06) }],
             gates: vec![],
             solids: vec![],

@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use thiserror::Error;
 
 use crate::collision::collide;
-use crate::gate::Gate;
+use crate::gate::Motion;
 use crate::kernel::ReferenceValues;
 use crate::neighbours::{CellGrid, OUTSIDE};
 use crate::number_density::number_density_and_pressure;
@@ -66,7 +66,7 @@ pub enum SetupError {
     Parameters(#[from] ParameterError),
     #[error("particle arrays have different lengths")]
     Inconsistent,
-    #[error("particle {id} of group {group} refers to gate {group} but only {gates} gates are defined")]
+    #[error("wall particle {id} of group {group} refers to moving wall {group} but only {gates} gates and paddles are defined")]
     NoSuchGate { id: u32, group: u16, gates: usize },
     #[error("collision_distance + 2 skin exceeds the neighbour cell size; lower cells_per_reach or the collision distance")]
     CollisionReach,
@@ -74,6 +74,10 @@ pub enum SetupError {
     NoSuchBody { id: u32, group: u16 },
     #[error("the grid would have {cells:.3e} cells; the domain is too large for the spacing")]
     GridTooLarge { cells: f64 },
+    #[error("a periodic y axis {width:.4} m wide is narrower than three search reaches ({need:.4} m): a particle would meet another's images twice")]
+    PeriodicTooNarrow { width: f64, need: f64 },
+    #[error("rigid bodies are not supported with a periodic axis yet")]
+    PeriodicBodies,
 }
 
 /// Diagnostics of the current state.
@@ -111,7 +115,11 @@ pub struct Simulation {
     pub params: Parameters,
     pub reference: ReferenceValues,
     pub particles: Particles,
-    pub gates: Vec<Gate>,
+    /// Walls with a prescribed motion (gates, wave makers); wall particle group g > 0 moves
+    /// with entry g - 1.
+    pub moving: Vec<Motion>,
+    /// Zones where the fluid's velocity is relaxed (wave absorption at a flume's far end).
+    pub damping: Vec<crate::damping::Damping>,
     /// Density of each rigid body (kg/m^3), indexed by group - 1 of its particles.
     pub body_density: Vec<f64>,
     /// The rigid bodies; particle group g > 0 of kind Rigid belongs to body g - 1.
@@ -147,7 +155,7 @@ pub struct Simulation {
 }
 
 impl Simulation {
-    pub fn new(params: Parameters, particles: Particles, gates: Vec<Gate>, bodies: Vec<RigidBody>) -> Result<Simulation, SetupError> {
+    pub fn new(params: Parameters, particles: Particles, gates: Vec<Motion>, bodies: Vec<RigidBody>) -> Result<Simulation, SetupError> {
         Simulation::resume(params, particles, gates, bodies, None)
     }
 
@@ -156,7 +164,7 @@ impl Simulation {
     pub fn resume(
         params: Parameters,
         particles: Particles,
-        gates: Vec<Gate>,
+        gates: Vec<Motion>,
         bodies: Vec<RigidBody>,
         saved_grid: Option<GridState>,
     ) -> Result<Simulation, SetupError> {
@@ -213,12 +221,21 @@ impl Simulation {
         particles.kind.shrink_to_fit();
         particles.group.shrink_to_fit();
         particles.id.shrink_to_fit();
-        let grid = CellGrid::new(params.domain_min, params.domain_max, reach, params.skin * params.spacing, params.cells_per_reach);
+        let grid = if params.periodic_y {
+            if !bodies.is_empty() {
+                return Err(SetupError::PeriodicBodies);
+            }
+            CellGrid::new_periodic_y(params.domain_min, params.domain_max, reach, params.skin * params.spacing, params.cells_per_reach)
+                .ok_or(SetupError::PeriodicTooNarrow { width: params.domain_max.y - params.domain_min.y, need: 3.0 * reach })?
+        } else {
+            CellGrid::new(params.domain_min, params.domain_max, reach, params.skin * params.spacing, params.cells_per_reach)
+        };
         let mut sim = Simulation {
             params,
             reference,
             particles,
-            gates,
+            moving: gates,
+            damping: Vec::new(),
             body_density,
             bodies,
             tank: None,
@@ -331,6 +348,14 @@ impl Simulation {
     /// Sorts the particles by cell (dropping those outside the domain) and rebuilds the grid.
     fn sort(&mut self) {
         let n = self.particles.len();
+        if self.grid.periodic_y().is_some() {
+            let grid = &self.grid;
+            self.particles.pos.par_iter_mut().for_each(|p| {
+                if p.is_finite() {
+                    *p = grid.wrap(*p);
+                }
+            });
+        }
         let grid = &self.grid;
         let pos = &self.particles.pos;
         self.cells.resize(n, 0);
@@ -456,14 +481,26 @@ impl Simulation {
             self.sorts += 1;
         }
 
-        // Prescribed wall velocities: gates move, other walls rest.
-        for (g, gate) in self.gates.iter().enumerate() {
-            let v = gate.velocity_at(t_start, dt);
+        // Prescribed wall velocities: gates and paddles move, other walls rest.
+        for (g, motion) in self.moving.iter().enumerate() {
             let group = (g + 1) as u16;
             let p = &mut self.particles;
-            for i in 0..p.len() {
-                if p.group[i] == group && !p.kind[i].moves_freely() {
-                    p.vel[i] = v;
+            match motion {
+                Motion::Gate(gate) => {
+                    let v = gate.velocity_at(t_start, dt);
+                    for i in 0..p.len() {
+                        if p.group[i] == group && !p.kind[i].moves_freely() {
+                            p.vel[i] = v;
+                        }
+                    }
+                }
+                Motion::Paddle(paddle) => {
+                    let t_end = (self.step + 1) as f64 * dt;
+                    for i in 0..p.len() {
+                        if p.group[i] == group && !p.kind[i].moves_freely() {
+                            p.vel[i] = (paddle.carry(p.pos[i], t_start, t_end) - p.pos[i]) / dt;
+                        }
+                    }
                 }
             }
         }
@@ -571,6 +608,9 @@ impl Simulation {
         self.timers.gradient += t.elapsed();
         let t = Instant::now();
         self.drift += self.apply_velocity_change();
+        if !self.damping.is_empty() {
+            crate::damping::relax(&self.damping, &self.particles.pos, &self.particles.kind, dt, &mut self.particles.vel);
+        }
         self.timers.update += t.elapsed();
 
         // Rigid bodies: fluid force from their particles' momentum change, then rigid motion.

@@ -39,7 +39,7 @@ fn run_dam_break(a: f64, cells: usize, thickness: usize, t_end: f64, initial: in
     let spec = SceneSpec {
         spacing: l0,
         origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
         fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(a, width, 2.0 * a) }],
         gates: vec![],
         solids: vec![],
@@ -150,14 +150,14 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
 /// A narrow 3D dam break (column 0.05 m x 0.1 m, four particles thick) at rest, for the
 /// bitwise tests; with `body`, a block (density 1500) on the floor at the foot of the column, so the
 /// rigid-body paths (extrapolated pressures, corrective gradient, contact) are covered too.
-fn small_dam_break(body: bool) -> (Parameters, Particles, Vec<Gate>, Vec<RigidBody>) {
+fn small_dam_break(body: bool) -> (Parameters, Particles, Vec<Motion>, Vec<RigidBody>) {
     let a = 0.05;
     let l0 = a / 10.0;
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(3.0 * a, 4.0 * l0, 2.2 * a) };
     let spec = SceneSpec {
         spacing: l0,
         origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
         fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(a, 4.0 * l0, 2.0 * a) }],
         gates: vec![],
         solids: vec![],

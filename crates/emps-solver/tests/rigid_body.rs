@@ -118,7 +118,7 @@ fn pool(interior: Box3, depth: f64, bodies: Vec<BodySpec>, wall_pressure: WallPr
     let spec = SceneSpec {
         spacing: l0,
         origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
         fluids: vec![Box3 { min: interior.min, max: DVec3::new(interior.max.x, interior.max.y, depth) }],
         gates: vec![],
         solids: vec![],

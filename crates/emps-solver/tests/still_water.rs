@@ -12,7 +12,7 @@ pub fn still_water_from(l0: f64, depth: f64, width: f64, gradient: GradientForm,
     let spec = SceneSpec {
         spacing: l0,
         origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2 }),
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
         fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth) }],
         gates: vec![],
         solids: vec![],
