@@ -30,6 +30,10 @@ pub struct BenchArgs {
     /// y_max in turn), timed with the instruments.
     #[arg(long, default_value_t = 0)]
     loads: usize,
+    /// The neighbour filter: sse2, avx2 or avx512 (default: the best this CPU has; one it
+    /// lacks falls back to the best below it). Results are bitwise the same with each.
+    #[arg(long)]
+    filter: Option<String>,
 }
 
 /// `count` point instruments spread over the benchmark's water and `loads` loads (see
@@ -86,6 +90,18 @@ pub fn run(a: BenchArgs) -> Result<()> {
         rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
     }
     let mut sim = dam_break(a.spacing)?;
+    if let Some(f) = &a.filter {
+        let want = match f.to_ascii_lowercase().as_str() {
+            "sse2" => emps_solver::Filter::Sse2,
+            "avx2" => emps_solver::Filter::Avx2,
+            "avx512" | "avx-512" => emps_solver::Filter::Avx512,
+            other => anyhow::bail!("--filter: '{other}' is not sse2, avx2 or avx512"),
+        };
+        let used = sim.set_filter(want);
+        if used != want {
+            eprintln!("this CPU has no {}: using {}", want.name(), used.name());
+        }
+    }
     for _ in 0..20 {
         sim.advance()?;
     }
@@ -120,6 +136,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "grid_rebuilds_at_step_start": sim.sorts,
             "grid_rebuilds_within_steps": sim.extra_sorts,
             "wide_filter": sim.wide_filter(),
+            "filter": sim.filter().name(),
             "instruments": a.instruments,
             "loads": a.loads,
             "instruments_ms_per_step": observing,
@@ -133,7 +150,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             counts[1],
             counts[2],
             rayon::current_num_threads(),
-            if sim.wide_filter() { "AVX-512" } else { "SSE2" }
+            sim.filter().name()
         );
         println!(
             "{} steps in {wall:.3} s: {:.3} million particle-steps/s, {:.1} bytes per particle",

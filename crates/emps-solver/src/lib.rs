@@ -36,6 +36,7 @@ pub mod waves;
 pub use damping::Damping;
 pub use gate::{Gate, Motion, Paddle, Signal};
 pub use kernel::ReferenceValues;
+pub use neighbours::Filter;
 pub use params::{GradientForm, ParameterError, Parameters, WallPressure};
 pub use particles::{Kind, Particles};
 pub use rigid_body::{ContactModel, RigidBody, TangentialSpring};

@@ -57,10 +57,11 @@ pub struct CellGrid {
     /// The y offset (in cells) of each row of `rows` and of `close_rows`.
     row_dy: Vec<isize>,
     close_row_dy: Vec<isize>,
-    /// Whether the candidate filter uses AVX-512 (16 candidates per compare, masked loads so a
-    /// short row needs no scalar remainder). Detected at run time; both filters pass exactly the
-    /// same candidates in the same order, so results do not depend on it.
-    wide: bool,
+    /// The candidate filter: AVX-512 (16 candidates per compare, masked loads so a short row
+    /// needs no scalar remainder), AVX2 (8, a masked load for the remainder) or SSE2 (4, then
+    /// scalar). Detected at run time; all pass exactly the same candidates in the same order, so
+    /// results do not depend on it.
+    filter: Filter,
     /// The y axis wraps: the grid's y range is one period (see [`CellGrid::new_periodic_y`]).
     periodic_y: Option<PeriodicY>,
 }
@@ -74,26 +75,63 @@ pub struct PeriodicY {
     pub cells: usize,
 }
 
-/// Whether this CPU runs the AVX-512 filter (and `EMPS_NO_AVX512` is not set).
-fn wide_filter_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::env::var_os("EMPS_NO_AVX512").is_none()
-            && std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-            && std::arch::is_x86_feature_detected!("popcnt")
-            && std::arch::is_x86_feature_detected!("bmi1")
+/// The neighbour search's candidate filter (instruction set of its compares).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Filter {
+    /// Four candidates per compare (x86_64 baseline; scalar elsewhere).
+    #[default]
+    Sse2,
+    /// Eight per compare.
+    Avx2,
+    /// Sixteen per compare, and the exact distances eight at a time.
+    Avx512,
+}
+
+impl Filter {
+    pub const ALL: [Filter; 3] = [Filter::Sse2, Filter::Avx2, Filter::Avx512];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Filter::Sse2 => "SSE2",
+            Filter::Avx2 => "AVX2",
+            Filter::Avx512 => "AVX-512",
+        }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+
+    /// Whether this CPU runs it.
+    pub fn available(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            match self {
+                Filter::Sse2 => true,
+                Filter::Avx2 => has!("avx2") && has!("popcnt") && has!("bmi1"),
+                Filter::Avx512 => has!("avx512f") && has!("avx512vl") && has!("avx2") && has!("popcnt") && has!("bmi1"),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self == Filter::Sse2
+        }
+    }
+
+    /// The best filter this CPU runs, capped by the environment: `EMPS_FILTER=sse2|avx2|avx512`
+    /// (or the older `EMPS_NO_AVX512`, which caps at AVX2).
+    pub fn best() -> Filter {
+        let cap = match std::env::var("EMPS_FILTER").ok().as_deref().map(str::to_ascii_lowercase).as_deref() {
+            Some("sse2") => Filter::Sse2,
+            Some("avx2") => Filter::Avx2,
+            _ if std::env::var_os("EMPS_NO_AVX512").is_some() => Filter::Avx2,
+            _ => Filter::Avx512,
+        };
+        Filter::ALL.into_iter().rev().find(|f| *f <= cap && f.available()).unwrap_or(Filter::Sse2)
     }
 }
 
-/// Defines a neighbour pass `fn NAME(grid: &CellGrid, ...)` compiled twice: as written, and for
-/// AVX-512, the copy called when `grid` uses the wide filter. Everything lexically inside the
-/// AVX-512 copy (the closures handed to rayon and to the neighbour loops included) inherits its
-/// target features, so the wide filter's intrinsics inline into the pass.
+/// Defines a neighbour pass `fn NAME(grid: &CellGrid, ...)` compiled three times: as written,
+/// for AVX2 and for AVX-512, the copy called being the one of `grid`'s filter. Everything
+/// lexically inside a copy (the closures handed to rayon and to the neighbour loops included)
+/// inherits its target features, so the filter's intrinsics inline into the pass.
 macro_rules! neighbour_pass {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($grid:ident: &CellGrid $(, $arg:ident: $ty:ty)* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$meta])*
@@ -103,12 +141,18 @@ macro_rules! neighbour_pass {
             #[target_feature(enable = "avx512f,avx512vl,avx2,popcnt,bmi1")]
             #[allow(clippy::too_many_arguments)]
             unsafe fn wide($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,popcnt,bmi1")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn avx2($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? $body
             #[allow(clippy::too_many_arguments)]
             fn narrow($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
-            if $grid.wide_filter() {
-                // SAFETY: the grid uses the wide filter only where the CPU has what it needs.
-                return unsafe { wide($grid $(, $arg)*) };
+            match $grid.filter() {
+                // SAFETY: the grid uses a filter only where the CPU has what it needs.
+                $crate::neighbours::Filter::Avx512 => return unsafe { wide($grid $(, $arg)*) },
+                $crate::neighbours::Filter::Avx2 => return unsafe { avx2($grid $(, $arg)*) },
+                $crate::neighbours::Filter::Sse2 => {}
             }
             narrow($grid $(, $arg)*)
         }
@@ -201,7 +245,7 @@ impl CellGrid {
             close_rows,
             row_dy,
             close_row_dy,
-            wide: wide_filter_available(),
+            filter: Filter::best(),
             periodic_y: periodic,
         }
     }
@@ -253,12 +297,23 @@ impl CellGrid {
 
     /// Whether the AVX-512 candidate filter is in use.
     pub fn wide_filter(&self) -> bool {
-        self.wide
+        self.filter == Filter::Avx512
     }
 
     /// Uses the AVX-512 filter where the CPU has it (`true`), or the SSE2 one (`false`).
     pub fn set_wide_filter(&mut self, on: bool) {
-        self.wide = on && wide_filter_available();
+        self.set_filter(if on { Filter::Avx512 } else { Filter::Sse2 });
+    }
+
+    /// The candidate filter in use.
+    pub fn filter(&self) -> Filter {
+        self.filter
+    }
+
+    /// Uses `filter` where the CPU has it, else the best one below it. Returns the one in use.
+    pub fn set_filter(&mut self, filter: Filter) -> Filter {
+        self.filter = Filter::ALL.into_iter().rev().find(|f| *f <= filter && f.available()).unwrap_or(Filter::Sse2);
+        self.filter
     }
 
     /// Bytes the grid holds on the heap.
@@ -539,9 +594,54 @@ impl CellGrid {
             }};
         }
         #[cfg(target_arch = "x86_64")]
-        if self.wide {
+        if self.filter == Filter::Avx2 {
             use std::arch::x86_64::*;
-            // SAFETY: `wide` is only set when the CPU has what the wide filter needs; callers
+            // SAFETY: the AVX2 filter is only chosen where the CPU has AVX2; callers compiled for
+            // it by `neighbour_pass!` inline it. Full loads stay below b; the last partial group
+            // is read with a masked load, which touches only the lanes below b.
+            unsafe {
+                let (vx, vz, vl) = (_mm256_set1_ps(px), _mm256_set1_ps(pz), _mm256_set1_ps(lim));
+                let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+                for (&row, &dy) in rows.iter().zip(dys) {
+                    let (first, shift) = self.row_start(c, row, dy, yc);
+                    pi = if shift == 0.0 { pi0 } else { DVec3::new(pi0.x, pi0.y + shift, pi0.z) };
+                    let vy = _mm256_set1_ps(if shift == 0.0 { py0 } else { pi.y as f32 });
+                    let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
+                    while a < b {
+                        let left = b - a;
+                        let (x, y, z) = if left >= 8 {
+                            (
+                                _mm256_loadu_ps(self.xs.as_ptr().add(a)),
+                                _mm256_loadu_ps(self.ys.as_ptr().add(a)),
+                                _mm256_loadu_ps(self.zs.as_ptr().add(a)),
+                            )
+                        } else {
+                            let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32(left as i32), iota);
+                            (
+                                _mm256_maskload_ps(self.xs.as_ptr().add(a), lanes),
+                                _mm256_maskload_ps(self.ys.as_ptr().add(a), lanes),
+                                _mm256_maskload_ps(self.zs.as_ptr().add(a), lanes),
+                            )
+                        };
+                        let (dx, dy, dz) = (_mm256_sub_ps(x, vx), _mm256_sub_ps(y, vy), _mm256_sub_ps(z, vz));
+                        let r2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
+                        let valid: u32 = if left >= 8 { 0xff } else { (1u32 << left) - 1 };
+                        let mut mask = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl)) as u32) & valid;
+                        while mask != 0 {
+                            let t = mask.trailing_zeros() as usize;
+                            mask &= mask - 1;
+                            exact!(a + t);
+                        }
+                        a += 8;
+                    }
+                }
+            }
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if self.filter == Filter::Avx512 {
+            use std::arch::x86_64::*;
+            // SAFETY: the AVX-512 filter is only chosen where the CPU has what it needs; callers
             // compiled for it by `neighbour_pass!` inline it. Rows end within the arrays.
             unsafe {
                 let (vx, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
@@ -618,8 +718,8 @@ impl CellGrid {
     pub fn for_each_pair(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(&Pair)) {
         // The gathers index f64 coordinates with 32-bit offsets (3 per particle).
         #[cfg(target_arch = "x86_64")]
-        if self.wide && pos.len() <= (i32::MAX / 3) as usize {
-            // SAFETY: `wide` is only set when the CPU has what the wide filter needs; callers
+        if self.filter == Filter::Avx512 && pos.len() <= (i32::MAX / 3) as usize {
+            // SAFETY: the AVX-512 filter is only chosen where the CPU has what it needs; callers
             // compiled for it by `neighbour_pass!` inline it.
             unsafe { self.for_each_pair_avx512(i, pos, r2max, &mut f) };
             return;
@@ -634,7 +734,7 @@ impl CellGrid {
     /// `vl` of the point (vx, vy, vz), in single precision. Masked loads read only lanes below `b`.
     ///
     /// # Safety
-    /// The CPU must support what [`wide_filter_available`] checks, and `b <= xs.len()`.
+    /// The CPU must support what [`Filter::Avx512`] needs, and `b <= xs.len()`.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     unsafe fn filter16(
@@ -657,7 +757,7 @@ impl CellGrid {
     }
 
     /// # Safety
-    /// The CPU must support what [`wide_filter_available`] checks.
+    /// The CPU must support what [`Filter::Avx512`] needs.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     unsafe fn for_each_pair_avx512(&self, i: usize, pos: &[DVec3], r2max: f64, f: &mut impl FnMut(&Pair)) {
@@ -813,8 +913,8 @@ mod tests {
                 });
                 // The pair form gives the same neighbours in the same order with either filter,
                 // and r, 1 / r bitwise equal to the scalar square root and division.
-                for wide in [false, true] {
-                    grid.set_wide_filter(wide);
+                for wide in Filter::ALL {
+                    grid.set_filter(wide);
                     let mut pairs = Vec::new();
                     grid.for_each_pair(i, &moved, re * re, |p| {
                         assert_eq!(p.d, moved[p.j] - moved[i]);
@@ -823,19 +923,19 @@ mod tests {
                         assert_eq!(p.r, p.r2 * p.inv_r);
                         pairs.push(p.j);
                     });
-                    assert_eq!(pairs, filtered, "particle {i}, wide filter {wide}");
+                    assert_eq!(pairs, filtered, "particle {i}, filter {wide:?}");
                 }
                 filtered.sort();
                 assert_eq!(filtered, brute, "particle {i}");
                 let close = 0.5 * grid.cell_size.min_element() - 2.0 * skin;
                 if close > 0.0 {
-                    for wide in [false, true] {
-                        grid.set_wide_filter(wide);
+                    for wide in Filter::ALL {
+                        grid.set_filter(wide);
                         let mut near = Vec::new();
                         grid.for_each_close_neighbour(i, &moved, close * close, |j, _, _| near.push(j));
                         near.sort();
                         let brute: Vec<usize> = (0..moved.len()).filter(|&j| j != i && moved[j].distance(moved[i]) < close).collect();
-                        assert_eq!(near, brute, "particle {i}, wide filter {wide}");
+                        assert_eq!(near, brute, "particle {i}, filter {wide:?}");
                     }
                 }
             }
@@ -885,18 +985,18 @@ mod tests {
                     wrapped_pairs += (d.y - (moved[j] - moved[i]).y).abs().gt(&1e-9) as usize;
                     found.push(j);
                 });
-                for wide in [false, true] {
-                    grid.set_wide_filter(wide);
+                for wide in Filter::ALL {
+                    grid.set_filter(wide);
                     let mut pairs = Vec::new();
                     let mut ds = Vec::new();
                     grid.for_each_pair(i, &moved, re * re, |p| {
                         pairs.push(p.j);
                         ds.push(p.d);
                     });
-                    assert_eq!(pairs, found, "particle {i}, wide filter {wide}");
+                    assert_eq!(pairs, found, "particle {i}, filter {wide:?}");
                     let mut again = Vec::new();
                     grid.for_each_neighbour(i, &moved, re * re, |_, d, _| again.push(d));
-                    assert_eq!(ds, again, "particle {i}, wide filter {wide}: the same distance bits");
+                    assert_eq!(ds, again, "particle {i}, filter {wide:?}: the same distance bits");
                 }
                 found.sort();
                 assert_eq!(found, brute, "particle {i}, cells per reach {per_reach:?}");

@@ -280,6 +280,17 @@ impl Simulation {
         self.grid.wide_filter()
     }
 
+    /// Uses the neighbour filter `f` where the CPU has it, else the best below it (results are
+    /// bitwise the same with every filter). Returns the one in use.
+    pub fn set_filter(&mut self, f: crate::neighbours::Filter) -> crate::neighbours::Filter {
+        self.grid.set_filter(f)
+    }
+
+    /// The neighbour filter in use.
+    pub fn filter(&self) -> crate::neighbours::Filter {
+        self.grid.filter()
+    }
+
     /// Calls `f(i)` for every particle within `radius` of `x` (the point query of the
     /// instruments), in a fixed order.
     pub fn for_each_near_point(&self, x: DVec3, radius: f64, f: impl FnMut(usize)) {

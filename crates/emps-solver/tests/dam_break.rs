@@ -197,26 +197,28 @@ fn wide_and_narrow_filters_give_the_same_bits() {
 }
 
 fn wide_and_narrow_agree(body: bool) {
-    let run = |wide: bool| {
+    // Each x86 filter forced in turn (those this CPU lacks fall back and are reported).
+    let run = |filter: Filter| {
         let (params, particles, gates, bodies) = small_dam_break(body);
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
-        sim.set_wide_filter(wide);
-        let used = sim.wide_filter();
+        let used = sim.set_filter(filter);
         for _ in 0..150 {
             sim.advance().unwrap();
         }
         (sim.particles, used)
     };
-    let (narrow, used_narrow) = run(false);
-    let (wide, used_wide) = run(true);
-    assert!(!used_narrow);
-    if !used_wide {
-        eprintln!("no AVX-512 on this CPU: both runs used the SSE2 filter");
+    let (narrow, used_narrow) = run(Filter::Sse2);
+    assert_eq!(used_narrow, Filter::Sse2);
+    for filter in [Filter::Avx2, Filter::Avx512] {
+        let (wide, used) = run(filter);
+        if used != filter {
+            eprintln!("no {} on this CPU: the run used {}", filter.name(), used.name());
+        }
+        assert!(same_bits(&narrow, &wide), "{} against SSE2", used.name());
+        assert!(narrow.pressure.iter().zip(&wide.pressure).all(|(a, b)| a.to_bits() == b.to_bits()));
+        // The water has moved: the comparison is not between two states at rest.
+        assert!(wide.vel.iter().any(|v| v.length() > 0.1));
     }
-    assert!(same_bits(&narrow, &wide));
-    assert!(narrow.pressure.iter().zip(&wide.pressure).all(|(a, b)| a.to_bits() == b.to_bits()));
-    // The water has moved: the comparison is not between two states at rest.
-    assert!(wide.vel.iter().any(|v| v.length() > 0.1));
 }
 
 /// The grid is rebuilt only when particles may have left the skin, so the particle order depends
