@@ -601,32 +601,13 @@ impl CellGrid {
             // is read with a masked load, which touches only the lanes below b.
             unsafe {
                 let (vx, vz, vl) = (_mm256_set1_ps(px), _mm256_set1_ps(pz), _mm256_set1_ps(lim));
-                let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
                 for (&row, &dy) in rows.iter().zip(dys) {
                     let (first, shift) = self.row_start(c, row, dy, yc);
                     pi = if shift == 0.0 { pi0 } else { DVec3::new(pi0.x, pi0.y + shift, pi0.z) };
                     let vy = _mm256_set1_ps(if shift == 0.0 { py0 } else { pi.y as f32 });
                     let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
                     while a < b {
-                        let left = b - a;
-                        let (x, y, z) = if left >= 8 {
-                            (
-                                _mm256_loadu_ps(self.xs.as_ptr().add(a)),
-                                _mm256_loadu_ps(self.ys.as_ptr().add(a)),
-                                _mm256_loadu_ps(self.zs.as_ptr().add(a)),
-                            )
-                        } else {
-                            let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32(left as i32), iota);
-                            (
-                                _mm256_maskload_ps(self.xs.as_ptr().add(a), lanes),
-                                _mm256_maskload_ps(self.ys.as_ptr().add(a), lanes),
-                                _mm256_maskload_ps(self.zs.as_ptr().add(a), lanes),
-                            )
-                        };
-                        let (dx, dy, dz) = (_mm256_sub_ps(x, vx), _mm256_sub_ps(y, vy), _mm256_sub_ps(z, vz));
-                        let r2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
-                        let valid: u32 = if left >= 8 { 0xff } else { (1u32 << left) - 1 };
-                        let mut mask = (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl)) as u32) & valid;
+                        let mut mask = self.filter8(a, b, vx, vy, vz, vl);
                         while mask != 0 {
                             let t = mask.trailing_zeros() as usize;
                             mask &= mask - 1;
@@ -724,10 +705,149 @@ impl CellGrid {
             unsafe { self.for_each_pair_avx512(i, pos, r2max, &mut f) };
             return;
         }
+        #[cfg(target_arch = "x86_64")]
+        if self.filter == Filter::Avx2 && pos.len() <= (i32::MAX / 3) as usize {
+            // SAFETY: the AVX2 filter is only chosen where the CPU has AVX2; callers compiled for
+            // it by `neighbour_pass!` inline it.
+            unsafe { self.for_each_pair_avx2(i, pos, r2max, &mut f) };
+            return;
+        }
         self.for_each_neighbour(i, pos, r2max, |j, d, r2| {
             let inv_r = inverse_sqrt(r2);
             f(&Pair { j, d, r2, r: r2 * inv_r, inv_r });
         });
+    }
+
+    /// The AVX2 filter on candidates `a..min(a + 8, b)`: a bit for each within the squared radius
+    /// `vl` of the point (vx, vy, vz), in single precision, with the arithmetic of the other
+    /// filters. A last partial group is read with a masked load (only lanes below `b`).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, and `b <= xs.len()`.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn filter8(
+        &self,
+        a: usize,
+        b: usize,
+        vx: std::arch::x86_64::__m256,
+        vy: std::arch::x86_64::__m256,
+        vz: std::arch::x86_64::__m256,
+        vl: std::arch::x86_64::__m256,
+    ) -> u32 {
+        use std::arch::x86_64::*;
+        let left = b - a;
+        let (x, y, z) = if left >= 8 {
+            (_mm256_loadu_ps(self.xs.as_ptr().add(a)), _mm256_loadu_ps(self.ys.as_ptr().add(a)), _mm256_loadu_ps(self.zs.as_ptr().add(a)))
+        } else {
+            let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32(left as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+            (
+                _mm256_maskload_ps(self.xs.as_ptr().add(a), lanes),
+                _mm256_maskload_ps(self.ys.as_ptr().add(a), lanes),
+                _mm256_maskload_ps(self.zs.as_ptr().add(a), lanes),
+            )
+        };
+        let (dx, dy, dz) = (_mm256_sub_ps(x, vx), _mm256_sub_ps(y, vy), _mm256_sub_ps(z, vz));
+        let r2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
+        let valid: u32 = if left >= 8 { 0xff } else { (1u32 << left) - 1 };
+        (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl)) as u32) & valid
+    }
+
+    /// Like the AVX-512 pair path with AVX2: candidates filtered eight at a time and packed, then
+    /// their exact distances, r and 1 / r four at a time with the scalar path's operations in
+    /// its order (so the values are bitwise those of [`for_each_neighbour`] with
+    /// [`inverse_sqrt`]).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn for_each_pair_avx2(&self, i: usize, pos: &[DVec3], r2max: f64, f: &mut impl FnMut(&Pair)) {
+        use std::arch::x86_64::*;
+        const FLUSH: usize = 64;
+        let pi0 = pos[i];
+        let (px, py0, pz) = (self.xs[i], self.ys[i], self.zs[i]);
+        let loose = r2max.sqrt() + 2.0 * self.filter_slack;
+        let lim = (loose * loose * (1.0 + 1e-6)) as f32;
+        let c = self.cell[i] as isize;
+        let span = 2 * self.per_reach[0] + 1;
+        let yc = if self.periodic_y.is_some() { self.coords(c as usize)[1] } else { 0 };
+        // Room for FLUSH + 8 candidates, plus 3 a last group of four may read past them.
+        let mut packed = [0u32; FLUSH + 8 + 3];
+        let mut len = 0usize;
+        let base = pos.as_ptr() as *const f64;
+        let (qx, qz, vr2) = (_mm256_set1_pd(pi0.x), _mm256_set1_pd(pi0.z), _mm256_set1_pd(r2max));
+        let mut qy = _mm256_set1_pd(pi0.y);
+        let (one, three_halves, half_k) = (_mm_set1_epi32(1), _mm256_set1_pd(1.5), _mm256_set1_pd(0.5));
+        let me = i as u32;
+        macro_rules! flush {
+            () => {{
+                let mut g = 0;
+                while g < len {
+                    let n = (len - g).min(4);
+                    let idx = _mm_loadu_si128(packed.as_ptr().add(g) as *const __m128i);
+                    let lanes = _mm256_castsi256_pd(_mm256_cmpgt_epi64(_mm256_set1_epi64x(n as i64), _mm256_setr_epi64x(0, 1, 2, 3)));
+                    let ox = _mm_add_epi32(_mm_slli_epi32(idx, 1), idx);
+                    let oy = _mm_add_epi32(ox, one);
+                    let oz = _mm_add_epi32(oy, one);
+                    let zero = _mm256_setzero_pd();
+                    let dx = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, ox, lanes), qx);
+                    let dy = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, oy, lanes), qy);
+                    let dz = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, oz, lanes), qz);
+                    let r2 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz));
+                    let inside = _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(r2, vr2)) as u32 & ((1u32 << n) - 1);
+                    let seed = _mm256_cvtps_pd(_mm_div_ps(_mm_set1_ps(1.0), _mm_sqrt_ps(_mm256_cvtpd_ps(r2))));
+                    let half = _mm256_mul_pd(half_k, r2);
+                    let y = _mm256_mul_pd(seed, _mm256_sub_pd(three_halves, _mm256_mul_pd(_mm256_mul_pd(half, seed), seed)));
+                    let inv_r = _mm256_mul_pd(y, _mm256_sub_pd(three_halves, _mm256_mul_pd(_mm256_mul_pd(half, y), y)));
+                    let r = _mm256_mul_pd(r2, inv_r);
+                    let mut t = [[0.0f64; 4]; 6];
+                    for (q, v) in [dx, dy, dz, r2, r, inv_r].into_iter().enumerate() {
+                        _mm256_storeu_pd(t[q].as_mut_ptr(), v);
+                    }
+                    let mut m = inside;
+                    while m != 0 {
+                        let k = m.trailing_zeros() as usize;
+                        m &= m - 1;
+                        let j = packed[g + k];
+                        if j != me {
+                            f(&Pair { j: j as usize, d: DVec3::new(t[0][k], t[1][k], t[2][k]), r2: t[3][k], r: t[4][k], inv_r: t[5][k] });
+                        }
+                    }
+                    g += 4;
+                }
+            }};
+        }
+        let (vx, vz, vl) = (_mm256_set1_ps(px), _mm256_set1_ps(pz), _mm256_set1_ps(lim));
+        let mut vy = _mm256_set1_ps(py0);
+        let mut shift_now = 0.0f64;
+        for (&row, &dy) in self.rows.iter().zip(&self.row_dy) {
+            let (first, shift) = self.row_start(c, row, dy, yc);
+            if shift != shift_now {
+                flush!();
+                len = 0;
+                shift_now = shift;
+                let y = if shift == 0.0 { pi0.y } else { pi0.y + shift };
+                qy = _mm256_set1_pd(y);
+                vy = _mm256_set1_ps(if shift == 0.0 { py0 } else { y as f32 });
+            }
+            let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
+            while a < b {
+                let mut mask = self.filter8(a, b, vx, vy, vz, vl);
+                while mask != 0 {
+                    let t = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    packed[len] = (a + t) as u32;
+                    len += 1;
+                }
+                if len > FLUSH {
+                    flush!();
+                    len = 0;
+                }
+                a += 8;
+            }
+        }
+        flush!();
     }
 
     /// The wide filter on candidates `a..min(a + 16, b)`: a bit for each within the squared radius
