@@ -192,7 +192,7 @@ impl CellGrid {
     pub fn new_periodic_y(min: DVec3, max: DVec3, reach: f64, skin: f64, per_reach: [usize; 3]) -> Option<CellGrid> {
         let my = per_reach[1].max(1);
         let cells = ((max.y - min.y) / (reach / my as f64)).floor();
-        if !(cells >= (2 * my + 1) as f64) {
+        if cells.is_nan() || cells < (2 * my + 1) as f64 {
             return None;
         }
         Some(Self::build(min, max, reach, skin, per_reach, true))
