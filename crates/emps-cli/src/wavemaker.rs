@@ -205,21 +205,23 @@ pub fn paddle(
     };
     let paddle = Paddle { direction, hinge, arm, up, start_time: p.start_time, signal };
     // The plate's corners at the extremes of the motion must stay in the tank.
-    let reach = match (paddle.hinge, paddle.signal.is_angle()) {
-        (None, _) | (Some(_), true) => paddle.signal.bound(),
-        (Some(_), false) => (paddle.signal.bound() / arm).atan(),
+    let (lo, hi) = paddle.signal.range();
+    let to_offset = |v: f64| match (paddle.hinge, paddle.signal.is_angle()) {
+        (None, _) | (Some(_), true) => v,
+        (Some(_), false) => (v / arm).atan(),
     };
-    if reach >= 0.5 * std::f64::consts::PI {
-        return Err(("wave", "the flap would turn past the horizontal".into()));
+    let (lo, hi) = (to_offset(lo), to_offset(hi));
+    if paddle.hinge.is_some() && lo.abs().max(hi.abs()) >= 0.5 * std::f64::consts::PI {
+        return Err(("wave", "the flap would turn 90 degrees or more".into()));
     }
-    for sign in [-1.0, 1.0] {
+    for extreme in [lo, hi] {
         for c in 0..8 {
             let corner = DVec3::new(
                 if c & 1 == 0 { region.min.x } else { region.max.x },
                 if c & 2 == 0 { region.min.y } else { region.max.y },
                 if c & 4 == 0 { region.min.z } else { region.max.z },
             );
-            let x = paddle.displaced(corner, sign * reach);
+            let x = paddle.displaced(corner, extreme);
             // The box's corners lie l0 / 2 beyond its particles' centres; above the walls' top
             // the plate may stand in the air.
             let slack = DVec3::splat(0.5 * spacing + 1e-9);
@@ -230,7 +232,7 @@ pub fn paddle(
                     format!(
                         "the paddle leaves the tank: at its full {} of {:.4} {} a corner reaches {:?} (tank {:?} to {:?}); leave room behind and in front of the plate",
                         if paddle.hinge.is_some() { "angle" } else { "stroke" },
-                        sign * if paddle.hinge.is_some() { reach.to_degrees() } else { reach },
+                        if paddle.hinge.is_some() { extreme.to_degrees() } else { extreme },
                         if paddle.hinge.is_some() { "degrees" } else { "m" },
                         x.to_array(),
                         interior.min.to_array(),

@@ -110,6 +110,18 @@ impl Signal {
         }
     }
 
+    /// The least and greatest at(t) can be (bounds: the sum of a sum's amplitudes).
+    pub fn range(&self) -> (f64, f64) {
+        match self {
+            Signal::Sines(s) => (-s.bound(), s.bound()),
+            Signal::Solitary(s) => (0.0, s.full_stroke()),
+            Signal::Table { value, .. } => {
+                let v0 = self.raw(0.0);
+                value.iter().fold((0.0f64, 0.0f64), |(lo, hi), v| (lo.min(v - v0), hi.max(v - v0)))
+            }
+        }
+    }
+
     /// Whether the signal is an angle rather than a stroke.
     pub fn is_angle(&self) -> bool {
         matches!(self, Signal::Table { angle: true, .. })

@@ -16,6 +16,7 @@
 //! otherwise SSE2, four at a time. Both give the same neighbours in the same order and bitwise the
 //! same distance terms.
 
+#[cfg(target_arch = "x86_64")]
 use std::mem::MaybeUninit;
 
 use glam::DVec3;
@@ -78,7 +79,8 @@ pub struct PeriodicY {
 /// The neighbour search's candidate filter (instruction set of its compares).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Filter {
-    /// Four candidates per compare (x86_64 baseline; scalar elsewhere).
+    /// Four candidates per compare: the baseline, SSE2 on x86_64, NEON on aarch64 (scalar
+    /// elsewhere).
     #[default]
     Sse2,
     /// Eight per compare.
@@ -92,6 +94,8 @@ impl Filter {
 
     pub fn name(self) -> &'static str {
         match self {
+            Filter::Sse2 if cfg!(target_arch = "aarch64") => "NEON",
+            Filter::Sse2 if !cfg!(target_arch = "x86_64") => "scalar",
             Filter::Sse2 => "SSE2",
             Filter::Avx2 => "AVX2",
             Filter::Avx512 => "AVX-512",
@@ -666,6 +670,31 @@ impl CellGrid {
                         let dz = _mm_sub_ps(_mm_loadu_ps(zs.as_ptr().add(k)), vz);
                         let r2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
                         let mut mask = _mm_movemask_ps(_mm_cmplt_ps(r2, vl)) as u32;
+                        while mask != 0 {
+                            let t = mask.trailing_zeros() as usize;
+                            mask &= mask - 1;
+                            exact!(a + k + t);
+                        }
+                        k += 4;
+                    }
+                }
+            }
+            #[cfg(target_arch = "aarch64")]
+            {
+                // NEON is part of aarch64: four candidates per compare, the lanes' bits gathered
+                // by a weighted horizontal add (no movemask on NEON).
+                use std::arch::aarch64::*;
+                // SAFETY: NEON is always available on aarch64; loads stay within the slices
+                // (k + 4 <= n).
+                unsafe {
+                    let (vx, vy, vz, vl) = (vdupq_n_f32(px), vdupq_n_f32(py), vdupq_n_f32(pz), vdupq_n_f32(lim));
+                    let bit = vld1q_u32([1u32, 2, 4, 8].as_ptr());
+                    while k + 4 <= n {
+                        let dx = vsubq_f32(vld1q_f32(xs.as_ptr().add(k)), vx);
+                        let dy = vsubq_f32(vld1q_f32(ys.as_ptr().add(k)), vy);
+                        let dz = vsubq_f32(vld1q_f32(zs.as_ptr().add(k)), vz);
+                        let r2 = vaddq_f32(vaddq_f32(vmulq_f32(dx, dx), vmulq_f32(dy, dy)), vmulq_f32(dz, dz));
+                        let mut mask = vaddvq_u32(vandq_u32(vcltq_f32(r2, vl), bit));
                         while mask != 0 {
                             let t = mask.trailing_zeros() as usize;
                             mask &= mask - 1;
