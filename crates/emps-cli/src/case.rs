@@ -63,6 +63,8 @@ pub struct CaseFile {
     #[serde(default)]
     pub obstacle: Vec<ObstacleSection>,
     #[serde(default)]
+    pub slope: Vec<SlopeSection>,
+    #[serde(default)]
     pub body: Vec<BodySection>,
     #[serde(default)]
     pub gauge: Vec<GaugeSection>,
@@ -334,6 +336,24 @@ pub struct GateSection {
     pub start_time: f64,
     pub velocity: [f64; 3],
     pub travel: f64,
+}
+
+/// `[[slope]]`: a plane beach or breakwater slope of wall and dummy layers across the tank.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlopeSection {
+    /// Where the slope leaves the floor, along its direction (m).
+    pub toe: f64,
+    /// Rise over run (1:1.5 is 0.6667).
+    pub gradient: f64,
+    /// The way it rises: "+x" (default) or "-x".
+    pub direction: Option<String>,
+    /// Its crest: it rises no higher than this above the floor (m; default the tank's top).
+    pub crest: Option<f64>,
+    #[serde(default = "default_layers")]
+    pub wall_layers: usize,
+    #[serde(default = "default_layers")]
+    pub dummy_layers: usize,
 }
 
 #[derive(Debug, Deserialize)]
@@ -621,6 +641,44 @@ impl Case {
             }
             top = top.max(highest + 0.5 * l0);
             solids.push(SolidSpec { name: o.file.clone(), cells, wall_layers: o.wall_layers, dummy_layers: o.dummy_layers });
+        }
+
+        // Slopes: the lattice cells under a plane rising from the toe (after the obstacles, so
+        // loads count them as obstacles from parsed.obstacle.len() on).
+        for (i, sl) in parsed.slope.iter().enumerate() {
+            let serr = |key: &str, m: String| err(at("slope", i, key), &format!("slope[{i}].{key}"), m);
+            if !(sl.gradient.is_finite() && sl.gradient > 0.0) {
+                return Err(serr("gradient", format!("must be a positive rise over run, got {}", sl.gradient)));
+            }
+            let sign = match sl.direction.as_deref().unwrap_or("+x") {
+                "+x" => 1.0,
+                "-x" => -1.0,
+                other => return Err(serr("direction", format!("'{other}' is not \"+x\" or \"-x\""))),
+            };
+            if !(sl.toe.is_finite() && sl.toe >= tmin.x && sl.toe <= tmax.x) {
+                return Err(serr("toe", format!("{} m is not within the tank's length {} to {} m", sl.toe, tmin.x, tmax.x)));
+            }
+            let crest = sl.crest.unwrap_or(tmax.z - tmin.z);
+            if !(crest.is_finite() && crest > 0.0) {
+                return Err(serr("crest", format!("must be a positive height above the floor, got {crest}")));
+            }
+            let n = ((tmax - tmin) / l0).round().as_i64vec3();
+            let mut cells = Vec::new();
+            for k in 0..n.z {
+                for j in 0..n.y {
+                    for ii in 0..n.x {
+                        let p = tmin + l0 * (DVec3::new(ii as f64, j as f64, k as f64) + DVec3::splat(0.5));
+                        let height = ((p.x - sl.toe) * sign * sl.gradient).min(crest);
+                        if p.z - tmin.z < height {
+                            cells.push([ii, j, k]);
+                        }
+                    }
+                }
+            }
+            if cells.is_empty() {
+                return Err(serr("toe", "the slope holds no lattice cell in the tank".into()));
+            }
+            solids.push(SolidSpec { name: format!("slope {i}"), cells, wall_layers: sl.wall_layers, dummy_layers: sl.dummy_layers });
         }
 
         // Rigid bodies: voxelised on the scene lattice, mass from the CAD solid by default.

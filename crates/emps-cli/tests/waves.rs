@@ -279,3 +279,38 @@ fn a_periodic_tank_has_no_seam() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("tank.periodic") && err.contains("three search reaches"), "{err}");
 }
+
+#[test]
+fn a_slope_is_a_plane_of_wall_layers_under_the_water() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = periodic_tank(dir.path(), "beach.toml", (0.0, 0.08), "[[slope]]\ntoe = 0.1\ngradient = 0.5\ncrest = 0.08\n").to_path_buf();
+    let text = std::fs::read_to_string(&case).unwrap().replace("end_time = 0.4", "end_time = 0.01");
+    std::fs::write(&case, text).unwrap();
+    let out = dir.path().join("o");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    let plane = |x: f64| (0.5 * (x - 0.1)).clamp(0.0, 0.08);
+    // The water starts above the plane; the boundary holds wall particles just under it, along
+    // its whole length.
+    let water = emps_io::vtu_read::read_vtu(&out.join("snapshots/particles_00000.vtu")).unwrap();
+    let kind = water.array("kind").unwrap();
+    for (i, p) in water.points.iter().enumerate() {
+        if kind.values[i] == 0.0 {
+            assert!(p[2] > plane(p[0]), "fluid at {p:?} under the slope");
+        }
+    }
+    let walls = emps_io::vtu_read::read_vtu(&out.join("snapshots/boundary.vtu")).unwrap();
+    let kind = walls.array("kind").unwrap();
+    for col in 0..18 {
+        let x = 0.125 + 0.01 * col as f64;
+        let top = (0..walls.points.len())
+            .filter(|&i| kind.values[i] == 1.0 && (walls.points[i][0] - x).abs() < 0.004 && walls.points[i][1] > 0.0)
+            .map(|i| walls.points[i][2])
+            .fold(f64::NEG_INFINITY, f64::max);
+        assert!(top < plane(x) && top > plane(x) - 0.011, "column x = {x}: top wall at {top}, the plane at {}", plane(x));
+    }
+    // A bad gradient is refused with the field.
+    let bad = std::fs::read_to_string(&case).unwrap().replace("gradient = 0.5", "gradient = -1");
+    std::fs::write(&case, bad).unwrap();
+    let out = emps(&["check", s(&case)]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("slope[0].gradient"));
+}
