@@ -260,23 +260,35 @@ impl CellGrid {
     }
 
     /// The first cell of a row `row` cells (offset) and `dy` cells (in y) from cell `c` at padded
-    /// y index `y`, and the y shift to add to the scanning particle's position so that
-    /// `pos[j] - shifted` is the distance to j's nearest image (0 unless the row wraps).
+    /// y index `y`, and the y to scan it from for a particle at `py`: `py` itself, or `py`
+    /// shifted by a period where the row wraps, so that `pos[j] - (x, y, z)` is the distance to
+    /// j's nearest image (the unshifted y is `py`'s own bits).
     #[inline(always)]
-    fn row_start(&self, c: isize, row: isize, dy: isize, y: usize) -> (usize, f64) {
+    fn row_start(&self, c: isize, row: isize, dy: isize, y: usize, py: f64) -> (usize, f64) {
         if let Some(p) = self.periodic_y {
             let m = self.per_reach[1] as isize;
             let yy = y as isize + dy;
             let gx = self.dims[0] as isize;
             if yy < m {
                 // Below the first row: the last rows, whose particles lie one period up.
-                return ((c + row + p.cells as isize * gx) as usize, p.length);
+                return ((c + row + p.cells as isize * gx) as usize, py + p.length);
             }
             if yy >= m + p.cells as isize {
-                return ((c + row - p.cells as isize * gx) as usize, -p.length);
+                return ((c + row - p.cells as isize * gx) as usize, py - p.length);
             }
         }
-        ((c + row) as usize, 0.0)
+        ((c + row) as usize, py)
+    }
+
+    /// The single-precision y the filter scans a row from: the grid's own copy `py0` of the
+    /// particle's `py`, or the shifted `y` rounded where the row wraps.
+    #[inline(always)]
+    fn filter_y(&self, y: f64, py: f64, py0: f32) -> f32 {
+        if y.to_bits() == py.to_bits() {
+            py0
+        } else {
+            y as f32
+        }
     }
 
     /// Brings a position's y into the period `[min, min + length)` (unchanged without one).
@@ -606,9 +618,9 @@ impl CellGrid {
             unsafe {
                 let (vx, vz, vl) = (_mm256_set1_ps(px), _mm256_set1_ps(pz), _mm256_set1_ps(lim));
                 for (&row, &dy) in rows.iter().zip(dys) {
-                    let (first, shift) = self.row_start(c, row, dy, yc);
-                    pi = if shift == 0.0 { pi0 } else { DVec3::new(pi0.x, pi0.y + shift, pi0.z) };
-                    let vy = _mm256_set1_ps(if shift == 0.0 { py0 } else { pi.y as f32 });
+                    let (first, y) = self.row_start(c, row, dy, yc, pi0.y);
+                    pi = DVec3::new(pi0.x, y, pi0.z);
+                    let vy = _mm256_set1_ps(self.filter_y(y, pi0.y, py0));
                     let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
                     while a < b {
                         let mut mask = self.filter8(a, b, vx, vy, vz, vl);
@@ -631,9 +643,9 @@ impl CellGrid {
             unsafe {
                 let (vx, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
                 for (&row, &dy) in rows.iter().zip(dys) {
-                    let (first, shift) = self.row_start(c, row, dy, yc);
-                    pi = if shift == 0.0 { pi0 } else { DVec3::new(pi0.x, pi0.y + shift, pi0.z) };
-                    let vy = _mm512_set1_ps(if shift == 0.0 { py0 } else { pi.y as f32 });
+                    let (first, y) = self.row_start(c, row, dy, yc, pi0.y);
+                    pi = DVec3::new(pi0.x, y, pi0.z);
+                    let vy = _mm512_set1_ps(self.filter_y(y, pi0.y, py0));
                     let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
                     while a < b {
                         let mut mask = self.filter16(a, b, vx, vy, vz, vl) as u32;
@@ -649,9 +661,9 @@ impl CellGrid {
             return;
         }
         for (&row, &dy) in rows.iter().zip(dys) {
-            let (first, shift) = self.row_start(c, row, dy, yc);
-            pi = if shift == 0.0 { pi0 } else { DVec3::new(pi0.x, pi0.y + shift, pi0.z) };
-            let py = if shift == 0.0 { py0 } else { pi.y as f32 };
+            let (first, y) = self.row_start(c, row, dy, yc, pi0.y);
+            pi = DVec3::new(pi0.x, y, pi0.z);
+            let py = self.filter_y(y, pi0.y, py0);
             let (a, b) = (self.start[first] as usize, self.start[first + span] as usize);
             let (xs, ys, zs) = (&self.xs[a..b], &self.ys[a..b], &self.zs[a..b]);
             let n = b - a;
@@ -849,16 +861,15 @@ impl CellGrid {
         }
         let (vx, vz, vl) = (_mm256_set1_ps(px), _mm256_set1_ps(pz), _mm256_set1_ps(lim));
         let mut vy = _mm256_set1_ps(py0);
-        let mut shift_now = 0.0f64;
+        let mut y_now = pi0.y;
         for (&row, &dy) in self.rows.iter().zip(&self.row_dy) {
-            let (first, shift) = self.row_start(c, row, dy, yc);
-            if shift != shift_now {
+            let (first, y) = self.row_start(c, row, dy, yc, pi0.y);
+            if y.to_bits() != y_now.to_bits() {
                 flush!();
                 len = 0;
-                shift_now = shift;
-                let y = if shift == 0.0 { pi0.y } else { pi0.y + shift };
+                y_now = y;
                 qy = _mm256_set1_pd(y);
-                vy = _mm256_set1_ps(if shift == 0.0 { py0 } else { y as f32 });
+                vy = _mm256_set1_ps(self.filter_y(y, pi0.y, py0));
             }
             let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
             while a < b {
@@ -933,7 +944,7 @@ impl CellGrid {
         let (qx, qz, vr2) = (_mm512_set1_pd(pi0.x), _mm512_set1_pd(pi0.z), _mm512_set1_pd(r2max));
         // The y of the scanning position: shifted by a period for rows that wrap (the packed
         // candidates are flushed before it changes).
-        let mut shift_now = 0.0f64;
+        let mut y_now = pi0.y;
         let mut qy = _mm512_set1_pd(pi0.y);
         let (one, me, three_halves) = (_mm256_set1_epi32(1), _mm256_set1_epi32(i as i32), _mm512_set1_pd(1.5));
         // A macro, not a closure, so that it inlines into the AVX-512 caller. First every group
@@ -983,14 +994,13 @@ impl CellGrid {
         let mut vy = _mm512_set1_ps(py0);
         let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
         for (&row, &dy) in self.rows.iter().zip(&self.row_dy) {
-            let (first, shift) = self.row_start(c, row, dy, yc);
-            if shift != shift_now {
+            let (first, y) = self.row_start(c, row, dy, yc, pi0.y);
+            if y.to_bits() != y_now.to_bits() {
                 flush!();
                 len = 0;
-                shift_now = shift;
-                let y = if shift == 0.0 { pi0.y } else { pi0.y + shift };
+                y_now = y;
                 qy = _mm512_set1_pd(y);
-                vy = _mm512_set1_ps(if shift == 0.0 { py0 } else { y as f32 });
+                vy = _mm512_set1_ps(self.filter_y(y, pi0.y, py0));
             }
             let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
             while a < b {

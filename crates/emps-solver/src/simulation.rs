@@ -492,28 +492,34 @@ impl Simulation {
             self.sorts += 1;
         }
 
-        // Prescribed wall velocities: gates and paddles move, other walls rest.
-        for (g, motion) in self.moving.iter().enumerate() {
-            let group = (g + 1) as u16;
+        // Prescribed wall velocities: gates and paddles move, other walls rest. One pass over
+        // the particles for all of them (a gate's velocity is the same for its whole plate).
+        if !self.moving.is_empty() {
+            let t_end = (self.step + 1) as f64 * dt;
+            let gate_velocity: Vec<DVec3> = self
+                .moving
+                .iter()
+                .map(|m| match m {
+                    Motion::Gate(gate) => gate.velocity_at(t_start, dt),
+                    Motion::Paddle(_) => DVec3::ZERO,
+                })
+                .collect();
+            let moving = &self.moving;
             let p = &mut self.particles;
-            match motion {
-                Motion::Gate(gate) => {
-                    let v = gate.velocity_at(t_start, dt);
-                    for i in 0..p.len() {
-                        if p.group[i] == group && !p.kind[i].moves_freely() {
-                            p.vel[i] = v;
-                        }
+            let (pos, group, kind) = (&p.pos, &p.group, &p.kind);
+            p.vel.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+                for (k, v) in chunk.iter_mut().enumerate() {
+                    let i = c * CHUNK + k;
+                    let g = group[i] as usize;
+                    if g == 0 || kind[i].moves_freely() {
+                        continue;
                     }
+                    *v = match &moving[g - 1] {
+                        Motion::Gate(_) => gate_velocity[g - 1],
+                        Motion::Paddle(paddle) => (paddle.carry(pos[i], t_start, t_end) - pos[i]) / dt,
+                    };
                 }
-                Motion::Paddle(paddle) => {
-                    let t_end = (self.step + 1) as f64 * dt;
-                    for i in 0..p.len() {
-                        if p.group[i] == group && !p.kind[i].moves_freely() {
-                            p.vel[i] = (paddle.carry(p.pos[i], t_start, t_end) - p.pos[i]) / dt;
-                        }
-                    }
-                }
-            }
+            });
         }
 
         // Contact forces on rigid bodies at r^n.
