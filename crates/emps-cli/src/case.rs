@@ -251,6 +251,8 @@ pub struct SimulationSection {
     pub wall_pressure: WallPressure,
     #[serde(default = "default_initial_state")]
     pub initial_state: InitialState,
+    #[serde(default)]
+    pub wall_slip: emps_solver::WallSlip,
 }
 
 fn default_initial_state() -> InitialState {
@@ -779,6 +781,7 @@ impl Case {
         params.restitution = s.restitution;
         params.gradient = s.gradient;
         params.wall_pressure = s.wall_pressure;
+        params.wall_slip = s.wall_slip;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| err(at("simulation", 0, "spacing"), "simulation", e.to_string()))?;
         if periodic_y {

@@ -174,7 +174,8 @@ fn a_run_with_a_flap_resumes_bitwise() {
     let text = std::fs::read_to_string(&case)
         .unwrap()
         .replace("checkpoint_interval = 0", "checkpoint_interval = 0.3")
-        .replace("interval = 0.5", "interval = 0.1");
+        .replace("interval = 0.5", "interval = 0.1")
+        .replace("max_speed =", "wall_slip = \"free\"\nmax_speed =");
     std::fs::write(&case, text).unwrap();
     let (whole, part) = (dir.path().join("whole"), dir.path().join("part"));
     ok(emps(&["run", s(&case), "-o", s(&whole), "--quiet"]));

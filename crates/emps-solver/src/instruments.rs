@@ -28,7 +28,8 @@
 //!   F = sum_f sum_{j in set} l0^3 d / N_f (P_f + P_j) (r_j - r_f) / r^2 w_grad(r),    M = sum (r_j - a) x F_fj
 //!   ```
 //!
-//!   Loads on bodies are the fluid and contact forces the body integrates each step.
+//!   With free-slip walls each term keeps its part along the wall particle's normal, as in the
+//!   step ([`crate::slip`]). Loads on bodies are the fluid and contact forces the body integrates each step.
 
 use glam::DVec3;
 
@@ -208,6 +209,10 @@ pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) 
                     weight_sum += w;
                     if !p.kind[j].moves_freely() && member(j) {
                         let fj = (pf + p.pressure[j]) * w / r2 * d;
+                        let fj = match sim.slip() {
+                            Some(s) => s.project(p.id[j], fj),
+                            None => fj,
+                        };
                         sum += fj;
                         moment += (p.pos[j] - about).cross(fj);
                     }

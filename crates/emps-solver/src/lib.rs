@@ -6,7 +6,8 @@
 //! - [`neighbours`]: cell grid with particles sorted by cell;
 //! - [`viscosity`], [`collision`], [`number_density`], [`pressure_gradient`]: the operators of
 //!   the six-step order, one module each;
-//! - [`wall_pressure`]: wall, dummy and body pressures extrapolated from the fluid;
+//! - [`wall_pressure`]: wall, dummy and body pressures extrapolated from the fluid; [`slip`]:
+//!   free-slip walls (wall normals from the boundary lattice);
 //! - [`instruments`]: water level, pressure, velocity and loads read off the state;
 //! - [`gate`]: walls with prescribed motion (the gate, wave makers), [`waves`]: wave theory,
 //!   [`damping`]: absorbing zones; [`scene`]: building particles on the global lattice;
@@ -29,6 +30,7 @@ pub mod pressure_gradient;
 pub mod rigid_body;
 pub mod scene;
 pub mod simulation;
+pub mod slip;
 pub mod viscosity;
 pub mod wall_pressure;
 pub mod waves;
@@ -42,3 +44,4 @@ pub use particles::{Kind, Particles};
 pub use rigid_body::{ContactModel, RigidBody, TangentialSpring};
 pub use scene::{build_scene, BodySpec, Box3, GateSpec, SceneError, SceneReport, SceneSpec, SolidSpec, TankSpec};
 pub use simulation::{Diagnostics, GridState, SetupError, Simulation, StageTimers, StepError};
+pub use slip::WallSlip;

@@ -74,6 +74,11 @@ pub struct Parameters {
     /// (default false).
     #[serde(default)]
     pub periodic_y: bool,
+    /// Whether the wall lattice drags the fluid along a wall (the study's) or pushes only along
+    /// the wall's normal (a free-slip wall; see [`crate::slip`]). Checkpoints written before
+    /// this field existed read as the study's.
+    #[serde(default)]
+    pub wall_slip: crate::slip::WallSlip,
 }
 
 /// The study's Mach number for the sound speed.
@@ -107,6 +112,7 @@ impl Parameters {
             cells_per_reach: [3, 1, 1],
             blow_up_factor: 10.0,
             periodic_y: false,
+            wall_slip: crate::slip::WallSlip::Study,
         };
         p.dt = p.auto_dt();
         p

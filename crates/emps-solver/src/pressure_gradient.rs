@@ -7,6 +7,9 @@
 //! u_i = u*_i - <grad P>_i / rho_i dt,   r_i = r*_i - <grad P>_i / rho_i dt^2
 //! ```
 //!
+//! With free-slip walls ([`crate::slip`]) a wall or dummy particle's term in a fluid particle's
+//! sum keeps only its part along the wall's normal.
+//!
 //! Rigid particles under [`WallPressure::Extrapolated`] (the default) take instead the
 //! gradient with the corrective matrix (Khayyer and Gotoh 2011), over every neighbour that has a
 //! pressure, their own body's particles included (whose pressures [`crate::wall_pressure`]
@@ -44,6 +47,8 @@ neighbour_pass! {
         vel: &[DVec3],
         kind: &[Kind],
         group: &[u16],
+        id: &[u32],
+        slip: Option<&crate::slip::Slip>,
         pressure: &[f64],
         density: &(impl Fn(usize) -> f64 + Sync),
         re: f64,
@@ -78,7 +83,11 @@ neighbour_pass! {
                 grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
                     if r2 > 0.0 && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
                         let (_, w) = weights(r, inv_r, re, inv_re);
-                        sum += (pressure[j] + p_i) * (inv_r * inv_r * w) * d;
+                        let term = (pressure[j] + p_i) * (inv_r * inv_r * w) * d;
+                        sum += match slip {
+                            Some(s) if kind[i] == Kind::Fluid && matches!(kind[j], Kind::Wall | Kind::Dummy) => s.project(id[j], term),
+                            _ => term,
+                        };
                         weight_sum += w;
                     }
                 });

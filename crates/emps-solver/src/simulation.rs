@@ -152,6 +152,9 @@ pub struct Simulation {
     status: Vec<AtomicU8>,
     /// Boundary particles that needed an extrapolated pressure and got none at the last step.
     pub unreached: usize,
+    /// Wall normals for free-slip walls, made at the first step (fixed walls do not move, so a
+    /// resumed run makes the same).
+    slip: Option<crate::slip::Slip>,
 }
 
 impl Simulation {
@@ -254,6 +257,7 @@ impl Simulation {
             drift: f64::INFINITY,
             status: Vec::new(),
             unreached: 0,
+            slip: None,
         };
         match saved_grid {
             Some(g) if g.cells.len() == sim.particles.len() && g.drift.is_finite() && sim.grid.restore(&g.cells) => {
@@ -319,6 +323,11 @@ impl Simulation {
     }
 
     /// Bound on how far any particle has moved since the grid was last built (m).
+    /// The free-slip walls' normals, once the first step has made them.
+    pub fn slip(&self) -> Option<&crate::slip::Slip> {
+        self.slip.as_ref()
+    }
+
     pub fn drift(&self) -> f64 {
         self.drift
     }
@@ -522,6 +531,10 @@ impl Simulation {
             });
         }
 
+        if self.params.wall_slip == crate::slip::WallSlip::Free && self.slip.is_none() {
+            self.slip = Some(crate::slip::Slip::new(&self.particles, &self.params));
+        }
+
         // Contact forces on rigid bodies at r^n.
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
@@ -542,6 +555,8 @@ impl Simulation {
                 &p.vel,
                 &p.kind,
                 &p.group,
+                &p.id,
+                self.slip.as_ref(),
                 self.params.re(),
                 lambda_coeff,
                 self.params.viscosity,
@@ -611,6 +626,8 @@ impl Simulation {
                 &p.vel,
                 &p.kind,
                 &p.group,
+                &p.id,
+                self.slip.as_ref(),
                 &p.pressure,
                 &density,
                 self.params.re(),

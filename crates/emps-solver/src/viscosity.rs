@@ -4,6 +4,9 @@
 //! <lap u>_i = 2 d / (lambda0 n0) * sum_{j != i} (u_j - u_i) w(r_ij)      (fluid and wall j, not dummies)
 //! a_i = g + nu <lap u>_i,   u*_i = u_i + a_i dt
 //! ```
+//!
+//! With free-slip walls ([`crate::slip`]) a wall particle's term in a fluid particle's sum keeps
+//! only its part along the wall's normal.
 
 use glam::DVec3;
 use rayon::prelude::*;
@@ -24,6 +27,8 @@ neighbour_pass! {
         vel: &[DVec3],
         kind: &[Kind],
         group: &[u16],
+        id: &[u32],
+        slip: Option<&crate::slip::Slip>,
         re: f64,
         laplacian_coefficient: f64,
         viscosity: f64,
@@ -48,7 +53,11 @@ neighbour_pass! {
                 if viscosity > 0.0 {
                     grid.for_each_pair(i, pos, re2, |&Pair { j, r, inv_r, .. }| {
                         if kind[j] != Kind::Dummy && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
-                            lap += (vel[j] - ui) * weights(r, inv_r, re, inv_re).0;
+                            let term = (vel[j] - ui) * weights(r, inv_r, re, inv_re).0;
+                            lap += match slip {
+                                Some(s) if kind[i] == Kind::Fluid && kind[j] == Kind::Wall => s.project(id[j], term),
+                                _ => term,
+                            };
                         }
                     });
                 }

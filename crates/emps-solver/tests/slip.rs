@@ -1,0 +1,134 @@
+//! Free-slip walls (crate::slip): water sliding along a wall keeps its speed, still water keeps
+//! its hydrostatic pressure and its weight on the floor, and the results do not depend on the
+//! thread count.
+
+use emps_solver::*;
+use glam::DVec3;
+
+/// A layer of water 0.04 m deep in a tank 0.06 m long and periodic across its 0.08 m width,
+/// sliding across (along y, parallel to the floor and both end walls) at `speed`.
+fn sliding_layer(slip: WallSlip, speed: f64) -> Simulation {
+    let l0 = 0.01;
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.06, 0.08, 0.08) };
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: true }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.06, 0.08, 0.04) }],
+        gates: vec![],
+        solids: vec![],
+        bodies: vec![],
+    };
+    let (mut particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    for i in 0..particles.len() {
+        if particles.kind[i] == Kind::Fluid {
+            particles.vel[i] = DVec3::new(0.0, speed, 0.0);
+        }
+    }
+    let margin = DVec3::new(0.05, 0.0, 0.05);
+    let mut params = Parameters::new(l0, 1.0, interior.min - margin, interior.max + margin);
+    params.periodic_y = true;
+    params.wall_slip = slip;
+    Simulation::new(params, particles, gates, bodies).unwrap()
+}
+
+fn mean_fluid_velocity(sim: &Simulation) -> DVec3 {
+    let p = &sim.particles;
+    let (sum, n) = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).fold((DVec3::ZERO, 0), |(s, n), i| (s + p.vel[i], n + 1));
+    sum / n as f64
+}
+
+#[test]
+fn water_sliding_along_free_slip_walls_keeps_its_speed() {
+    let speed = 0.1;
+    let mut kept = Vec::new();
+    for slip in [WallSlip::Free, WallSlip::Study] {
+        let mut sim = sliding_layer(slip, speed);
+        while sim.time() < 0.5 {
+            sim.advance().unwrap();
+        }
+        kept.push(mean_fluid_velocity(&sim).y / speed);
+    }
+    eprintln!("speed kept after 0.5 s: free slip {:.4}, study's walls {:.4}", kept[0], kept[1]);
+    // Free slip: only the (tiny) viscosity and the particles' own disorder take momentum away.
+    assert!(kept[0] > 0.97, "free slip kept {:.3} of the speed", kept[0]);
+    // The study's walls drag the layer: what the free-slip walls mend.
+    assert!(kept[1] < kept[0] - 0.05, "study's walls kept {:.3}, free slip {:.3}", kept[1], kept[0]);
+}
+
+#[test]
+fn free_slip_still_water_holds_its_weight_and_pressure() {
+    let l0 = 0.01;
+    let (depth, width) = (0.1, 0.1);
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth + 0.05) };
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth) }],
+        gates: vec![],
+        solids: vec![],
+        bodies: vec![],
+    };
+    let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let margin = DVec3::splat(5.0 * l0);
+    let mut params =
+        Parameters::new(l0, (2.0 * 9.81 * depth).sqrt(), interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, depth));
+    params.wall_slip = WallSlip::Free;
+    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+    let weight = 1000.0 * 9.81 * depth * width * width;
+    let (mut floor, mut side, mut bottom, mut samples) = (0.0, DVec3::ZERO, 0.0, 0);
+    while sim.time() < 1.0 {
+        sim.advance().unwrap();
+        if sim.time() > 0.5 {
+            let below = DVec3::new(-0.1, -0.1, -0.1);
+            let load = instruments::wall_load(&sim, below, DVec3::new(0.2, 0.2, 0.0), |j| sim.particles.pos[j].z < 0.0, DVec3::ZERO);
+            floor -= load.force.z;
+            // The x_min wall above the floor.
+            let wall = instruments::wall_load(
+                &sim,
+                below,
+                DVec3::new(0.0, 0.2, 0.2),
+                |j| sim.particles.pos[j].x < 0.0 && sim.particles.pos[j].z > 0.0,
+                DVec3::ZERO,
+            );
+            side += wall.force;
+            let p = &sim.particles;
+            let low: Vec<usize> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid && p.pos[i].z < 0.03).collect();
+            bottom += low.iter().map(|&i| p.pressure[i] / (1000.0 * 9.81 * (depth - p.pos[i].z))).sum::<f64>() / low.len() as f64;
+            samples += 1;
+        }
+    }
+    let (floor, side, bottom) = (floor / samples as f64, side / samples as f64, bottom / samples as f64);
+    eprintln!("floor {floor:.3} N (weight {weight:.3}), x_min wall {side} N, bottom layers {bottom:.4} of rho0 g h");
+    // The floor carries the water's weight: the side walls take none of it, being free-slip, and
+    // are pushed by the hydrostatic force rho0 g h^2 / 2 per width.
+    assert!((floor / weight - 1.0).abs() < 0.02, "floor load {floor:.3} N against the weight {weight:.3} N");
+    assert!(side.z.abs() < 0.002 * weight && side.y.abs() < 0.002 * weight, "x_min wall: {side}");
+    let thrust = 1000.0 * 9.81 * depth * depth / 2.0 * width;
+    assert!((-side.x / thrust - 1.0).abs() < 0.06, "x_min wall pushed by {:.3} N against {thrust:.3} N", -side.x);
+    // The pressure near the floor is hydrostatic to a few per cent (METHOD.md 5a: the fluid's own
+    // pressure sits a few per cent below rho0 g h on the study's walls too).
+    assert!((0.9..1.05).contains(&bottom), "bottom layers read {bottom:.3} of rho0 g h");
+    // Nothing came out of the tank.
+    assert_eq!(sim.removed, [0; 4]);
+}
+
+#[test]
+fn free_slip_results_do_not_depend_on_the_thread_count() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let mut sim = sliding_layer(WallSlip::Free, 0.1);
+            for _ in 0..150 {
+                sim.advance().unwrap();
+            }
+            (sim.particles.pos.clone(), sim.particles.vel.clone(), sim.particles.pressure.clone())
+        })
+    };
+    let (a, b) = (run(1), run(2));
+    let bits = |v: &[DVec3]| v.iter().flat_map(|x| x.to_array().map(f64::to_bits)).collect::<Vec<_>>();
+    assert_eq!(bits(&a.0), bits(&b.0));
+    assert_eq!(bits(&a.1), bits(&b.1));
+    assert_eq!(a.2.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), b.2.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+}
