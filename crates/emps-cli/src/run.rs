@@ -442,6 +442,13 @@ pub fn check(a: CheckArgs) -> Result<()> {
         ),
         None => println!("  initial state: on the lattice at zero pressure"),
     }
+    println!(
+        "  walls: {}",
+        match p.wall_slip {
+            emps_solver::WallSlip::Study => "the study's (the wall lattice drags water sliding along it)",
+            emps_solver::WallSlip::Free => "free-slip (fixed walls push along their normals only; gates and paddles fully)",
+        }
+    );
     for (i, info) in case.paddle_info.iter().enumerate() {
         println!("  paddle {i}: {info}");
     }

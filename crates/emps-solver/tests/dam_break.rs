@@ -32,7 +32,14 @@ struct Fronts {
 /// Runs a column of width `a`, height 2a, `cells` particles across a, in a slab `thickness`
 /// particles thick (y), released at t = 0 from the lattice or its hydrostatic state; returns
 /// the fronts and the fluid counts.
-fn run_dam_break(a: f64, cells: usize, thickness: usize, t_end: f64, initial: initial::InitialState) -> (Fronts, usize, usize) {
+fn run_dam_break(
+    a: f64,
+    cells: usize,
+    thickness: usize,
+    t_end: f64,
+    initial: initial::InitialState,
+    slip: WallSlip,
+) -> (Fronts, usize, usize) {
     let l0 = a / cells as f64;
     let width = thickness as f64 * l0;
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(5.0 * a, width, (2.2 * a / l0).round() * l0) };
@@ -48,7 +55,8 @@ fn run_dam_break(a: f64, cells: usize, thickness: usize, t_end: f64, initial: in
     let (mut particles, gates, bodies, report) = build_scene(&spec).unwrap();
     let u_max = (2.0 * 9.81 * 2.0 * a).sqrt();
     let margin = DVec3::splat(6.0 * l0);
-    let params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 2.0 * a));
+    let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 2.0 * a));
+    params.wall_slip = slip;
     if initial == initial::InitialState::Hydrostatic {
         initial::hydrostatic(&mut particles, spec.origin, &params).unwrap();
     }
@@ -107,10 +115,12 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
         eprintln!("skipping: ../shared/validation is absent");
         return;
     };
-    // From the lattice at zero pressure (the study's) and from the hydrostatic state.
-    for initial in [initial::InitialState::Lattice, initial::InitialState::Hydrostatic] {
+    // From the lattice at zero pressure (the study's) and from the hydrostatic state, with the
+    // study's walls; and from the lattice with free-slip walls.
+    use initial::InitialState::{Hydrostatic, Lattice};
+    for (initial, slip) in [(Lattice, WallSlip::Study), (Hydrostatic, WallSlip::Study), (Lattice, WallSlip::Free)] {
         // Martin and Moyce's column: a = 2.25 in; l0 = a / 20; a slab four particles thick.
-        let (fronts, fluid0, fluid1) = run_dam_break(0.05715, 20, 4, 3.2, initial);
+        let (fronts, fluid0, fluid1) = run_dam_break(0.05715, 20, 4, 3.2, initial, slip);
         assert_eq!(fluid0, fluid1, "fluid particles were lost");
         // The gauge-based front probe follows the farthest particle while the surge is one body
         // (until the tip thins out into drops, late in the run).
@@ -132,7 +142,7 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
             };
             let (s_sim, s_exp) = (slope(front, 1.5, 3.0), slope(exp, 1.5, 3.0));
             eprintln!(
-                "{initial:?} start, {name}: mean |Z error| {:.1}% unshifted, {:.1}% with simulation time shifted by {shift:+.2} in T; late front speed dZ/dT {s_sim:.3} against {s_exp:.3}",
+                "{initial:?} start, {slip:?} walls, {name}: mean |Z error| {:.1}% unshifted, {:.1}% with simulation time shifted by {shift:+.2} in T; late front speed dZ/dT {s_sim:.3} against {s_exp:.3}",
                 100.0 * unshifted,
                 100.0 * err
             );
