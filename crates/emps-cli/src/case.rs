@@ -753,13 +753,6 @@ impl Case {
             if !parsed.body.is_empty() {
                 return Err(err(at("body", 0, "name"), "body[0]", "rigid bodies in a periodic tank are not supported yet".into()));
             }
-            if s.initial_state == InitialState::Hydrostatic {
-                return Err(err(
-                    at("simulation", 0, "initial_state"),
-                    "simulation.initial_state",
-                    "\"hydrostatic\" is not supported in a periodic tank yet; use \"lattice\"".into(),
-                ));
-            }
             for (i, p) in parsed.paddle.iter().enumerate() {
                 if matches!(p.direction.as_deref(), Some("+y" | "-y")) {
                     return Err(err(

@@ -145,6 +145,15 @@ fn squeeze(
     }
     cells.sort_unstable();
 
+    // A periodic y axis: lattice rows past one side continue at the other.
+    let wrap_y: Box<dyn Fn(i64) -> i64> = if params.periodic_y {
+        let first = ((params.domain_min.y - origin.y) / l0).round() as i64;
+        let period = ((params.domain_max.y - params.domain_min.y) / l0).round() as i64;
+        Box::new(move |j: i64| first + (j - first).rem_euclid(period))
+    } else {
+        Box::new(|j: i64| j)
+    };
+
     // Connected bodies of water and their levels (the top of the highest cell).
     let mut component: HashMap<[i64; 3], usize> = HashMap::with_capacity(cells.len());
     let mut levels: Vec<i64> = Vec::new();
@@ -159,7 +168,7 @@ fn squeeze(
         while let Some(c) = stack.pop() {
             top = top.max(c[2]);
             for d in [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]] {
-                let n = [c[0] + d[0], c[1] + d[1], c[2] + d[2]];
+                let n = [c[0] + d[0], wrap_y(c[1] + d[1]), c[2] + d[2]];
                 if cell_of.contains_key(&n) && !component.contains_key(&n) {
                     component.insert(n, id);
                     stack.push(n);
@@ -215,8 +224,9 @@ fn squeeze(
     let deep = (params.effective_radius).ceil() as i64;
     let re = params.re();
     let ids: Vec<usize> = cells.iter().map(|c| cell_of[c]).collect();
+    let period = params.periodic_y.then(|| (params.domain_min.y, params.domain_max.y - params.domain_min.y));
     for _ in 0..iterations {
-        let n = number_densities(particles, &ids, re);
+        let n = number_densities(particles, &ids, re, period);
         for k in 0..cells.len() {
             if depth[k] < deep {
                 continue;
@@ -255,16 +265,30 @@ fn place(particles: &mut Particles, cells: &[[i64; 3]], cell_of: &HashMap<[i64; 
 }
 
 /// Number density (METHOD.md section 4, all kinds) of the particles `ids`, by a cell list of
-/// edge re; each sum runs over the cells and their particles in a fixed order.
-fn number_densities(particles: &Particles, ids: &[usize], re: f64) -> Vec<f64> {
+/// edge re; each sum runs over the cells and their particles in a fixed order. With a periodic
+/// y axis (`period`: its lower end and length) the particles within re of either side are also
+/// listed at their image one period across.
+fn number_densities(particles: &Particles, ids: &[usize], re: f64, period: Option<(f64, f64)>) -> Vec<f64> {
     use rayon::prelude::*;
     let key = |x: DVec3| {
         let c = (x / re).floor();
         [c.x as i64, c.y as i64, c.z as i64]
     };
+    // Every particle, then the images (index into `points`, particle it is an image of).
+    let mut points: Vec<(DVec3, usize)> = particles.pos.iter().enumerate().map(|(j, x)| (*x, j)).collect();
+    if let Some((low, length)) = period {
+        for (j, x) in particles.pos.iter().enumerate() {
+            if x.y < low + re {
+                points.push((*x + DVec3::new(0.0, length, 0.0), j));
+            }
+            if x.y >= low + length - re {
+                points.push((*x - DVec3::new(0.0, length, 0.0), j));
+            }
+        }
+    }
     let mut grid: HashMap<[i64; 3], Vec<usize>> = HashMap::new();
-    for (j, x) in particles.pos.iter().enumerate() {
-        grid.entry(key(*x)).or_default().push(j);
+    for (k, (x, _)) in points.iter().enumerate() {
+        grid.entry(key(*x)).or_default().push(k);
     }
     ids.par_iter()
         .map(|&i| {
@@ -275,9 +299,10 @@ fn number_densities(particles: &Particles, ids: &[usize], re: f64) -> Vec<f64> {
                 for dy in -1..=1 {
                     for dx in -1..=1 {
                         if let Some(list) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
-                            for &j in list {
+                            for &k in list {
+                                let (y, j) = points[k];
                                 if j != i {
-                                    n += weight((particles.pos[j] - x).length(), re);
+                                    n += weight((y - x).length(), re);
                                 }
                             }
                         }
@@ -367,5 +392,46 @@ mod tests {
         let mut off = before.clone();
         off.pos[0].x += 0.3 * l0;
         assert_eq!(hydrostatic(&mut off, DVec3::ZERO, &params), Err(InitialStateError::OffLattice(0)));
+    }
+
+    #[test]
+    fn a_periodic_tank_squeezes_the_same_on_the_seam() {
+        // Still water 0.08 m deep in a tank periodic across its 0.08 m width: every column at
+        // the same x is squeezed the same, those on the seam too (their neighbours across it are
+        // counted); without the period the columns beside the missing side walls squeeze less.
+        use crate::scene::{build_scene, Box3, SceneSpec, TankSpec};
+        let l0 = 0.01;
+        let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.1, 0.08, 0.12) };
+        let spec = SceneSpec {
+            spacing: l0,
+            origin: DVec3::ZERO,
+            tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: true }),
+            fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.1, 0.08, 0.08) }],
+            gates: vec![],
+            solids: vec![],
+            bodies: vec![],
+        };
+        let (before, _, _, _) = build_scene(&spec).unwrap();
+        let mut params = Parameters::new(l0, 1.25, DVec3::new(-0.05, 0.0, -0.05), DVec3::new(0.15, 0.08, 0.2));
+        let spread = |params: &Parameters| {
+            let mut p = before.clone();
+            let r = hydrostatic(&mut p, DVec3::ZERO, params).unwrap();
+            assert_eq!(r.water_bodies, 1);
+            // Largest difference in z between particles of the same lattice x and z.
+            let mut by: HashMap<[i64; 2], (f64, f64)> = HashMap::new();
+            for i in 0..p.len() {
+                if p.kind[i] == Kind::Fluid {
+                    let k = [(before.pos[i].x / l0) as i64, (before.pos[i].z / l0) as i64];
+                    let e = by.entry(k).or_insert((f64::MAX, f64::MIN));
+                    *e = (e.0.min(p.pos[i].z), e.1.max(p.pos[i].z));
+                }
+            }
+            by.values().map(|(lo, hi)| hi - lo).fold(0.0, f64::max)
+        };
+        let open = spread(&params);
+        params.periodic_y = true;
+        let periodic = spread(&params);
+        assert!(periodic < 1e-9 * l0, "periodic: columns differ by {periodic} m");
+        assert!(open > 1e-5 * l0, "without the period the seam columns should differ ({open} m)");
     }
 }
