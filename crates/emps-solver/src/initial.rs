@@ -224,7 +224,7 @@ fn squeeze(
     let deep = (params.effective_radius).ceil() as i64;
     let re = params.re();
     let ids: Vec<usize> = cells.iter().map(|c| cell_of[c]).collect();
-    let period = params.periodic_y.then(|| (params.domain_min.y, params.domain_max.y - params.domain_min.y));
+    let period = params.periodic_y.then_some((params.domain_min.y, params.domain_max.y - params.domain_min.y));
     for _ in 0..iterations {
         let n = number_densities(particles, &ids, re, period);
         for k in 0..cells.len() {

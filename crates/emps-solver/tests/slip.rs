@@ -5,21 +5,27 @@
 use emps_solver::*;
 use glam::DVec3;
 
+/// A tank with 2 wall and 2 dummy layers holding water from its lower corner to `water`.
+fn water_in_tank(l0: f64, interior: Box3, water: DVec3, periodic_y: bool) -> (Particles, Vec<Motion>, Vec<RigidBody>) {
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: water }],
+        gates: vec![],
+        solids: vec![],
+        bodies: vec![],
+    };
+    let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    (particles, gates, bodies)
+}
+
 /// A layer of water 0.04 m deep in a tank 0.06 m long and periodic across its 0.08 m width,
 /// sliding across (along y, parallel to the floor and both end walls) at `speed`.
 fn sliding_layer(slip: WallSlip, speed: f64) -> Simulation {
     let l0 = 0.01;
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.06, 0.08, 0.08) };
-    let spec = SceneSpec {
-        spacing: l0,
-        origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: true }),
-        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.06, 0.08, 0.04) }],
-        gates: vec![],
-        solids: vec![],
-        bodies: vec![],
-    };
-    let (mut particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let (mut particles, gates, bodies) = water_in_tank(l0, interior, DVec3::new(0.06, 0.08, 0.04), true);
     for i in 0..particles.len() {
         if particles.kind[i] == Kind::Fluid {
             particles.vel[i] = DVec3::new(0.0, speed, 0.0);
@@ -61,16 +67,7 @@ fn free_slip_still_water_holds_its_weight_and_pressure() {
     let l0 = 0.01;
     let (depth, width) = (0.1, 0.1);
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth + 0.05) };
-    let spec = SceneSpec {
-        spacing: l0,
-        origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
-        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(width, width, depth) }],
-        gates: vec![],
-        solids: vec![],
-        bodies: vec![],
-    };
-    let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let (particles, gates, bodies) = water_in_tank(l0, interior, DVec3::new(width, width, depth), false);
     let margin = DVec3::splat(5.0 * l0);
     let mut params =
         Parameters::new(l0, (2.0 * 9.81 * depth).sqrt(), interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, depth));
