@@ -152,8 +152,8 @@ pub struct Simulation {
     status: Vec<AtomicU8>,
     /// Boundary particles that needed an extrapolated pressure and got none at the last step.
     pub unreached: usize,
-    /// Wall normals for free-slip walls, made at the first step (fixed walls do not move, so a
-    /// resumed run makes the same).
+    /// Wall normals for free-slip walls (fixed walls do not move, so a resumed run makes the
+    /// same ones).
     slip: Option<crate::slip::Slip>,
 }
 
@@ -259,6 +259,9 @@ impl Simulation {
             unreached: 0,
             slip: None,
         };
+        if sim.params.wall_slip == crate::slip::WallSlip::Free {
+            sim.slip = Some(crate::slip::Slip::new(&sim.particles, &sim.params));
+        }
         match saved_grid {
             Some(g) if g.cells.len() == sim.particles.len() && g.drift.is_finite() && sim.grid.restore(&g.cells) => {
                 let kind = &sim.particles.kind;
@@ -322,12 +325,12 @@ impl Simulation {
         &self.grid
     }
 
-    /// Bound on how far any particle has moved since the grid was last built (m).
-    /// The free-slip walls' normals, once the first step has made them.
+    /// The free-slip walls' normals (with `wall_slip = Free`).
     pub fn slip(&self) -> Option<&crate::slip::Slip> {
         self.slip.as_ref()
     }
 
+    /// Bound on how far any particle has moved since the grid was last built (m).
     pub fn drift(&self) -> f64 {
         self.drift
     }
@@ -529,10 +532,6 @@ impl Simulation {
                     };
                 }
             });
-        }
-
-        if self.params.wall_slip == crate::slip::WallSlip::Free && self.slip.is_none() {
-            self.slip = Some(crate::slip::Slip::new(&self.particles, &self.params));
         }
 
         // Contact forces on rigid bodies at r^n.
