@@ -146,13 +146,9 @@ fn squeeze(
     cells.sort_unstable();
 
     // A periodic y axis: lattice rows past one side continue at the other.
-    let wrap_y: Box<dyn Fn(i64) -> i64> = if params.periodic_y {
-        let first = ((params.domain_min.y - origin.y) / l0).round() as i64;
-        let period = ((params.domain_max.y - params.domain_min.y) / l0).round() as i64;
-        Box::new(move |j: i64| first + (j - first).rem_euclid(period))
-    } else {
-        Box::new(|j: i64| j)
-    };
+    let first = ((params.domain_min.y - origin.y) / l0).round() as i64;
+    let period = params.period_cells();
+    let wrap_y = |j: i64| period.map_or(j, |n| first + (j - first).rem_euclid(n));
 
     // Connected bodies of water and their levels (the top of the highest cell).
     let mut component: HashMap<[i64; 3], usize> = HashMap::with_capacity(cells.len());

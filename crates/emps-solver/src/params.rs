@@ -118,6 +118,11 @@ impl Parameters {
         p
     }
 
+    /// The periodic y axis's length in spacings (None when y is not periodic).
+    pub fn period_cells(&self) -> Option<i64> {
+        self.periodic_y.then(|| ((self.domain_max.y - self.domain_min.y) / self.spacing).round() as i64)
+    }
+
     /// re (m).
     pub fn re(&self) -> f64 {
         self.effective_radius * self.spacing

@@ -78,6 +78,8 @@ neighbour_pass! {
                 }
                 // A rigid particle feels what is outside its body; forces inside a body cancel.
                 let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
+                // Free-slip walls act on fluid particles.
+                let slip = slip.filter(|_| kind[i] == Kind::Fluid);
                 let mut sum = DVec3::ZERO;
                 let mut weight_sum = 0.0;
                 grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
@@ -85,7 +87,7 @@ neighbour_pass! {
                         let (_, w) = weights(r, inv_r, re, inv_re);
                         let term = (pressure[j] + p_i) * (inv_r * inv_r * w) * d;
                         sum += match slip {
-                            Some(s) if kind[i] == Kind::Fluid && matches!(kind[j], Kind::Wall | Kind::Dummy) => s.project(id[j], term),
+                            Some(s) if matches!(kind[j], Kind::Wall | Kind::Dummy) => s.project(id[j], term),
                             _ => term,
                         };
                         weight_sum += w;

@@ -74,10 +74,10 @@ impl Slip {
             return Slip { normals };
         }
         list.sort_by_key(|e| e.0);
-        let period = if params.periodic_y { ((params.domain_max.y - params.domain_min.y) / l0).round() as i64 } else { 0 };
+        let period = params.period_cells();
         let wrap = |mut c: [i64; 3]| {
-            if period > 0 {
-                c[1] = c[1].rem_euclid(period);
+            if let Some(n) = period {
+                c[1] = c[1].rem_euclid(n);
             }
             c
         };
@@ -105,43 +105,31 @@ impl Slip {
             }
         }
         offsets.sort();
+        let open = |c: &[i64; 3], e: &[i64; 3]| !occupied.contains(&wrap([c[0] + e[0], c[1] + e[1], c[2] + e[2]]));
         for ((id, _), c) in list.iter().zip(&cells) {
-            let (mut m, mut shell, mut found) = ([0i64; 3], 0, false);
-            let mut second = [[0i64; 3]; 3];
-            for (e2, e) in &offsets {
-                if *e2 != shell {
-                    if m != [0; 3] {
-                        found = true;
-                        break;
-                    }
-                    shell = *e2;
+            let mut m = [0i64; 3];
+            for shell in offsets.chunk_by(|a, b| a.0 == b.0) {
+                for (_, e) in shell.iter().filter(|(_, e)| open(c, e)) {
+                    (0..3).for_each(|a| m[a] += e[a]);
                 }
-                if occupied.contains(&wrap([c[0] + e[0], c[1] + e[1], c[2] + e[2]])) {
+                if m != [0; 3] {
+                    break;
+                }
+            }
+            normals[*id as usize] = if m != [0; 3] {
+                DVec3::new(m[0] as f64, m[1] as f64, m[2] as f64).normalize()
+            } else {
+                // No shell has an open side: the thin axis of the occupied sites.
+                let mut second = [[0i64; 3]; 3];
+                for (_, e) in offsets.iter().filter(|(_, e)| !open(c, e)) {
                     for a in 0..3 {
                         for b in 0..3 {
                             second[a][b] += e[a] * e[b];
                         }
                     }
-                } else {
-                    for a in 0..3 {
-                        m[a] += e[a];
-                    }
                 }
-            }
-            if !found && m == [0; 3] {
-                // No open site off-centre in any shell: the thin axis of the occupied ones.
-                second = [[0; 3]; 3];
-                for (_, e) in &offsets {
-                    if occupied.contains(&wrap([c[0] + e[0], c[1] + e[1], c[2] + e[2]])) {
-                        for a in 0..3 {
-                            for b in 0..3 {
-                                second[a][b] += e[a] * e[b];
-                            }
-                        }
-                    }
-                }
-            }
-            normals[*id as usize] = axis(m, second);
+                thin_axis(second)
+            };
         }
         Slip { normals }
     }
@@ -163,19 +151,13 @@ impl Slip {
     }
 }
 
-/// The normal axis from the first moment of the open sites, or else the thin axis of the
-/// occupied ones (see the module docs).
-fn axis(m: [i64; 3], second: [[i64; 3]; 3]) -> DVec3 {
-    if m != [0; 3] {
-        return DVec3::new(m[0] as f64, m[1] as f64, m[2] as f64).normalize();
-    }
+/// The coordinate axis along which sites with these second moments are least spread, when the
+/// moments are diagonal with one smallest entry; zero otherwise (see the module docs).
+fn thin_axis(second: [[i64; 3]; 3]) -> DVec3 {
     let diagonal = (0..3).all(|a| (0..3).all(|b| a == b || second[a][b] == 0));
-    if !diagonal {
-        return DVec3::ZERO;
-    }
     let d = [second[0][0], second[1][1], second[2][2]];
     let least = (0..3).min_by_key(|&a| d[a]).unwrap_or(0);
-    if (0..3).any(|a| a != least && d[a] == d[least]) {
+    if !diagonal || (0..3).any(|a| a != least && d[a] == d[least]) {
         return DVec3::ZERO;
     }
     DVec3::AXES[least]

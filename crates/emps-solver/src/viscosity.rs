@@ -50,12 +50,14 @@ neighbour_pass! {
                 let mut lap = DVec3::ZERO;
                 // A rigid body has no internal viscous stress: its own particles are left out.
                 let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
+                // Free-slip walls act on fluid particles.
+                let slip = slip.filter(|_| kind[i] == Kind::Fluid);
                 if viscosity > 0.0 {
                     grid.for_each_pair(i, pos, re2, |&Pair { j, r, inv_r, .. }| {
                         if kind[j] != Kind::Dummy && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
                             let term = (vel[j] - ui) * weights(r, inv_r, re, inv_re).0;
                             lap += match slip {
-                                Some(s) if kind[i] == Kind::Fluid && kind[j] == Kind::Wall => s.project(id[j], term),
+                                Some(s) if kind[j] == Kind::Wall => s.project(id[j], term),
                                 _ => term,
                             };
                         }
