@@ -11,13 +11,15 @@
 //! - [`instruments`]: water level, pressure, velocity and loads read off the state;
 //! - [`gate`]: walls with prescribed motion (the gate, wave makers), [`waves`]: wave theory,
 //!   [`damping`]: absorbing zones; [`scene`]: building particles on the global lattice;
-//! - [`simulation`]: the state and [`Simulation::advance`], one time step.
+//! - [`simulation`]: the state and [`Simulation::advance`], one time step; [`domain`]: one case
+//!   split over ranks (slabs, halos, the [`Comm`] seam that MPI plugs into).
 //!
 //! Results are bitwise independent of the number of threads: every per-particle sum runs over its
 //! neighbours in a fixed order, and reductions use fixed chunks.
 
 pub mod collision;
 pub mod damping;
+pub mod domain;
 pub mod gate;
 pub mod initial;
 pub mod instruments;
@@ -36,6 +38,7 @@ pub mod wall_pressure;
 pub mod waves;
 
 pub use damping::Damping;
+pub use domain::{Comm, LocalComm};
 pub use gate::{Gate, Motion, Paddle, Signal};
 pub use kernel::ReferenceValues;
 pub use neighbours::Filter;
@@ -43,5 +46,5 @@ pub use params::{GradientForm, ParameterError, Parameters, WallPressure};
 pub use particles::{Kind, Particles};
 pub use rigid_body::{ContactModel, RigidBody, TangentialSpring};
 pub use scene::{build_scene, BodySpec, Box3, GateSpec, SceneError, SceneReport, SceneSpec, SolidSpec, TankSpec};
-pub use simulation::{Diagnostics, GridState, SetupError, Simulation, StageTimers, StepError};
+pub use simulation::{CommStats, Diagnostics, GridState, SetupError, Simulation, StageTimers, StepError};
 pub use slip::WallSlip;

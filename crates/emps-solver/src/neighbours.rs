@@ -368,10 +368,12 @@ impl CellGrid {
         ((z * self.dims[1] + y) * self.dims[0] + x) as u32
     }
 
-    /// Stable counting sort by cell. Returns the permutation (new index -> old index) of the
-    /// particles kept and fills `start` and `cell`. `cells[i]` is the cell of old particle i
-    /// (OUTSIDE for those to drop).
-    pub fn sort(&mut self, cells: &[u32], permutation: &mut Vec<u32>) {
+    /// Counting sort by cell, then by `ids` within each cell: the order is a function of the
+    /// cells and ids alone, not of the order before (so a run split over processes, each
+    /// holding some of the particles, sorts them as one process would). Returns the permutation
+    /// (new index -> old index) of the particles kept and fills `start` and `cell`. `cells[i]`
+    /// is the cell of old particle i (OUTSIDE for those to drop).
+    pub fn sort(&mut self, cells: &[u32], ids: &[u32], permutation: &mut Vec<u32>) {
         let nc = self.cell_count();
         self.start.clear();
         self.start.resize(nc + 1, 0);
@@ -398,6 +400,27 @@ impl CellGrid {
                 self.cell[slot] = c;
             }
         }
+        // Within a cell by id: insertion sort, as the previous order was mostly by id already.
+        for c in 0..nc {
+            let s = &mut permutation[self.start[c] as usize..self.start[c + 1] as usize];
+            for k in 1..s.len() {
+                let mut m = k;
+                while m > 0 && ids[s[m - 1] as usize] > ids[s[m] as usize] {
+                    s.swap(m - 1, m);
+                    m -= 1;
+                }
+            }
+        }
+    }
+
+    /// Whether the particles of each cell are in increasing id order (as [`sort`](Self::sort)
+    /// leaves them).
+    pub fn ids_ordered(&self, ids: &[u32]) -> bool {
+        let nc = self.cell_count();
+        (0..nc).all(|c| {
+            let (a, b) = (self.start[c] as usize, self.start[c + 1] as usize);
+            (a + 1..b).all(|k| ids[k - 1] < ids[k])
+        })
     }
 
     /// Rebuilds `start` from the cells of particles already in cell order (a grid saved with
@@ -485,6 +508,16 @@ impl CellGrid {
         let (c, gx, gy) = (c as u32, self.dims[0] as u32, self.dims[1] as u32);
         let row = c / gx;
         [(c - row * gx) as usize, (row % gy) as usize, (row / gy) as usize]
+    }
+
+    /// Which blocks hold a freely moving particle (as last marked).
+    pub fn block_flags(&self) -> &[bool] {
+        &self.block_busy
+    }
+
+    /// Sets the block marks (those of all ranks' particles, on a split simulation).
+    pub fn set_block_flags(&mut self, flags: &[bool]) {
+        self.block_busy.copy_from_slice(flags);
     }
 
     /// Records which blocks hold a particle for which `busy(i)` is true (call after `sort`).
@@ -1046,8 +1079,12 @@ mod tests {
         for per_reach in [[1, 1, 1], [2, 2, 2], [3, 3, 3], [2, 1, 1], [3, 1, 2]] {
             let mut grid = CellGrid::new(DVec3::ZERO, DVec3::new(0.2, 0.1, 0.15), re + 2.0 * skin, skin, per_reach);
             let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
+            // Ids against the input order, so the sort within cells has work to do.
+            let ids: Vec<u32> = (0..pts.len() as u32).rev().collect();
             let mut perm = Vec::new();
-            grid.sort(&cells, &mut perm);
+            grid.sort(&cells, &ids, &mut perm);
+            let sorted_ids: Vec<u32> = perm.iter().map(|&o| ids[o as usize]).collect();
+            assert!(grid.ids_ordered(&sorted_ids));
             assert_eq!(perm.len(), pts.len());
             // Move every particle by up to `skin` after binning.
             let moved: Vec<DVec3> =
@@ -1128,8 +1165,12 @@ mod tests {
                 continue;
             };
             let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
+            // Ids against the input order, so the sort within cells has work to do.
+            let ids: Vec<u32> = (0..pts.len() as u32).rev().collect();
             let mut perm = Vec::new();
-            grid.sort(&cells, &mut perm);
+            grid.sort(&cells, &ids, &mut perm);
+            let sorted_ids: Vec<u32> = perm.iter().map(|&o| ids[o as usize]).collect();
+            assert!(grid.ids_ordered(&sorted_ids));
             assert_eq!(perm.len(), pts.len());
             // Moved by up to the skin, some across the period's ends (not wrapped until the next sort).
             let moved: Vec<DVec3> =
@@ -1183,14 +1224,19 @@ mod tests {
     }
 
     #[test]
-    fn particles_outside_are_dropped_and_sort_is_stable() {
+    fn particles_outside_are_dropped_and_cells_are_sorted_by_id() {
         let mut grid = CellGrid::new(DVec3::ZERO, DVec3::ONE, 0.5, 0.0, [1, 1, 1]);
-        let pts = [DVec3::splat(0.1), DVec3::splat(2.0), DVec3::splat(0.2), DVec3::splat(-0.1), DVec3::splat(0.9)];
+        let pts = [DVec3::splat(0.1), DVec3::splat(2.0), DVec3::splat(0.2), DVec3::splat(-0.1), DVec3::splat(0.9), DVec3::splat(0.15)];
         let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
         assert_eq!(cells[1], OUTSIDE);
         assert_eq!(cells[3], OUTSIDE);
         let mut perm = Vec::new();
-        grid.sort(&cells, &mut perm);
-        assert_eq!(perm, vec![0, 2, 4]);
+        grid.sort(&cells, &[0, 1, 2, 3, 4, 5], &mut perm);
+        assert_eq!(perm, vec![0, 2, 5, 4]);
+        // The same cells with other ids: within the first cell by id, whatever the input order.
+        grid.sort(&cells, &[7, 1, 3, 0, 2, 5], &mut perm);
+        assert_eq!(perm, vec![2, 5, 0, 4]);
+        assert!(grid.ids_ordered(&[3, 5, 7, 2]));
+        assert!(!grid.ids_ordered(&[7, 3, 5, 2]));
     }
 }

@@ -17,7 +17,11 @@ use crate::particles::{Kind, Particles};
 use crate::pressure_gradient::correct_velocity;
 use crate::rigid_body::{contact_force, spring_dashpot, ContactModel, RigidBody, TangentialSpring, PLANE};
 use crate::viscosity::{predict_velocity, CHUNK};
-use crate::wall_pressure::{extrapolate, NOT_NEEDED};
+use crate::wall_pressure::{extrapolate, OneRank, NOT_NEEDED};
+
+mod distributed;
+pub use distributed::CommStats;
+use distributed::{DENSITY, POS, PRESSURE, STATUS, VEL};
 
 /// Wall-clock time spent in each stage since the simulation was made.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
@@ -78,6 +82,8 @@ pub enum SetupError {
     PeriodicTooNarrow { width: f64, need: f64 },
     #[error("rigid bodies are not supported with a periodic axis yet")]
     PeriodicBodies,
+    #[error("{ranks} ranks for a tank {columns} neighbour cells long in x: every rank needs a slab of at least one cell; run on at most {columns} ranks")]
+    TooManyRanks { ranks: usize, columns: usize },
 }
 
 /// Diagnostics of the current state.
@@ -155,6 +161,8 @@ pub struct Simulation {
     /// Wall normals for free-slip walls (fixed walls do not move, so a resumed run makes the
     /// same ones).
     slip: Option<crate::slip::Slip>,
+    /// This rank's part of a split simulation (None on one process).
+    dist: Option<distributed::Dist>,
 }
 
 impl Simulation {
@@ -163,7 +171,8 @@ impl Simulation {
     }
 
     /// Like [`new`](Self::new), continuing with a saved grid (from [`grid_state`](Self::grid_state)
-    /// of the run that saved `particles`); a grid that does not fit the particles is rebuilt.
+    /// of the run that saved `particles`); a grid that does not fit the particles, or whose cells do not
+    /// hold their particles in id order (checkpoints of versions that sorted otherwise), is rebuilt.
     pub fn resume(
         params: Parameters,
         particles: Particles,
@@ -258,12 +267,18 @@ impl Simulation {
             status: Vec::new(),
             unreached: 0,
             slip: None,
+            dist: None,
         };
         if sim.params.wall_slip == crate::slip::WallSlip::Free {
             sim.slip = Some(crate::slip::Slip::new(&sim.particles, &sim.params));
         }
         match saved_grid {
-            Some(g) if g.cells.len() == sim.particles.len() && g.drift.is_finite() && sim.grid.restore(&g.cells) => {
+            Some(g)
+                if g.cells.len() == sim.particles.len()
+                    && g.drift.is_finite()
+                    && sim.grid.restore(&g.cells)
+                    && sim.grid.ids_ordered(&sim.particles.id) =>
+            {
                 let kind = &sim.particles.kind;
                 sim.grid.mark_blocks(|i| kind[i].moves_freely());
                 sim.next_vel.resize(sim.particles.len(), DVec3::ZERO);
@@ -370,6 +385,10 @@ impl Simulation {
 
     /// Sorts the particles by cell (dropping those outside the domain) and rebuilds the grid.
     fn sort(&mut self) {
+        if self.dist.is_some() {
+            self.sort_distributed();
+            return;
+        }
         let n = self.particles.len();
         if self.grid.periodic_y().is_some() {
             let grid = &self.grid;
@@ -393,7 +412,7 @@ impl Simulation {
                 self.removed[self.particles.kind[i] as usize] += 1;
             }
         }
-        self.grid.sort(&self.cells, &mut self.permutation);
+        self.grid.sort(&self.cells, &self.particles.id, &mut self.permutation);
         let perm = &self.permutation;
         let p = &mut self.particles;
         permute(&mut p.pos, perm, &mut self.next_vel);
@@ -454,18 +473,31 @@ impl Simulation {
             &mut p.number_density,
             &mut p.pressure,
         );
+        if let Some(d) = &mut self.dist {
+            // Marks made here on other ranks' walls go home; then the halo gets the owners' values.
+            if mode == WallPressure::Extrapolated {
+                d.return_marks(&self.status);
+            }
+            d.refresh(p, &self.status, PRESSURE | DENSITY | STATUS);
+        }
         if mode == WallPressure::Extrapolated {
-            self.unreached = extrapolate(
-                &self.grid,
-                &p.pos,
-                &p.kind,
-                &self.status,
-                self.params.density,
-                self.params.gravity,
-                self.params.re(),
-                &mut p.number_density,
-                &mut p.pressure,
-            );
+            let (grid, status, params) = (&self.grid, &self.status, &self.params);
+            let args = (grid, &p.pos, &p.kind, status, params.density, params.gravity, params.re());
+            self.unreached = match &mut self.dist {
+                Some(d) => extrapolate(args.0, args.1, args.2, args.3, args.4, args.5, args.6, &mut p.number_density, &mut p.pressure, d),
+                None => extrapolate(
+                    args.0,
+                    args.1,
+                    args.2,
+                    args.3,
+                    args.4,
+                    args.5,
+                    args.6,
+                    &mut p.number_density,
+                    &mut p.pressure,
+                    &mut OneRank,
+                ),
+            };
         }
     }
 
@@ -473,19 +505,24 @@ impl Simulation {
     /// velocities. Returns the largest move.
     fn apply_velocity_change(&mut self) -> f64 {
         let dt = self.params.dt;
+        let halo = self.dist.as_ref().map(|d| &d.halo[..]);
         let p = &mut self.particles;
         let largest = p
             .pos
             .par_chunks_mut(CHUNK)
             .zip(p.vel.par_chunks_mut(CHUNK))
             .zip(self.next_vel.par_chunks(CHUNK))
-            .map(|((pos, vel), next)| {
+            .enumerate()
+            .map(|(c, ((pos, vel), next))| {
                 let mut largest: f64 = 0.0;
                 for k in 0..pos.len() {
                     let dr = (next[k] - vel[k]) * dt;
                     pos[k] += dr;
                     vel[k] = next[k];
-                    largest = largest.max(dr.length());
+                    // Halo copies move by what their partial neighbourhoods gave; their owners' moves count.
+                    if !halo.is_some_and(|h| h[c * CHUNK + k]) {
+                        largest = largest.max(dr.length());
+                    }
                 }
                 largest
             })
@@ -534,6 +571,9 @@ impl Simulation {
             });
         }
 
+        // The halo copies take their owners' positions and velocities (gates' included).
+        self.refresh_halo(POS | VEL);
+
         // Contact forces on rigid bodies at r^n.
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
@@ -566,26 +606,31 @@ impl Simulation {
             );
         }
         std::mem::swap(&mut self.particles.vel, &mut self.next_vel);
+        let halo = self.dist.as_ref().map(|d| &d.halo[..]);
         let p = &mut self.particles;
         let moved = p
             .pos
             .par_chunks_mut(CHUNK)
             .zip(p.vel.par_chunks(CHUNK))
-            .map(|(pos, vel)| {
+            .enumerate()
+            .map(|(c, (pos, vel))| {
                 let mut largest: f64 = 0.0;
                 for k in 0..pos.len() {
                     let dr = vel[k] * dt;
                     pos[k] += dr;
-                    largest = largest.max(dr.length());
+                    if !halo.is_some_and(|h| h[c * CHUNK + k]) {
+                        largest = largest.max(dr.length());
+                    }
                 }
                 largest
             })
             .reduce(|| 0.0, f64::max);
-        self.drift += moved;
+        self.drift += self.global_max(moved);
         self.timers.viscosity += t.elapsed();
 
         // 3. Collision at r*.
         self.ensure_grid();
+        self.refresh_halo(POS | VEL);
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
         {
@@ -602,11 +647,13 @@ impl Simulation {
                 &mut self.next_vel,
             );
         }
-        self.drift += self.apply_velocity_change();
+        let moved = self.apply_velocity_change();
+        self.drift += self.global_max(moved);
         self.timers.collision += t.elapsed();
 
         // 4. Number density and pressure at the corrected r*.
         self.ensure_grid();
+        self.refresh_halo(POS | VEL);
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
         self.update_pressure();
@@ -640,7 +687,8 @@ impl Simulation {
         }
         self.timers.gradient += t.elapsed();
         let t = Instant::now();
-        self.drift += self.apply_velocity_change();
+        let moved = self.apply_velocity_change();
+        self.drift += self.global_max(moved);
         if !self.damping.is_empty() {
             crate::damping::relax(&self.damping, &self.particles.pos, &self.particles.kind, dt, &mut self.particles.vel);
         }
@@ -652,7 +700,7 @@ impl Simulation {
         self.timers.bodies += t.elapsed();
         let t = Instant::now();
         self.step += 1;
-        let check = self.check_blow_up();
+        let check = self.check_blow_up_everywhere();
         self.timers.update += t.elapsed();
         check
     }
@@ -674,9 +722,11 @@ impl Simulation {
             .map(|b| ContactModel::sized(b.mass, dt, (b.offsets.len() as f64).powf(2.0 / 3.0).ceil() as usize, b.friction, l0))
             .collect();
         let mut springs: Vec<Vec<TangentialSpring>> = vec![Vec::new(); self.bodies.len()];
-        // Fixed order: particle index order after the sort, neighbours in grid order.
+        let mut terms = Vec::new();
+        // Fixed order: particle index order after the sort (by cell, then id), neighbours in
+        // grid order.
         for i in 0..p.len() {
-            if p.kind[i] != Kind::Rigid {
+            if p.kind[i] != Kind::Rigid || self.is_halo(i) {
                 continue;
             }
             let b = p.group[i] as usize - 1;
@@ -710,8 +760,31 @@ impl Simulation {
                 }
             }
             if f != DVec3::ZERO {
-                out[b].0 += f;
-                out[b].1 += (p.pos[i] - self.bodies[b].position).cross(f);
+                terms.push((self.grid.cell[i], p.id[i], (b as u16, f, (p.pos[i] - self.bodies[b].position).cross(f))));
+            }
+        }
+        for (b, f, torque) in self.body_terms(terms) {
+            out[b as usize].0 += f;
+            out[b as usize].1 += torque;
+        }
+        if let Some(d) = &mut self.dist {
+            // Every rank gets every body's springs (each pair's key is unique, so the order
+            // after the sort below is the one-process one).
+            let terms =
+                springs.iter().enumerate().flat_map(|(b, s)| s.iter().map(move |t| (t.particle, t.other, (b as u16, *t)))).collect();
+            let gathered = d.in_global_order(
+                terms,
+                |w, (b, t)| {
+                    w.u16(*b);
+                    w.u32(t.particle);
+                    w.u32(t.other);
+                    w.vec3(t.stretch);
+                },
+                |r| (r.u16(), TangentialSpring { particle: r.u32(), other: r.u32(), stretch: r.vec3() }),
+            );
+            springs = vec![Vec::new(); self.bodies.len()];
+            for (b, t) in gathered {
+                springs[b as usize].push(t);
             }
         }
         for (body, mut s) in self.bodies.iter_mut().zip(springs) {
@@ -733,9 +806,10 @@ impl Simulation {
         let nb = self.bodies.len();
         let mut force = vec![DVec3::ZERO; nb];
         let mut torque = vec![DVec3::ZERO; nb];
-        let p = &mut self.particles;
+        let mut terms = Vec::new();
+        let p = &self.particles;
         for i in 0..p.len() {
-            if p.kind[i] != Kind::Rigid {
+            if p.kind[i] != Kind::Rigid || self.is_halo(i) {
                 continue;
             }
             let b = p.group[i] as usize - 1;
@@ -744,9 +818,13 @@ impl Simulation {
             let (r0, u0) = body.particle_state(k);
             // Momentum change less the particle's weight: what the fluid (and stabiliser) did.
             let f = body.density * cell * ((p.vel[i] - u0) / dt - g);
-            force[b] += f;
-            torque[b] += (r0 - body.position).cross(f);
+            terms.push((self.grid.cell[i], p.id[i], (b as u16, f, (r0 - body.position).cross(f))));
         }
+        for (b, f, t) in self.body_terms(terms) {
+            force[b as usize] += f;
+            torque[b as usize] += t;
+        }
+        let p = &mut self.particles;
         for b in 0..nb {
             let body = &mut self.bodies[b];
             body.fluid_force = force[b];
@@ -756,16 +834,59 @@ impl Simulation {
             body.integrate(force[b] + contacts[b].0, torque[b] + contacts[b].1, g, dt);
         }
         let mut moved: f64 = 0.0;
+        let halo = self.dist.as_ref().map(|d| &d.halo[..]);
         for i in 0..p.len() {
             if p.kind[i] == Kind::Rigid {
                 let body = &self.bodies[p.group[i] as usize - 1];
                 let (r, u) = body.particle_state((p.id[i] - body.first_id) as usize);
-                moved = moved.max((r - p.pos[i]).length());
+                if !halo.is_some_and(|h| h[i]) {
+                    moved = moved.max((r - p.pos[i]).length());
+                }
                 p.pos[i] = r;
                 p.vel[i] = u;
             }
         }
-        self.drift += moved;
+        self.drift += self.global_max(moved);
+    }
+
+    /// Per-particle terms `(cell, id, (body, force, torque))` of the sums over bodies' particles,
+    /// in the one-process order (by cell, then id) over all ranks.
+    fn body_terms(&mut self, terms: Vec<(u32, u32, (u16, DVec3, DVec3))>) -> Vec<(u16, DVec3, DVec3)> {
+        match &mut self.dist {
+            None => terms.into_iter().map(|t| t.2).collect(),
+            Some(d) => d.in_global_order(
+                terms,
+                |w, t| {
+                    w.u16(t.0);
+                    w.vec3(t.1);
+                    w.vec3(t.2);
+                },
+                |r| (r.u16(), r.vec3(), r.vec3()),
+            ),
+        }
+    }
+
+    /// [`check_blow_up`](Self::check_blow_up) over all ranks.
+    fn check_blow_up_everywhere(&mut self) -> Result<(), StepError> {
+        if self.dist.is_none() {
+            return self.check_blow_up();
+        }
+        let p = &self.particles;
+        let local = (0..p.len())
+            .filter(|&i| !self.is_halo(i))
+            .map(|i| (i, if p.vel[i].is_finite() && p.pos[i].is_finite() { p.vel[i].length_squared() } else { f64::INFINITY }))
+            .fold(None, |a: Option<(usize, f64)>, b| if a.is_none_or(|a| b.1 > a.1) { Some(b) } else { a })
+            .map(|(i, s)| (s, i));
+        let Some((speed2, id, kind)) = self.worst_particle(local) else { return Ok(()) };
+        let limit = self.params.blow_up_factor * self.params.max_speed;
+        let (time, step, kind) = (self.time(), self.step, kind.name());
+        if !speed2.is_finite() {
+            return Err(StepError::NotFinite { time, step, id, kind });
+        }
+        if speed2 > limit * limit {
+            return Err(StepError::BlowUp { time, step, id, kind, speed: speed2.sqrt(), limit });
+        }
+        Ok(())
     }
 
     /// Stops on a non-finite value or a speed far beyond u_max.

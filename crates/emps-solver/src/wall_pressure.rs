@@ -120,10 +120,34 @@ neighbour_pass! {
     }
 }
 
+/// What [`extrapolate`] needs of a simulation split over ranks (see [`crate::domain`]).
+pub(crate) trait Ranks {
+    /// Whether local particle i is this rank's own (not a halo copy of another's).
+    fn owned(&self, i: usize) -> bool;
+    /// Gives the halo copies their owners' number densities, pressures and statuses.
+    fn sync(&mut self, n: &mut [f64], pressure: &mut [f64], status: &[AtomicU8]);
+    /// The sum over ranks.
+    fn sum(&mut self, x: usize) -> usize;
+}
+
+/// One process: every particle is its own.
+pub(crate) struct OneRank;
+
+impl Ranks for OneRank {
+    fn owned(&self, _: usize) -> bool {
+        true
+    }
+    fn sync(&mut self, _: &mut [f64], _: &mut [f64], _: &[AtomicU8]) {}
+    fn sum(&mut self, x: usize) -> usize {
+        x
+    }
+}
+
 /// Gives every rigid particle, every wall near moving particles and every wall or dummy marked
 /// [`NEEDED`] in `status` its extrapolated pressure (and number density), after the fluid's
 /// pressures are known. Particles
-/// that no sweep reaches keep P = 0. Returns how many were left so.
+/// that no sweep reaches keep P = 0. Returns how many were left so (over all ranks). With
+/// several ranks each does its own particles and refreshes the halo copies after each stage.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn extrapolate(
     grid: &CellGrid,
@@ -135,20 +159,22 @@ pub(crate) fn extrapolate(
     re: f64,
     n: &mut [f64],
     pressure: &mut [f64],
+    ranks: &mut (impl Ranks + Sync),
 ) -> usize {
     let list: Vec<u32> = (0..kind.len() as u32)
         .into_par_iter()
         .filter(|&i| {
             let i = i as usize;
-            match kind[i] {
-                Kind::Fluid => false,
-                Kind::Rigid => true,
-                Kind::Wall => grid.near_busy(i) || status[i].load(Ordering::Relaxed) == NEEDED,
-                Kind::Dummy => status[i].load(Ordering::Relaxed) == NEEDED,
-            }
+            ranks.owned(i)
+                && match kind[i] {
+                    Kind::Fluid => false,
+                    Kind::Rigid => true,
+                    Kind::Wall => grid.near_busy(i) || status[i].load(Ordering::Relaxed) == NEEDED,
+                    Kind::Dummy => status[i].load(Ordering::Relaxed) == NEEDED,
+                }
         })
         .collect();
-    if list.is_empty() {
+    if ranks.sum(list.len()) == 0 {
         return 0;
     }
     let mut values = vec![(0.0, 0.0); list.len()];
@@ -168,14 +194,16 @@ pub(crate) fn extrapolate(
             status[i].store(SET, Ordering::Relaxed);
         }
     }
+    ranks.sync(n, pressure, status);
     let mut sweep = vec![0.0; waiting.len()];
+    let mut left = ranks.sum(waiting.len());
     for _ in 0..SWEEPS {
-        if waiting.is_empty() {
+        if left == 0 {
             break;
         }
         sweep.resize(waiting.len(), 0.0);
         from_boundary(grid, pos, status, &waiting, pressure, rho0, gravity, re, &mut sweep);
-        let before = waiting.len();
+        let before = left;
         let mut still = Vec::new();
         for (&i, &p) in waiting.iter().zip(&sweep) {
             if p == NONE {
@@ -191,9 +219,11 @@ pub(crate) fn extrapolate(
             }
         }
         waiting = still;
-        if waiting.len() == before {
+        ranks.sync(n, pressure, status);
+        left = ranks.sum(waiting.len());
+        if left == before {
             break;
         }
     }
-    waiting.len()
+    left
 }

@@ -1,0 +1,606 @@
+//! The slab decomposition of a [`Simulation`] over ranks (see [`crate::domain`]): migration and
+//! halo exchange at each grid rebuild, halo refreshes between passes, reductions in the
+//! one-process order, and the gathered state that output observes.
+
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use glam::DVec3;
+
+use super::{SetupError, Simulation};
+use crate::domain::{all_any, all_max, all_sum, cuts, Comm, Reader, Writer, MOVING_COST};
+use crate::neighbours::OUTSIDE;
+use crate::particles::{Kind, Particles};
+
+/// Fields a halo refresh carries.
+pub(crate) const POS: u8 = 1;
+pub(crate) const VEL: u8 = 2;
+pub(crate) const PRESSURE: u8 = 4;
+pub(crate) const DENSITY: u8 = 8;
+pub(crate) const STATUS: u8 = 16;
+
+/// The arrays a halo refresh overwrites (None: not carried).
+struct Parts<'a> {
+    pos: Option<&'a mut [DVec3]>,
+    vel: Option<&'a mut [DVec3]>,
+    pressure: Option<&'a mut [f64]>,
+    density: Option<&'a mut [f64]>,
+    status: Option<&'a [AtomicU8]>,
+}
+
+/// What one rank holds of the decomposition.
+pub(crate) struct Dist {
+    pub comm: Arc<dyn Comm>,
+    /// Per local particle: a halo copy of another rank's particle (in the particles' order).
+    pub halo: Vec<bool>,
+    /// Per rank: local indices of owned particles whose fields go to it, in local order.
+    send: Vec<Vec<u32>>,
+    /// Per rank: local indices of the halo copies of its particles, in local order (the same
+    /// particles in the same order as its `send` to this rank: both are by cell, then id).
+    recv: Vec<Vec<u32>>,
+    /// Rank r owns the grid's x columns `cuts[r]..cuts[r + 1]` (unpadded column numbers).
+    pub cuts: Vec<usize>,
+    /// Halo width in columns.
+    width: usize,
+    /// Padding columns before column 0 of the grid.
+    pad: usize,
+    /// Bytes this rank has sent (halos, migration, reductions of body terms).
+    pub bytes_sent: u64,
+    /// Time spent in exchanges.
+    pub comm_time: Duration,
+}
+
+/// Traffic and time of a rank's exchanges so far.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct CommStats {
+    pub rank: usize,
+    pub ranks: usize,
+    /// Particles this rank owns now.
+    pub owned: usize,
+    /// Halo copies it holds now.
+    pub halo: usize,
+    pub bytes_sent: u64,
+    pub seconds: f64,
+}
+
+impl Dist {
+    fn rank(&self) -> usize {
+        self.comm.rank()
+    }
+
+    /// Owner of unpadded column c.
+    fn owner(&self, c: usize) -> usize {
+        self.cuts.partition_point(|&x| x <= c) - 1
+    }
+
+    /// Whether rank s's halo takes column c (within `width` of its slab, outside it).
+    fn halo_of(&self, s: usize, c: usize) -> bool {
+        let (lo, hi) = (self.cuts[s], self.cuts[s + 1]);
+        (c + self.width >= lo && c < lo) || (c >= hi && c < hi + self.width)
+    }
+
+    fn exchange(&mut self, send: Vec<Vec<u8>>) -> Vec<Vec<u8>> {
+        let t = Instant::now();
+        let me = self.rank();
+        self.bytes_sent += send.iter().enumerate().filter(|(s, _)| *s != me).map(|(_, b)| b.len() as u64).sum::<u64>();
+        let got = self.comm.all_to_all(send);
+        self.comm_time += t.elapsed();
+        got
+    }
+
+    /// Sends `fields` of the owned particles in the other ranks' halos and overwrites the halo
+    /// copies here with their owners' values.
+    pub fn refresh(&mut self, p: &mut Particles, status: &[AtomicU8], fields: u8) {
+        let pick = |f: u8| fields & f != 0;
+        let parts = Parts {
+            pos: pick(POS).then_some(&mut p.pos[..]),
+            vel: pick(VEL).then_some(&mut p.vel[..]),
+            pressure: pick(PRESSURE).then_some(&mut p.pressure[..]),
+            density: pick(DENSITY).then_some(&mut p.number_density[..]),
+            status: pick(STATUS).then_some(status),
+        };
+        self.refresh_parts(parts);
+    }
+
+    fn refresh_parts(&mut self, mut f: Parts) {
+        let size = self.comm.size();
+        let mut out = Vec::with_capacity(size);
+        for s in 0..size {
+            let mut w = Writer(Vec::new());
+            for &i in &self.send[s] {
+                let i = i as usize;
+                if let Some(v) = &f.pos {
+                    w.vec3(v[i]);
+                }
+                if let Some(v) = &f.vel {
+                    w.vec3(v[i]);
+                }
+                if let Some(v) = &f.pressure {
+                    w.f64(v[i]);
+                }
+                if let Some(v) = &f.density {
+                    w.f64(v[i]);
+                }
+                if let Some(v) = f.status {
+                    w.u8(v.get(i).map_or(0, |s| s.load(Ordering::Relaxed)));
+                }
+            }
+            out.push(w.0);
+        }
+        let got = self.exchange(out);
+        for (s, bytes) in got.iter().enumerate() {
+            let mut r = Reader::new(bytes);
+            for &i in &self.recv[s] {
+                let i = i as usize;
+                if let Some(v) = &mut f.pos {
+                    v[i] = r.vec3();
+                }
+                if let Some(v) = &mut f.vel {
+                    v[i] = r.vec3();
+                }
+                if let Some(v) = &mut f.pressure {
+                    v[i] = r.f64();
+                }
+                if let Some(v) = &mut f.density {
+                    v[i] = r.f64();
+                }
+                if let Some(v) = f.status {
+                    let m = r.u8();
+                    if let Some(st) = v.get(i) {
+                        st.store(m, Ordering::Relaxed);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The marks set on halo copies (a body particle here needs the pressure of another rank's
+    /// wall) go back to their owners, which keep the larger mark.
+    pub fn return_marks(&mut self, status: &[AtomicU8]) {
+        let size = self.comm.size();
+        let out: Vec<Vec<u8>> =
+            (0..size).map(|s| self.recv[s].iter().map(|&i| status[i as usize].load(Ordering::Relaxed)).collect()).collect();
+        let got = self.exchange(out);
+        for (s, bytes) in got.iter().enumerate() {
+            for (&i, &m) in self.send[s].iter().zip(bytes) {
+                status[i as usize].fetch_max(m, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Sum over ranks.
+    pub fn sum(&mut self, x: usize) -> usize {
+        let t = Instant::now();
+        let s = all_sum(&*self.comm, &[x as u64])[0] as usize;
+        self.comm_time += t.elapsed();
+        s
+    }
+
+    pub fn max(&mut self, x: f64) -> f64 {
+        let t = Instant::now();
+        let m = all_max(&*self.comm, x);
+        self.comm_time += t.elapsed();
+        m
+    }
+
+    /// Terms `(cell, id, value)` of the owned particles of every rank, in the one-process
+    /// order (by cell, then id), on every rank.
+    pub fn in_global_order<T>(
+        &mut self,
+        terms: Vec<(u32, u32, T)>,
+        put: impl Fn(&mut Writer, &T),
+        get: impl Fn(&mut Reader) -> T,
+    ) -> Vec<T> {
+        let mut w = Writer(Vec::new());
+        for (c, id, t) in &terms {
+            w.u32(*c);
+            w.u32(*id);
+            put(&mut w, t);
+        }
+        let size = self.comm.size();
+        let t0 = Instant::now();
+        self.bytes_sent += w.0.len() as u64 * (size as u64 - 1);
+        let all = self.comm.all_gather(w.0);
+        self.comm_time += t0.elapsed();
+        let mut out = Vec::new();
+        for bytes in &all {
+            let mut r = Reader::new(bytes);
+            while !r.done() {
+                let (c, id) = (r.u32(), r.u32());
+                out.push((c, id, get(&mut r)));
+            }
+        }
+        out.sort_unstable_by_key(|&(c, id, _)| (c, id));
+        out.into_iter().map(|(_, _, t)| t).collect()
+    }
+}
+
+impl crate::wall_pressure::Ranks for Dist {
+    fn owned(&self, i: usize) -> bool {
+        !self.halo[i]
+    }
+
+    fn sync(&mut self, n: &mut [f64], pressure: &mut [f64], status: &[AtomicU8]) {
+        self.refresh_parts(Parts { pos: None, vel: None, pressure: Some(pressure), density: Some(n), status: Some(status) });
+    }
+
+    fn sum(&mut self, x: usize) -> usize {
+        Dist::sum(self, x)
+    }
+}
+
+/// A particle's whole record, for migration, halos and the gather.
+fn put_record(w: &mut Writer, p: &Particles, i: usize, cell: u32) {
+    w.u32(cell);
+    w.vec3(p.pos[i]);
+    w.vec3(p.vel[i]);
+    w.u8(p.kind[i] as u8);
+    w.u16(p.group[i]);
+    w.u32(p.id[i]);
+    w.f64(p.pressure[i]);
+    w.f64(p.number_density[i]);
+}
+
+fn get_record(r: &mut Reader, p: &mut Particles, cells: &mut Vec<u32>) {
+    cells.push(r.u32());
+    p.pos.push(r.vec3());
+    p.vel.push(r.vec3());
+    p.kind.push(match r.u8() {
+        0 => Kind::Fluid,
+        1 => Kind::Wall,
+        2 => Kind::Dummy,
+        _ => Kind::Rigid,
+    });
+    p.group.push(r.u16());
+    p.id.push(r.u32());
+    p.pressure.push(r.f64());
+    p.number_density.push(r.f64());
+}
+
+/// Keeps entries `keep` (increasing) of `v`.
+fn select<T: Copy>(v: &mut Vec<T>, keep: &[u32]) {
+    *v = keep.iter().map(|&i| v[i as usize]).collect();
+}
+
+fn select_particles(p: &mut Particles, keep: &[u32]) {
+    select(&mut p.pos, keep);
+    select(&mut p.vel, keep);
+    select(&mut p.kind, keep);
+    select(&mut p.group, keep);
+    select(&mut p.id, keep);
+    select(&mut p.pressure, keep);
+    select(&mut p.number_density, keep);
+}
+
+impl Simulation {
+    /// Splits this simulation, made from the whole case on every rank, over the ranks of `comm`:
+    /// each keeps its slab and the halo around it. Collective. A single rank changes nothing.
+    pub fn distribute(&mut self, comm: Arc<dyn Comm>) -> Result<(), SetupError> {
+        let size = comm.size();
+        if size <= 1 {
+            return Ok(());
+        }
+        let pad = self.grid.per_reach[0];
+        let columns = self.grid.dims[0] - 2 * pad;
+        // Every rank holds the whole case: the costs are global already.
+        let mut cost = vec![0u64; columns];
+        for (i, &c) in self.grid.cell.iter().enumerate() {
+            cost[c as usize % self.grid.dims[0] - pad] += if self.particles.kind[i].moves_freely() { MOVING_COST } else { 1 };
+        }
+        let cuts = cuts(&cost, size).ok_or(SetupError::TooManyRanks { ranks: size, columns })?;
+        let mut dist = Dist {
+            comm,
+            halo: Vec::new(),
+            send: Vec::new(),
+            recv: Vec::new(),
+            cuts,
+            width: pad,
+            pad,
+            bytes_sent: 0,
+            comm_time: Duration::ZERO,
+        };
+        let me = dist.rank();
+        let (mut keep, mut halo) = (Vec::new(), Vec::new());
+        for (i, &c) in self.grid.cell.iter().enumerate() {
+            let col = c as usize % self.grid.dims[0] - pad;
+            let own = dist.owner(col) == me;
+            if own || dist.halo_of(me, col) {
+                keep.push(i as u32);
+                halo.push(!own);
+            }
+        }
+        select_particles(&mut self.particles, &keep);
+        let cells: Vec<u32> = keep.iter().map(|&i| self.grid.cell[i as usize]).collect();
+        // A subset of particles in (cell, id) order is still in that order.
+        self.grid.restore(&cells);
+        dist.halo = halo;
+        self.dist = Some(dist);
+        self.index_halo();
+        self.mark_blocks_everywhere();
+        self.next_vel.resize(self.particles.len(), DVec3::ZERO);
+        self.grid.refresh_positions(&self.particles.pos);
+        Ok(())
+    }
+
+    /// Whether this simulation is split over ranks.
+    pub fn is_distributed(&self) -> bool {
+        self.dist.is_some()
+    }
+
+    /// This rank and the rank count (0 and 1 on one process).
+    pub fn rank(&self) -> (usize, usize) {
+        self.dist.as_ref().map_or((0, 1), |d| (d.rank(), d.comm.size()))
+    }
+
+    /// Exchange traffic and time of this rank.
+    pub fn comm_stats(&self) -> CommStats {
+        match &self.dist {
+            Some(d) => CommStats {
+                rank: d.rank(),
+                ranks: d.comm.size(),
+                owned: d.halo.iter().filter(|h| !**h).count(),
+                halo: d.halo.iter().filter(|h| **h).count(),
+                bytes_sent: d.bytes_sent,
+                seconds: d.comm_time.as_secs_f64(),
+            },
+            None => CommStats { rank: 0, ranks: 1, owned: self.particles.len(), ..CommStats::default() },
+        }
+    }
+
+    /// Whether local particle i is a halo copy.
+    #[inline]
+    pub(crate) fn is_halo(&self, i: usize) -> bool {
+        self.dist.as_ref().is_some_and(|d| d.halo[i])
+    }
+
+    /// The largest of `x` over the ranks.
+    pub(crate) fn global_max(&mut self, x: f64) -> f64 {
+        match &mut self.dist {
+            Some(d) => d.max(x),
+            None => x,
+        }
+    }
+
+    /// Refreshes the halo copies' `fields`.
+    pub(crate) fn refresh_halo(&mut self, fields: u8) {
+        if let Some(d) = &mut self.dist {
+            d.refresh(&mut self.particles, &self.status, fields);
+        }
+    }
+
+    /// Send and receive lists from the sorted particles, the cuts and the halo flags.
+    fn index_halo(&mut self) {
+        let Some(d) = &mut self.dist else { return };
+        let size = d.comm.size();
+        let me = d.rank();
+        let (mut send, mut recv) = (vec![Vec::new(); size], vec![Vec::new(); size]);
+        for (i, &c) in self.grid.cell.iter().enumerate() {
+            let col = c as usize % self.grid.dims[0] - d.pad;
+            if d.halo[i] {
+                recv[d.owner(col)].push(i as u32);
+            } else {
+                for (s, list) in send.iter_mut().enumerate() {
+                    if s != me && d.halo_of(s, col) {
+                        list.push(i as u32);
+                    }
+                }
+            }
+        }
+        d.send = send;
+        d.recv = recv;
+    }
+
+    /// Marks the blocks with freely moving particles, over all ranks' particles.
+    fn mark_blocks_everywhere(&mut self) {
+        let kind = &self.particles.kind;
+        self.grid.mark_blocks(|i| kind[i].moves_freely());
+        if let Some(d) = &mut self.dist {
+            let t = Instant::now();
+            let mut flags = self.grid.block_flags().to_vec();
+            all_any(&*d.comm, &mut flags);
+            self.grid.set_block_flags(&flags);
+            d.comm_time += t.elapsed();
+        }
+    }
+
+    /// The grid rebuild of a split simulation: drops the halo, bins the owned particles (those
+    /// outside the domain are taken out), cuts the slabs again by cost, sends particles to
+    /// their new owners, builds the halo, and sorts by cell and id.
+    pub(crate) fn sort_distributed(&mut self) {
+        let Some(mut d) = self.dist.take() else { return };
+        let size = d.comm.size();
+        let me = d.rank();
+        let owned: Vec<u32> = (0..self.particles.len() as u32).filter(|&i| !d.halo[i as usize]).collect();
+        select_particles(&mut self.particles, &owned);
+        if self.grid.periodic_y().is_some() {
+            for p in &mut self.particles.pos {
+                if p.is_finite() {
+                    *p = self.grid.wrap(*p);
+                }
+            }
+        }
+        let n = self.particles.len();
+        let mut cells: Vec<u32> = self.particles.pos.iter().map(|p| if p.is_finite() { self.grid.cell_of(*p) } else { OUTSIDE }).collect();
+        let inside: Vec<u32> = (0..n as u32).filter(|&i| cells[i as usize] != OUTSIDE).collect();
+        for (i, &c) in cells.iter().enumerate() {
+            if c == OUTSIDE {
+                self.removed[self.particles.kind[i] as usize] += 1;
+            }
+        }
+        select_particles(&mut self.particles, &inside);
+        select(&mut cells, &inside);
+        // New cuts from the cost of every rank's particles.
+        let dims0 = self.grid.dims[0];
+        let pad = d.pad;
+        let column = |c: u32| c as usize % dims0 - pad;
+        let mut cost = vec![0u64; d.cuts[size]];
+        for (i, &c) in cells.iter().enumerate() {
+            cost[column(c)] += if self.particles.kind[i].moves_freely() { MOVING_COST } else { 1 };
+        }
+        let t = Instant::now();
+        let cost = all_sum(&*d.comm, &cost);
+        d.comm_time += t.elapsed();
+        if let Some(c) = cuts(&cost, size) {
+            d.cuts = c;
+        }
+        // Migration to the new owners.
+        let mut out: Vec<Writer> = (0..size).map(|_| Writer(Vec::new())).collect();
+        let mut stay = Vec::new();
+        for (i, &c) in cells.iter().enumerate() {
+            let o = d.owner(column(c));
+            if o == me {
+                stay.push(i as u32);
+            } else {
+                put_record(&mut out[o], &self.particles, i, c);
+            }
+        }
+        let got = d.exchange(out.into_iter().map(|w| w.0).collect());
+        select_particles(&mut self.particles, &stay);
+        select(&mut cells, &stay);
+        for bytes in &got {
+            let mut r = Reader::new(bytes);
+            while !r.done() {
+                get_record(&mut r, &mut self.particles, &mut cells);
+            }
+        }
+        // Halo copies for the ranks whose reach covers an owned column.
+        let mut out: Vec<Writer> = (0..size).map(|_| Writer(Vec::new())).collect();
+        for (i, &c) in cells.iter().enumerate() {
+            let col = column(c);
+            for (s, w) in out.iter_mut().enumerate() {
+                if s != me && d.halo_of(s, col) {
+                    put_record(w, &self.particles, i, c);
+                }
+            }
+        }
+        let owned_count = self.particles.len();
+        let got = d.exchange(out.into_iter().map(|w| w.0).collect());
+        for bytes in &got {
+            let mut r = Reader::new(bytes);
+            while !r.done() {
+                get_record(&mut r, &mut self.particles, &mut cells);
+            }
+        }
+        let mut halo: Vec<bool> = (0..self.particles.len()).map(|i| i >= owned_count).collect();
+        // Sort everything held by cell, then id.
+        self.grid.sort(&cells, &self.particles.id, &mut self.permutation);
+        let perm = &self.permutation;
+        let p = &mut self.particles;
+        super::permute(&mut p.pos, perm, &mut self.next_vel);
+        super::permute(&mut p.vel, perm, &mut self.next_vel);
+        super::permute(&mut p.kind, perm, &mut self.scratch_kind);
+        super::permute(&mut p.group, perm, &mut self.scratch_u16);
+        super::permute(&mut p.id, perm, &mut self.scratch_u32);
+        let mut scratch_f = Vec::new();
+        super::permute(&mut p.pressure, perm, &mut scratch_f);
+        super::permute(&mut p.number_density, perm, &mut scratch_f);
+        let mut scratch_b = Vec::new();
+        super::permute(&mut halo, perm, &mut scratch_b);
+        d.halo = halo;
+        self.next_vel.resize(self.particles.len(), DVec3::ZERO);
+        self.dist = Some(d);
+        self.index_halo();
+        self.mark_blocks_everywhere();
+        self.drift = 0.0;
+    }
+
+    /// The whole state on rank 0 (None on the others), in the order one process would hold it,
+    /// for output to observe: diagnostics, snapshots, instruments and checkpoints read it as they
+    /// read an unsplit simulation. Collective; an unsplit simulation returns None (observe it
+    /// directly).
+    pub fn gathered(&mut self) -> Option<Simulation> {
+        let mut d = self.dist.take()?;
+        let mut w = Writer(Vec::new());
+        for i in 0..self.particles.len() {
+            if !d.halo[i] {
+                put_record(&mut w, &self.particles, i, self.grid.cell[i]);
+            }
+        }
+        let size = d.comm.size();
+        let mut out = vec![Vec::new(); size];
+        out[0] = w.0;
+        let got = d.exchange(out);
+        let removed = all_sum(&*d.comm, &self.removed);
+        let unreached = d.sum(self.unreached);
+        let is_root = d.rank() == 0;
+        self.dist = Some(d);
+        if !is_root {
+            return None;
+        }
+        let mut p = Particles::default();
+        let mut cells = Vec::new();
+        for bytes in &got {
+            let mut r = Reader::new(bytes);
+            while !r.done() {
+                get_record(&mut r, &mut p, &mut cells);
+            }
+        }
+        let mut order: Vec<u32> = (0..p.len() as u32).collect();
+        order.sort_unstable_by_key(|&i| (cells[i as usize], p.id[i as usize]));
+        select_particles(&mut p, &order);
+        select(&mut cells, &order);
+        let mut grid = self.grid.clone();
+        grid.restore(&cells);
+        grid.refresh_positions(&p.pos);
+        Some(Simulation {
+            params: self.params,
+            reference: self.reference,
+            particles: p,
+            moving: self.moving.clone(),
+            damping: self.damping.clone(),
+            body_density: self.body_density.clone(),
+            bodies: self.bodies.clone(),
+            tank: self.tank,
+            step: self.step,
+            removed: removed.try_into().unwrap_or([0; 4]),
+            timers: self.timers,
+            extra_sorts: self.extra_sorts,
+            sorts: self.sorts,
+            grid,
+            next_vel: Vec::new(),
+            cells: Vec::new(),
+            permutation: Vec::new(),
+            scratch_kind: Vec::new(),
+            scratch_u16: Vec::new(),
+            scratch_u32: Vec::new(),
+            drift: self.drift,
+            status: Vec::new(),
+            unreached,
+            slip: self.slip.clone(),
+            dist: None,
+        })
+    }
+
+    /// The fastest particle over all ranks as (speed squared, its place in the one-process
+    /// order, id, kind), the first in that order among equals.
+    pub(crate) fn worst_particle(&mut self, local: Option<(f64, usize)>) -> Option<(f64, u32, Kind)> {
+        let p = &self.particles;
+        let Some(d) = &mut self.dist else {
+            return local.map(|(s, i)| (s, p.id[i], p.kind[i]));
+        };
+        let mut w = Writer(Vec::new());
+        if let Some((s, i)) = local {
+            w.f64(s);
+            w.u32(self.grid.cell[i]);
+            w.u32(p.id[i]);
+            w.u8(p.kind[i] as u8);
+        }
+        let t = Instant::now();
+        let all = d.comm.all_gather(w.0);
+        d.comm_time += t.elapsed();
+        let mut best: Option<(f64, u32, u32, u8)> = None;
+        for bytes in &all {
+            if bytes.is_empty() {
+                continue;
+            }
+            let mut r = Reader::new(bytes);
+            let cand = (r.f64(), r.u32(), r.u32(), r.u8());
+            best = match best {
+                Some(b) if !(cand.0 > b.0 || (cand.0 == b.0 && (cand.1, cand.2) < (b.1, b.2))) => Some(b),
+                _ => Some(cand),
+            };
+        }
+        best.map(|(s, _, id, k)| (s, id, [Kind::Fluid, Kind::Wall, Kind::Dummy, Kind::Rigid][k as usize & 3]))
+    }
+}

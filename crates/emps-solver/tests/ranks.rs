@@ -1,0 +1,148 @@
+//! One case split over several ranks (issue 10): bitwise the same particles and bodies as one
+//! process, for any rank count. The ranks are threads exchanging through `LocalComm`; the MPI
+//! binary uses the same decomposition over another `Comm`.
+
+use std::sync::Arc;
+
+use emps_solver::*;
+use glam::DVec3;
+
+/// A dam break released by a gate into a tank holding a heavy block: gate, body, contact, wall
+/// extrapolation and migration between slabs all take part.
+fn dam_break(slip: WallSlip, periodic: bool) -> (Parameters, Particles, Vec<Motion>, Vec<RigidBody>, Box3) {
+    let l0 = 0.01;
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.32, 0.08, 0.2) };
+    let gate = GateSpec {
+        region: Box3 { min: DVec3::new(0.1, -0.03, 0.0), max: DVec3::new(0.11, 0.11, 0.25) },
+        motion: Motion::Gate(Gate { velocity: DVec3::new(0.0, 0.0, 1.5), start_time: 0.01, travel: 0.2 }),
+    };
+    let cells = (0..3).flat_map(|k| (0..3).flat_map(move |j| (0..3).map(move |i| [20 + i, 2 + j, k]))).collect();
+    let block = BodySpec {
+        name: "block".into(),
+        cells,
+        density: 2300.0,
+        mass_properties: None,
+        friction: 0.6,
+        velocity: DVec3::ZERO,
+        angular_velocity: DVec3::ZERO,
+    };
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 1, dummy_layers: 2, periodic_y: periodic }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.1, 0.08, 0.15) }],
+        gates: if periodic { vec![] } else { vec![gate] },
+        solids: vec![],
+        bodies: if periodic { vec![] } else { vec![block] },
+    };
+    let (particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let margin = DVec3::splat(0.04);
+    let mut params = Parameters::new(l0, 2.0, interior.min - margin, interior.max + DVec3::new(0.04, 0.04, 0.1));
+    if periodic {
+        params.domain_min.y = interior.min.y;
+        params.domain_max.y = interior.max.y;
+        params.periodic_y = true;
+    }
+    params.wall_slip = slip;
+    (params, particles, gates, bodies, interior)
+}
+
+/// The state after `steps` on `ranks` ranks, gathered in the one-process order.
+fn run(ranks: usize, steps: usize, slip: WallSlip, periodic: bool) -> (Particles, Vec<RigidBody>, u64, Vec<CommStats>) {
+    let make = || {
+        let (params, particles, gates, bodies, interior) = dam_break(slip, periodic);
+        let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+        sim.tank = Some(interior);
+        sim
+    };
+    if ranks == 1 {
+        let mut sim = make();
+        for _ in 0..steps {
+            sim.advance().unwrap();
+        }
+        return (sim.particles.clone(), sim.bodies.clone(), sim.sorts + sim.extra_sorts, vec![]);
+    }
+    let comms: Vec<Arc<dyn Comm>> = LocalComm::ranks(ranks).into_iter().map(|c| Arc::new(c) as Arc<dyn Comm>).collect();
+    let results: Vec<_> = std::thread::scope(|s| {
+        let handles: Vec<_> = comms
+            .into_iter()
+            .map(|comm| {
+                s.spawn(move || {
+                    let mut sim = make();
+                    sim.distribute(comm).unwrap();
+                    for _ in 0..steps {
+                        sim.advance().unwrap();
+                    }
+                    let stats = sim.comm_stats();
+                    let view = sim.gathered();
+                    (view.map(|v| (v.particles.clone(), v.bodies.clone(), v.sorts + v.extra_sorts)), stats)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let stats = results.iter().map(|r| r.1).collect();
+    let (p, b, sorts) = results.into_iter().find_map(|r| r.0).unwrap();
+    (p, b, sorts, stats)
+}
+
+fn same_bits(a: &Particles, b: &Particles) {
+    assert_eq!(a.len(), b.len());
+    let bits = |v: DVec3| v.to_array().map(f64::to_bits);
+    let by_id = |p: &Particles| {
+        let mut v: Vec<usize> = (0..p.len()).collect();
+        v.sort_by_key(|&i| p.id[i]);
+        v
+    };
+    let (ia, ib) = (by_id(a), by_id(b));
+    let differ: Vec<u32> = ia
+        .iter()
+        .zip(&ib)
+        .filter(|(&i, &j)| bits(a.pos[i]) != bits(b.pos[j]) || bits(a.vel[i]) != bits(b.vel[j]))
+        .map(|(&i, _)| a.id[i])
+        .collect();
+    assert!(differ.is_empty(), "{} particles differ, the first {:?}", differ.len(), &differ[..differ.len().min(10)]);
+    let first = (0..a.len()).find(|&i| a.id[i] != b.id[i]);
+    assert!(first.is_none(), "particle order differs from index {first:?}");
+    for i in 0..a.len() {
+        assert_eq!(a.pressure[i].to_bits(), b.pressure[i].to_bits(), "pressure of particle {}", a.id[i]);
+        assert_eq!(a.number_density[i].to_bits(), b.number_density[i].to_bits(), "n of particle {}", a.id[i]);
+    }
+}
+
+#[test]
+fn a_dam_break_with_a_gate_and_a_block_gives_the_same_bits_on_two_and_three_ranks() {
+    let steps = 500;
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false);
+    // The surge has reached the block and the grid was rebuilt along the way.
+    assert!(b1[0].fluid_force.length() > 0.0 && sorts > 3, "sorts {sorts}");
+    for ranks in [2, 3] {
+        let (p, b, s, stats) = run(ranks, steps, WallSlip::Study, false);
+        same_bits(&p1, &p);
+        assert_eq!(b1, b, "bodies on {ranks} ranks");
+        assert_eq!(s, sorts);
+        // Every rank owned particles and exchanged some.
+        assert!(stats.iter().all(|s| s.owned > 0 && s.halo > 0 && s.bytes_sent > 0), "{stats:?}");
+        eprintln!("{ranks} ranks: {stats:?}");
+    }
+}
+
+#[test]
+fn free_slip_in_a_periodic_tank_gives_the_same_bits_on_two_ranks() {
+    let steps = 300;
+    let (p1, _, _, _) = run(1, steps, WallSlip::Free, true);
+    let (p2, _, _, _) = run(2, steps, WallSlip::Free, true);
+    same_bits(&p1, &p2);
+}
+
+#[test]
+fn more_ranks_than_cells_along_x_is_refused() {
+    let (params, particles, gates, bodies, _) = dam_break(WallSlip::Study, false);
+    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+    let comm = LocalComm::ranks(1000).into_iter().next().unwrap();
+    // A lone rank of a thousand: the refusal comes before any exchange.
+    match sim.distribute(Arc::new(comm)) {
+        Err(SetupError::TooManyRanks { ranks: 1000, columns }) => assert!(columns < 1000),
+        other => panic!("{:?}", other.err()),
+    }
+}
