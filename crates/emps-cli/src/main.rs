@@ -3,6 +3,7 @@
 mod bench;
 mod case;
 mod plot;
+mod ranks;
 mod render;
 mod run;
 mod shape;
@@ -88,16 +89,10 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        // A rank of a split run that stopped with rank 0, which said why.
+        Err(e) if e.downcast_ref::<run::Stopped>().is_some() => ExitCode::from(e.downcast_ref::<run::Stopped>().map_or(1, |s| s.0)),
         Err(e) => {
-            let mut msg = format!("{e}");
-            for cause in e.chain().skip(1) {
-                // Errors that print their source already are not repeated.
-                let c = cause.to_string();
-                if !msg.ends_with(&c) {
-                    msg.push_str(&format!(": {c}"));
-                }
-            }
-            eprintln!("emps: error: {msg}");
+            eprintln!("emps: error: {}", error_line(&e));
             if e.downcast_ref::<run::BlowUp>().is_some() {
                 ExitCode::from(EXIT_BLOW_UP)
             } else {
@@ -107,10 +102,23 @@ fn main() -> ExitCode {
     }
 }
 
+/// An error and its causes on one line.
+pub(crate) fn error_line(e: &anyhow::Error) -> String {
+    let mut msg = format!("{e}");
+    for cause in e.chain().skip(1) {
+        // Errors that print their source already are not repeated.
+        let c = cause.to_string();
+        if !msg.ends_with(&c) {
+            msg.push_str(&format!(": {c}"));
+        }
+    }
+    msg
+}
+
 /// Exit codes (README): 0 done; 1 an error (bad input, a file that cannot be read or written);
 /// 2 a command line clap cannot parse; 3 a run stopped by a blow-up (its last good state kept).
 const EXIT_USAGE: u8 = 2;
-const EXIT_BLOW_UP: u8 = 3;
+pub(crate) const EXIT_BLOW_UP: u8 = 3;
 
 /// Parses "X,Y,Z" into three finite numbers.
 pub(crate) fn parse_triple(s: &str) -> Result<[f64; 3], String> {

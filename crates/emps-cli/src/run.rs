@@ -11,7 +11,9 @@ use emps_io::checkpoint::{read_checkpoint, write_checkpoint, Header};
 use emps_io::instruments::InstrumentObserver;
 use emps_io::series::SeriesFile;
 use emps_io::{write_atomic, write_pvd, Field, PointCloud};
-use emps_solver::{Particles, RigidBody, Simulation};
+use std::sync::Arc;
+
+use emps_solver::{Comm, Particles, RigidBody, Simulation};
 use serde_json::json;
 
 use crate::case::Case;
@@ -39,7 +41,23 @@ pub struct RunArgs {
     /// there (snapshots, instruments, log, bodies, summary, checkpoints); other files are kept.
     #[arg(long, conflicts_with = "resume")]
     pub force: bool,
+    /// Split the case over this many ranks run as threads of this process (the decomposition
+    /// that `mpirun -n N` uses with the `mpi` build; results are bitwise the same as one rank).
+    #[arg(long)]
+    pub ranks: Option<usize>,
 }
+
+/// A rank other than 0 of a split run stopped because the run did: rank 0 reports why.
+#[derive(Debug)]
+pub struct Stopped(pub u8);
+
+impl std::fmt::Display for Stopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stopped with rank 0")
+    }
+}
+
+impl std::error::Error for Stopped {}
 
 /// Removes what `emps run` writes in `dir` (for `--force`), and nothing else.
 fn clear_outputs(dir: &Path) -> Result<()> {
@@ -495,7 +513,31 @@ pub fn run(a: RunArgs) -> Result<()> {
         }
         rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
     }
+    #[cfg(feature = "mpi")]
+    if let Some(comm) = crate::ranks::mpi_world() {
+        if a.ranks.is_some() {
+            bail!("--ranks runs ranks as threads of one process; under mpirun give the rank count to mpirun only");
+        }
+        return crate::ranks::run_mpi(&a, comm);
+    }
+    match a.ranks {
+        Some(0) => bail!("--ranks must be at least 1"),
+        Some(n) if n > 1 => crate::ranks::run_threads(&a, n),
+        _ => run_rank(&a, None),
+    }
+}
+
+/// The run on one rank: the whole of it on one process (`comm` None), or rank `comm.rank()` of
+/// a split run. Rank 0 writes every output, from the state gathered at the steps it observes;
+/// the other ranks step and take part in the exchanges.
+pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
+    if let Some(c) = comm.as_ref().filter(|c| c.rank() > 0) {
+        return worker(a, c.clone());
+    }
     let case = Case::load(&a.case, a.end_time)?;
+    if let Some(c) = &comm {
+        Simulation::check_ranks(&case.params, c.size()).with_context(|| a.case.display().to_string())?;
+    }
     let stem = a.case.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "case".into());
     let dir = a.resume.clone().or(a.output.clone()).unwrap_or_else(|| PathBuf::from("out").join(&stem));
     if let Some(rdir) = &a.resume {
@@ -556,6 +598,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         sim.damping = case.damping.clone();
         sim.step = h.step;
         sim.removed = h.removed;
+        if let Some(c) = &comm {
+            sim.distribute(c.clone())?;
+        }
         let every = ((case.output_interval / h.params.dt).round() as u64).max(1);
         let format = SnapshotFormat::of(&case, sim.reference.n0);
         let outputs = Outputs::restore(
@@ -577,6 +622,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         let mut sim = Simulation::new(case.params, particles, gates, bodies)?;
         sim.tank = case.spec.tank.map(|t| t.interior);
         sim.damping = case.damping.clone();
+        if let Some(c) = &comm {
+            sim.distribute(c.clone())?;
+        }
         let (log, bodies) = Outputs::series(&dir, !sim.bodies.is_empty(), None)?;
         let outputs = Outputs {
             dir: dir.clone(),
@@ -626,12 +674,17 @@ pub fn run(a: RunArgs) -> Result<()> {
     let mut observer = InstrumentObserver::new(&dir, instruments.list, a.resume.as_ref().map(|_| (sim.step, dt)))
         .context("cannot open the instruments' files")?;
     observer.restore(&observer_state);
+    // A split run observes the state gathered on this rank (at the start, at the steps due for
+    // output or an instrument, and at the end).
+    let split = sim.is_distributed();
+    let mut view = sim.gathered();
     if sim.step == 0 {
-        observer.observe(&sim)?;
+        let seen = view.as_ref().unwrap_or(&sim);
+        observer.observe(seen)?;
         if snapshots && !walls_in_snapshots {
-            write_snapshot(&dir.join("snapshots/boundary.vtu"), &sim.particles, Selection::Static, outputs.format, sim.time())?;
+            write_snapshot(&dir.join("snapshots/boundary.vtu"), &seen.particles, Selection::Static, outputs.format, seen.time())?;
         }
-        outputs.record(&sim, snapshots)?;
+        outputs.record(seen, snapshots)?;
     }
     let extra_state = |outputs: &Outputs, observer: &InstrumentObserver| {
         let mut v = outputs.state();
@@ -645,30 +698,44 @@ pub fn run(a: RunArgs) -> Result<()> {
     let first = sim.step;
     let started = Instant::now();
     let mut progress = Progress::new(a.quiet, end_step, first);
-    let mut last_good = LastGood::of(&sim, &observer);
+    let mut last_good = LastGood::of(view.as_ref().unwrap_or(&sim), &observer);
     let mut failure = None;
+    let schedule = Schedule { every, checkpoint_every, end_step };
     while sim.step < end_step {
         if let Err(e) = sim.advance() {
             failure = Some(e);
             break;
         }
         progress.update(a.quiet, &sim, end_step, first);
-        observer.observe(&sim)?;
-        if sim.step % every == 0 || sim.step == end_step {
-            observer.flush()?;
-            outputs.record(&sim, snapshots)?;
-            last_good = LastGood::of(&sim, &observer);
+        if split {
+            if !(schedule.output(sim.step) || observer.due(sim.step)) {
+                continue;
+            }
+            view = sim.gathered();
         }
-        if sim.step % checkpoint_every == 0 || sim.step == end_step {
-            let mut h = header(&sim, &outputs);
+        let seen = view.as_ref().unwrap_or(&sim);
+        observer.observe(seen)?;
+        if schedule.record(sim.step) {
+            observer.flush()?;
+            outputs.record(seen, snapshots)?;
+            last_good = LastGood::of(seen, &observer);
+        }
+        if schedule.checkpoint(sim.step) {
+            let mut h = header(seen, &outputs);
             h.extra = extra_state(&outputs, &observer);
             observer.flush()?;
-            write_checkpoint(&dir.join("checkpoint.bin"), &h, &sim.particles, Some(&sim.grid_state()))?;
+            write_checkpoint(&dir.join("checkpoint.bin"), &h, &seen.particles, Some(&seen.grid_state()))?;
         }
     }
     progress.finish();
     observer.flush()?;
     let wall = started.elapsed().as_secs_f64();
+    let comm_stats = sim.comm_stats();
+    let bytes_per_particle = sim.bytes_per_particle();
+    if split {
+        view = sim.gathered();
+    }
+    let sim = view.as_ref().unwrap_or(&sim);
     let steps_done = sim.step - first;
     let n = sim.particles.len();
     let d = sim.diagnostics();
@@ -695,7 +762,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         "max_speed_assumed": sim.params.max_speed,
         "acoustic_courant": sim.params.acoustic_courant(),
         "velocity_courant": sim.params.velocity_courant(),
-        "bytes_per_particle": sim.bytes_per_particle(),
+        "bytes_per_particle": bytes_per_particle,
         "reference": { "n0": sim.reference.n0, "n0_grad": sim.reference.n0_grad, "lambda0_m2": sim.reference.lambda0, "lattice_neighbours": sim.reference.neighbours },
         "stage_seconds": timers,
         "final": d,
@@ -724,12 +791,16 @@ pub fn run(a: RunArgs) -> Result<()> {
             })
         }).collect::<Vec<_>>(),
     });
+    summary["ranks"] = json!(comm_stats.ranks);
+    if split {
+        summary["rank0_exchange"] = json!(comm_stats);
+    }
     if let Some(e) = &failure {
         summary["error"] = json!(e.to_string());
         {
             let LastGood { step, particles, removed, bodies, instruments } = &last_good;
             write_snapshot(&dir.join("snapshots/last_good.vtu"), particles, Selection::All, outputs.format, *step as f64 * sim.params.dt)?;
-            let mut h = header(&sim, &outputs);
+            let mut h = header(sim, &outputs);
             h.step = *step;
             h.removed = *removed;
             h.particles = particles.len();
@@ -744,6 +815,10 @@ pub fn run(a: RunArgs) -> Result<()> {
         use std::io::Write;
         writeln!(w, "{}", serde_json::to_string_pretty(&summary).unwrap_or_default())
     })?;
+    if let Some(c) = &comm {
+        // Every rank waits until rank 0 has written everything.
+        c.all_gather(Vec::new());
+    }
     if let Some(e) = failure {
         return Err(BlowUp(format!("{e}; the last good state is in {}", dir.join("snapshots/last_good.vtu").display())).into());
     }
@@ -757,6 +832,72 @@ pub fn run(a: RunArgs) -> Result<()> {
             d.particles_out,
             dir.display()
         );
+    }
+    Ok(())
+}
+
+/// The steps a run writes at.
+#[derive(Clone, Copy)]
+struct Schedule {
+    every: u64,
+    checkpoint_every: u64,
+    end_step: u64,
+}
+
+impl Schedule {
+    fn record(&self, step: u64) -> bool {
+        step.is_multiple_of(self.every) || step == self.end_step
+    }
+
+    fn checkpoint(&self, step: u64) -> bool {
+        step.is_multiple_of(self.checkpoint_every) || step == self.end_step
+    }
+
+    fn output(&self, step: u64) -> bool {
+        self.record(step) || self.checkpoint(step)
+    }
+}
+
+/// A rank other than 0: builds (or resumes) the case as rank 0 does, keeps its slab, steps, and
+/// takes part in the gathers at the steps rank 0 observes.
+fn worker(a: &RunArgs, comm: Arc<dyn Comm>) -> Result<()> {
+    let case = Case::load(&a.case, a.end_time)?;
+    Simulation::check_ranks(&case.params, comm.size()).with_context(|| a.case.display().to_string())?;
+    let built = case.build()?;
+    let instruments = case.instruments(&built.0, &built.3, &built.2)?.list;
+    let mut sim = if let Some(rdir) = &a.resume {
+        let (h, particles, grid) = read_checkpoint(&rdir.join("checkpoint.bin")).with_context(|| "cannot resume".to_string())?;
+        let mut sim = Simulation::resume(h.params, particles, h.gates, h.bodies, grid)?;
+        sim.step = h.step;
+        sim.removed = h.removed;
+        sim
+    } else {
+        let (particles, gates, bodies, _) = built;
+        Simulation::new(case.params, particles, gates, bodies)?
+    };
+    sim.tank = case.spec.tank.map(|t| t.interior);
+    sim.damping = case.damping.clone();
+    sim.distribute(comm.clone())?;
+    let dt = sim.params.dt;
+    let end_step = (case.end_time / dt).round() as u64;
+    let every = ((case.output_interval / dt).round() as u64).max(1);
+    let checkpoint_every = if case.checkpoint_interval > 0.0 { ((case.checkpoint_interval / dt).round() as u64).max(1) } else { u64::MAX };
+    let schedule = Schedule { every, checkpoint_every, end_step };
+    sim.gathered();
+    let mut failed = false;
+    while sim.step < end_step {
+        if sim.advance().is_err() {
+            failed = true;
+            break;
+        }
+        if schedule.output(sim.step) || emps_io::instruments::due(&instruments, sim.step) {
+            sim.gathered();
+        }
+    }
+    sim.gathered();
+    comm.all_gather(Vec::new());
+    if failed {
+        return Err(Stopped(crate::EXIT_BLOW_UP).into());
     }
     Ok(())
 }

@@ -215,6 +215,12 @@ pub struct Instrument {
     pub every: u64,
 }
 
+/// Whether any of `instruments` reads the state at `step`: one due then, or an averaging sensor
+/// (sampled every step).
+pub fn due<'a>(instruments: impl IntoIterator<Item = &'a Instrument>, step: u64) -> bool {
+    instruments.into_iter().any(|i| step % i.every == 0 || matches!(i.measure, Measure::Sensor { window: 1.., .. }))
+}
+
 /// Samples and writes the instruments.
 pub struct InstrumentObserver {
     instruments: Vec<(Instrument, SeriesFile)>,
@@ -276,6 +282,12 @@ impl InstrumentObserver {
     }
 
     /// Samples the instruments due at this step.
+    /// Whether [`observe`](Self::observe) reads the state at `step` (a split run gathers it
+    /// for that step only).
+    pub fn due(&self, step: u64) -> bool {
+        due(self.instruments.iter().map(|(i, _)| i), step)
+    }
+
     pub fn observe(&mut self, sim: &Simulation) -> Result<(), IoError> {
         let sorts = sim.sorts + sim.extra_sorts;
         for (k, (ins, file)) in self.instruments.iter_mut().enumerate() {

@@ -20,7 +20,7 @@
 //! - Sums over a body's particles gather the particles' terms and add them in the one-process
 //!   order (by cell, then id).
 
-use std::sync::{Arc, Barrier, Mutex};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 /// The collective exchanges the decomposition needs. Every rank must call each method in the
 /// same sequence (as with MPI collectives).
@@ -36,6 +36,9 @@ pub trait Comm: Send + Sync {
     fn all_gather(&self, data: Vec<u8>) -> Vec<Vec<u8>> {
         self.all_to_all(vec![data; self.size()])
     }
+    /// Stops every rank after an error on this one, which has said why: the others stop at
+    /// their next exchange (or are stopped by the MPI runtime).
+    fn abort(&self, code: i32);
 }
 
 /// Ranks as threads of one process (made by [`LocalComm::ranks`]), exchanging through shared
@@ -47,16 +50,51 @@ pub struct LocalComm {
 
 struct Shared {
     size: usize,
-    barrier: Barrier,
-    /// `slots[from][to]`.
-    slots: Mutex<Vec<Vec<Vec<u8>>>>,
+    state: Mutex<State>,
+    turn: Condvar,
 }
+
+struct State {
+    /// `slots[from][to]`.
+    slots: Vec<Vec<Vec<u8>>>,
+    arrived: usize,
+    generation: u64,
+    aborted: bool,
+}
+
+/// What a rank thread unwinds with when another rank stopped the run ([`Comm::abort`]).
+#[derive(Debug)]
+pub struct Aborted;
 
 impl LocalComm {
     /// `n` communicators, one per rank, to be moved to `n` threads.
     pub fn ranks(n: usize) -> Vec<LocalComm> {
-        let shared = Arc::new(Shared { size: n, barrier: Barrier::new(n), slots: Mutex::new(vec![Vec::new(); n]) });
+        let state = State { slots: vec![Vec::new(); n], arrived: 0, generation: 0, aborted: false };
+        let shared = Arc::new(Shared { size: n, state: Mutex::new(state), turn: Condvar::new() });
         (0..n).map(|rank| LocalComm { rank, shared: shared.clone() }).collect()
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        self.shared.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Waits until every rank has arrived; unwinds with [`Aborted`] if the run was stopped.
+    fn barrier<'a>(&'a self, mut st: MutexGuard<'a, State>) -> MutexGuard<'a, State> {
+        let generation = st.generation;
+        st.arrived += 1;
+        if st.arrived == self.shared.size {
+            st.arrived = 0;
+            st.generation += 1;
+            self.shared.turn.notify_all();
+        }
+        while st.generation == generation && !st.aborted {
+            st = self.shared.turn.wait(st).unwrap_or_else(|e| e.into_inner());
+        }
+        if st.aborted {
+            drop(st);
+            std::panic::resume_unwind(Box::new(Aborted));
+        }
+        st
     }
 }
 
@@ -71,15 +109,18 @@ impl Comm for LocalComm {
 
     fn all_to_all(&self, send: Vec<Vec<u8>>) -> Vec<Vec<u8>> {
         assert_eq!(send.len(), self.shared.size, "all_to_all needs one buffer per rank");
-        self.shared.slots.lock().unwrap_or_else(|e| e.into_inner())[self.rank] = send;
-        self.shared.barrier.wait();
-        let got = {
-            let mut slots = self.shared.slots.lock().unwrap_or_else(|e| e.into_inner());
-            (0..self.shared.size).map(|s| std::mem::take(&mut slots[s][self.rank])).collect()
-        };
+        let mut st = self.lock();
+        st.slots[self.rank] = send;
+        let mut st = self.barrier(st);
+        let got = (0..self.shared.size).map(|s| std::mem::take(&mut st.slots[s][self.rank])).collect();
         // Nobody writes the next exchange before everyone has read this one.
-        self.shared.barrier.wait();
+        drop(self.barrier(st));
         got
+    }
+
+    fn abort(&self, _code: i32) {
+        self.lock().aborted = true;
+        self.shared.turn.notify_all();
     }
 }
 

@@ -38,7 +38,7 @@ pub mod wall_pressure;
 pub mod waves;
 
 pub use damping::Damping;
-pub use domain::{Comm, LocalComm};
+pub use domain::{Aborted, Comm, LocalComm};
 pub use gate::{Gate, Motion, Paddle, Signal};
 pub use kernel::ReferenceValues;
 pub use neighbours::Filter;

@@ -283,6 +283,7 @@ impl Simulation {
         }
         let pad = self.grid.per_reach[0];
         let columns = self.grid.dims[0] - 2 * pad;
+        debug_assert_eq!(columns, Simulation::slab_columns(&self.params));
         // Every rank holds the whole case: the costs are global already.
         let mut cost = vec![0u64; columns];
         for (i, &c) in self.grid.cell.iter().enumerate() {
@@ -320,6 +321,23 @@ impl Simulation {
         self.mark_blocks_everywhere();
         self.next_vel.resize(self.particles.len(), DVec3::ZERO);
         self.grid.refresh_positions(&self.particles.pos);
+        Ok(())
+    }
+
+    /// How many columns of neighbour cells the grid of `params` has along x: the most ranks a
+    /// split run can have (each slab is at least one column).
+    pub fn slab_columns(params: &crate::Parameters) -> usize {
+        let reach = params.re() + 2.0 * params.skin * params.spacing;
+        let cell = reach / params.cells_per_reach[0].max(1) as f64;
+        ((params.domain_max.x - params.domain_min.x) / cell).ceil().max(1.0) as usize
+    }
+
+    /// Refuses `ranks` ranks for the grid of `params` (before anything is built or written).
+    pub fn check_ranks(params: &crate::Parameters, ranks: usize) -> Result<(), SetupError> {
+        let columns = Simulation::slab_columns(params);
+        if ranks > columns {
+            return Err(SetupError::TooManyRanks { ranks, columns });
+        }
         Ok(())
     }
 

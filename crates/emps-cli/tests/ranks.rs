@@ -1,0 +1,141 @@
+//! Split runs end to end (issue 10): the study's 10 mm case on 2 ranks writes the same bytes as
+//! on one process (log, bodies, instruments, snapshots, checkpoint); checkpoints move between
+//! rank counts; a rank count the tank cannot take is refused before anything is written.
+//! `--ranks N` runs the ranks as threads; with the `mpi` feature and `mpirun` on the PATH the
+//! same is checked over MPI.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{emps, ok, s};
+
+/// The study's case at 10 mm with the gate lifted at 0.02 s instead of 1 s, so the surge has
+/// pushed the block 5 cm by t = 0.25 s; a gauge, a pressure sensor and the block's load sampled too.
+fn study_case(dir: &Path, end_time: f64) -> PathBuf {
+    let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../cases/tetrapod_dam_break_10mm.toml")).unwrap();
+    let text = shipped
+        .replace("end_time = 10.0", &format!("end_time = {end_time}"))
+        .replace("checkpoint_interval = 0.5", "checkpoint_interval = 0.1")
+        .replace("start_time = 1.0", "start_time = 0.02")
+        + r#"
+[[gauge]]
+name = "surge"
+position = [0.35, 0.05]
+[[pressure_sensor]]
+name = "end_wall"
+position = [0.5, 0.1, 0.02]
+interval = 0.002
+average = 0.005
+[[load]]
+name = "block"
+body = "tetrapod"
+"#;
+    let path = dir.join("study.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// Every file a run writes, but the summary (it holds wall-clock times and the rank count).
+fn outputs(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for sub in ["", "snapshots", "instruments"] {
+        let mut names: Vec<_> =
+            std::fs::read_dir(dir.join(sub)).unwrap().flatten().filter(|e| e.path().is_file()).map(|e| e.path()).collect();
+        names.sort();
+        for p in names {
+            let name = p.strip_prefix(dir).unwrap().display().to_string();
+            if name != "summary.json" {
+                out.push((name, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out
+}
+
+fn same_outputs(a: &Path, b: &Path) {
+    let (x, y) = (outputs(a), outputs(b));
+    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&x), names(&y));
+    assert!(x.len() > 10, "{:?}", names(&x));
+    for ((name, p), (_, q)) in x.iter().zip(&y) {
+        assert!(p == q, "{name} differs between {} and {}", a.display(), b.display());
+    }
+}
+
+#[test]
+fn the_study_case_on_two_ranks_writes_the_same_bytes_and_checkpoints_change_rank_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = study_case(dir.path(), 0.25);
+    let one = dir.path().join("one");
+    ok(emps(&["run", s(&case), "-o", s(&one), "--quiet"]));
+    // The surge has moved the block (so the bodies' columns carry the coupling).
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(one.join("summary.json")).unwrap()).unwrap();
+    let moved = summary["bodies"][0]["displacement"].as_array().unwrap()[0].as_f64().unwrap();
+    assert!(moved > 0.01, "the block moved {moved} m");
+    let two = dir.path().join("two");
+    ok(emps(&["run", s(&case), "-o", s(&two), "--quiet", "--ranks", "2"]));
+    same_outputs(&one, &two);
+    let split: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(two.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(split["ranks"], 2);
+    assert!(split["rank0_exchange"]["bytes_sent"].as_u64().unwrap() > 0);
+    // A checkpoint of a 2-rank run at 0.1 s resumed on one rank, and one of a single process
+    // resumed on 3 ranks, end as the uninterrupted run.
+    for (first, then) in [("2", "1"), ("1", "3")] {
+        let part = dir.path().join(format!("part{first}{then}"));
+        ok(emps(&["run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.1", "--ranks", first]));
+        ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet", "--ranks", then]));
+        same_outputs(&one, &part);
+    }
+}
+
+#[test]
+fn more_ranks_than_the_tank_has_cells_along_x_are_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = concat!(env!("CARGO_MANIFEST_DIR"), "/../../cases/dam_break.toml");
+    let out = dir.path().join("out");
+    let run = emps(&["run", case, "-o", s(&out), "--ranks", "500"]);
+    assert_eq!(run.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("500 ranks for a tank 123 neighbour cells long") && err.contains("run on at most 123"), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(!out.exists());
+    let zero = emps(&["run", case, "-o", s(&out), "--ranks", "0"]);
+    assert_eq!(zero.status.code(), Some(1));
+    assert!(!out.exists());
+}
+
+/// Over MPI: `mpirun -n 2` gives the bytes of one process. Built with `--features mpi`; skips
+/// where mpirun is not installed.
+#[cfg(feature = "mpi")]
+#[test]
+fn mpirun_with_two_ranks_writes_the_same_bytes_as_one_process() {
+    if std::process::Command::new("mpirun").arg("--version").output().is_err() {
+        eprintln!("skipped: mpirun not found");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let case = study_case(dir.path(), 0.15);
+    let one = dir.path().join("one");
+    ok(emps(&["run", s(&case), "-o", s(&one), "--quiet"]));
+    let two = dir.path().join("two");
+    let run = std::process::Command::new("mpirun")
+        .args(["--oversubscribe", "-n", "2", env!("CARGO_BIN_EXE_emps"), "run", s(&case), "-o", s(&two), "--quiet", "--threads", "1"])
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    same_outputs(&one, &two);
+    // A 2-rank checkpoint resumed on one process continues bitwise.
+    let part = dir.path().join("part");
+    let first = std::process::Command::new("mpirun")
+        .args(["--oversubscribe", "-n", "2", env!("CARGO_BIN_EXE_emps"), "run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.1"])
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .output()
+        .unwrap();
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
+    same_outputs(&one, &part);
+}
