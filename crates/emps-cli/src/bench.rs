@@ -34,6 +34,10 @@ pub struct BenchArgs {
     /// lacks falls back to the best below it). Results are bitwise the same with each.
     #[arg(long)]
     filter: Option<String>,
+    /// Split the case over this many ranks run as threads of this process (as `mpirun -n N`
+    /// does with the `mpi` build); reports each rank's exchange traffic and time.
+    #[arg(long)]
+    ranks: Option<usize>,
 }
 
 /// `count` point instruments spread over the benchmark's water and `loads` loads (see
@@ -89,19 +93,17 @@ pub fn run(a: BenchArgs) -> Result<()> {
     if let Some(t) = a.threads {
         rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
     }
-    let mut sim = dam_break(a.spacing)?;
-    if let Some(f) = &a.filter {
-        let want = match f.to_ascii_lowercase().as_str() {
-            "sse2" => emps_solver::Filter::Sse2,
-            "avx2" => emps_solver::Filter::Avx2,
-            "avx512" | "avx-512" => emps_solver::Filter::Avx512,
-            other => anyhow::bail!("--filter: '{other}' is not sse2, avx2 or avx512"),
-        };
-        let used = sim.set_filter(want);
-        if used != want {
-            eprintln!("this CPU has no {}: using {}", want.name(), used.name());
-        }
+    #[cfg(feature = "mpi")]
+    if let Some(comm) = crate::ranks::mpi_world() {
+        return crate::ranks::run_mpi(comm, |c| split(&a, c));
     }
+    match a.ranks {
+        Some(0) => anyhow::bail!("--ranks must be at least 1"),
+        Some(n) if n > 1 => return crate::ranks::run_threads(n, |c| split(&a, c)),
+        _ => {}
+    }
+    let mut sim = dam_break(a.spacing)?;
+    set_filter(&mut sim, &a)?;
     for _ in 0..20 {
         sim.advance()?;
     }
@@ -167,6 +169,91 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 a.instruments,
                 a.loads,
                 100.0 * observing / step
+            );
+        }
+    }
+    Ok(())
+}
+
+fn set_filter(sim: &mut Simulation, a: &BenchArgs) -> Result<()> {
+    if let Some(f) = &a.filter {
+        let want = match f.to_ascii_lowercase().as_str() {
+            "sse2" => emps_solver::Filter::Sse2,
+            "avx2" => emps_solver::Filter::Avx2,
+            "avx512" | "avx-512" => emps_solver::Filter::Avx512,
+            other => anyhow::bail!("--filter: '{other}' is not sse2, avx2 or avx512"),
+        };
+        let used = sim.set_filter(want);
+        if used != want {
+            eprintln!("this CPU has no {}: using {}", want.name(), used.name());
+        }
+    }
+    Ok(())
+}
+
+/// The benchmark split over the ranks of `comm`: rank 0 prints the rate over all particles and
+/// each rank's particles, halo, bytes sent and time in exchanges per step.
+fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<()> {
+    if a.instruments + a.loads > 0 {
+        anyhow::bail!("--instruments and --loads time the instruments on one rank; leave them out of a split benchmark");
+    }
+    let mut sim = dam_break(a.spacing)?;
+    set_filter(&mut sim, a)?;
+    let n = sim.particles.len();
+    Simulation::check_ranks(&sim.params, comm.size())?;
+    sim.distribute(comm.clone())?;
+    for _ in 0..20 {
+        sim.advance()?;
+    }
+    sim.timers = Default::default();
+    let before = sim.comm_stats();
+    let t = Instant::now();
+    for _ in 0..a.steps {
+        sim.advance()?;
+    }
+    let wall = t.elapsed().as_secs_f64();
+    let after = sim.comm_stats();
+    let steps = a.steps as f64;
+    let mine = serde_json::json!({
+        "rank": after.rank,
+        "owned": after.owned,
+        "halo": after.halo,
+        "bytes_sent_per_step": (after.bytes_sent - before.bytes_sent) as f64 / steps,
+        "exchange_ms_per_step": (after.seconds - before.seconds) * 1e3 / steps,
+        "seconds": wall,
+    });
+    let all: Vec<serde_json::Value> =
+        comm.all_gather(mine.to_string().into_bytes()).iter().filter_map(|b| serde_json::from_slice(b).ok()).collect();
+    if comm.rank() != 0 {
+        return Ok(());
+    }
+    // The slowest rank sets the pace.
+    let wall = all.iter().filter_map(|r| r["seconds"].as_f64()).fold(wall, f64::max);
+    let rate = n as f64 * steps / wall;
+    if a.json {
+        let j = serde_json::json!({
+            "particles": n, "steps": a.steps, "seconds": wall, "particle_steps_per_second": rate,
+            "ranks": comm.size(), "threads_per_rank": rayon::current_num_threads(), "filter": sim.filter().name(),
+            "per_rank": all,
+        });
+        println!("{}", serde_json::to_string_pretty(&j)?);
+    } else {
+        println!(
+            "3D dam break, l0 = {} m: {n} particles on {} ranks x {} threads, {} neighbour filter",
+            a.spacing,
+            comm.size(),
+            rayon::current_num_threads(),
+            sim.filter().name()
+        );
+        println!("{} steps in {wall:.3} s: {:.3} million particle-steps/s", a.steps, rate / 1e6);
+        for r in &all {
+            println!(
+                "rank {}: {} particles + {} halo, {:.0} bytes sent per step, {:.3} ms per step in exchanges",
+                r["rank"],
+                r["owned"],
+                r["halo"],
+                r["bytes_sent_per_step"].as_f64().unwrap_or(0.0),
+                r["exchange_ms_per_step"].as_f64().unwrap_or(0.0)
             );
         }
     }

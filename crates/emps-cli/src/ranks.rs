@@ -7,12 +7,13 @@ use std::sync::Arc;
 use anyhow::Result;
 use emps_solver::{Aborted, Comm, LocalComm};
 
-use crate::run::{run_rank, RunArgs};
+use crate::run::Stopped;
 
-/// Runs `n` ranks as threads. The first error (rank 0's first) is returned; a rank that fails
-/// stops the others.
-pub fn run_threads(a: &RunArgs, n: usize) -> Result<()> {
+/// Runs `n` ranks of `f` as threads. The first error (rank 0's first) is returned; a rank that
+/// fails stops the others.
+pub fn run_threads(n: usize, f: impl Fn(Arc<dyn Comm>) -> Result<()> + Sync) -> Result<()> {
     let comms: Vec<Arc<LocalComm>> = LocalComm::ranks(n).into_iter().map(Arc::new).collect();
+    let f = &f;
     let results: Vec<Option<Result<()>>> = std::thread::scope(|s| {
         let handles: Vec<_> = comms
             .iter()
@@ -20,9 +21,9 @@ pub fn run_threads(a: &RunArgs, n: usize) -> Result<()> {
                 let c = c.clone();
                 s.spawn(move || {
                     let comm: Arc<dyn Comm> = c.clone();
-                    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_rank(a, Some(comm))));
+                    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(comm)));
                     match r {
-                        Ok(Err(e)) if e.downcast_ref::<crate::run::Stopped>().is_none() => {
+                        Ok(Err(e)) if e.downcast_ref::<Stopped>().is_none() => {
                             c.abort(1);
                             Some(Err(e))
                         }
@@ -42,7 +43,7 @@ pub fn run_threads(a: &RunArgs, n: usize) -> Result<()> {
     let mut first_ok = None;
     for r in results.into_iter().flatten() {
         match r {
-            Err(e) if e.downcast_ref::<crate::run::Stopped>().is_none() => return Err(e),
+            Err(e) if e.downcast_ref::<Stopped>().is_none() => return Err(e),
             other => {
                 first_ok.get_or_insert(other);
             }
@@ -61,7 +62,7 @@ mod over_mpi {
     use mpi::topology::SimpleCommunicator;
     use mpi::traits::*;
 
-    use crate::run::{run_rank, RunArgs};
+    use crate::run::Stopped;
 
     /// MPI_COMM_WORLD as a [`Comm`]. Only the thread that runs the simulation calls MPI (MPI
     /// is initialised with MPI_THREAD_FUNNELED); the solver's worker threads never do.
@@ -130,11 +131,12 @@ mod over_mpi {
         Some(Arc::new(MpiComm { world }))
     }
 
-    /// Runs this process's rank; on an error, says why and stops every rank (MPI_Abort).
-    pub fn run_mpi(a: &RunArgs, comm: Arc<dyn Comm>) -> Result<()> {
-        let r = run_rank(a, Some(comm.clone()));
+    /// Runs `f` on this process's rank; on an error, says why and stops every rank
+    /// (MPI_Abort). MPI is finalised after.
+    pub fn run_mpi(comm: Arc<dyn Comm>, f: impl FnOnce(Arc<dyn Comm>) -> Result<()>) -> Result<()> {
+        let r = f(comm.clone());
         if let Err(e) = &r {
-            if e.downcast_ref::<crate::run::Stopped>().is_none() && e.downcast_ref::<crate::run::BlowUp>().is_none() {
+            if e.downcast_ref::<Stopped>().is_none() && e.downcast_ref::<crate::run::BlowUp>().is_none() {
                 eprintln!("emps: error (rank {}): {}", comm.rank(), crate::error_line(e));
                 comm.abort(1);
             }

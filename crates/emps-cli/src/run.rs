@@ -518,11 +518,11 @@ pub fn run(a: RunArgs) -> Result<()> {
         if a.ranks.is_some() {
             bail!("--ranks runs ranks as threads of one process; under mpirun give the rank count to mpirun only");
         }
-        return crate::ranks::run_mpi(&a, comm);
+        return crate::ranks::run_mpi(comm, |c| run_rank(&a, Some(c)));
     }
     match a.ranks {
         Some(0) => bail!("--ranks must be at least 1"),
-        Some(n) if n > 1 => crate::ranks::run_threads(&a, n),
+        Some(n) if n > 1 => crate::ranks::run_threads(n, |c| run_rank(&a, Some(c))),
         _ => run_rank(&a, None),
     }
 }

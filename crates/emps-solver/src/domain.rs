@@ -126,7 +126,7 @@ impl Comm for LocalComm {
 
 /// Cost of a fluid or body particle against a wall or dummy particle's 1 (walls far from the
 /// water skip most passes).
-pub const MOVING_COST: u64 = 4;
+pub const MOVING_COST: u64 = 25;
 
 /// The largest value over all ranks (exact whatever the order).
 pub fn all_max(comm: &dyn Comm, x: f64) -> f64 {

@@ -27,7 +27,8 @@ use crate::wall_pressure::NEEDED;
 
 neighbour_pass! {
     /// Fills `n` and `pressure`; under `Extrapolated`, marks in `status` the particles a body
-    /// needs an extrapolated pressure of (`status` all zero on entry).
+    /// needs an extrapolated pressure of (`status` all zero on entry). Particles marked in
+    /// `halo` (copies of other ranks' particles; empty: none) get zeros.
     pub(crate) fn number_density_and_pressure(
         grid: &CellGrid,
         pos: &[DVec3],
@@ -39,6 +40,7 @@ neighbour_pass! {
         sound_speed: f64,
         mode: WallPressure,
         status: &[AtomicU8],
+        halo: &[bool],
         n: &mut [f64],
         pressure: &mut [f64],
     ) {
@@ -56,7 +58,7 @@ neighbour_pass! {
                     Kind::Dummy => true,
                     Kind::Wall => extrapolated || !grid.near_busy(i),
                 };
-                if skip {
+                if skip || halo.get(i) == Some(&true) {
                     nc[k] = 0.0;
                     pc[k] = 0.0;
                     continue;

@@ -40,7 +40,8 @@ use crate::viscosity::CHUNK;
 use crate::wall_pressure::SET;
 
 neighbour_pass! {
-    /// Writes the corrected velocity of freely moving particles into `out` (others copied).
+    /// Writes the corrected velocity of freely moving particles into `out` (others, and those
+    /// marked in `skip`, copied).
     pub(crate) fn correct_velocity(
         grid: &CellGrid,
         pos: &[DVec3],
@@ -57,6 +58,7 @@ neighbour_pass! {
         mode: WallPressure,
         status: &[AtomicU8],
         dt: f64,
+        skip: &[bool],
         out: &mut [DVec3],
     ) {
         let re2 = re * re;
@@ -65,7 +67,7 @@ neighbour_pass! {
         out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
             for (k, o) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
-                if !kind[i].moves_freely() {
+                if !kind[i].moves_freely() || skip.get(i) == Some(&true) {
                     *o = vel[i];
                     continue;
                 }

@@ -470,6 +470,7 @@ impl Simulation {
             self.params.sound_speed,
             mode,
             &self.status,
+            self.dist.as_ref().map_or(&[], |d| &d.halo[..]),
             &mut p.number_density,
             &mut p.pressure,
         );
@@ -602,6 +603,7 @@ impl Simulation {
                 self.params.gravity,
                 dt,
                 &scale,
+                self.dist.as_ref().map_or(&[], |d| &d.halo[..]),
                 &mut self.next_vel,
             );
         }
@@ -651,9 +653,10 @@ impl Simulation {
         self.drift += self.global_max(moved);
         self.timers.collision += t.elapsed();
 
-        // 4. Number density and pressure at the corrected r*.
+        // 4. Number density and pressure at the corrected r*: the passes up to the pressure
+        // gradient read the halo's positions, not its velocities.
         self.ensure_grid();
-        self.refresh_halo(POS | VEL);
+        self.refresh_halo(POS);
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
         self.update_pressure();
@@ -682,6 +685,7 @@ impl Simulation {
                 self.params.wall_pressure,
                 &self.status,
                 dt,
+                self.dist.as_ref().map_or(&[], |d| &d.halo[..]),
                 &mut self.next_vel,
             );
         }

@@ -18,7 +18,8 @@ use crate::particles::Kind;
 pub(crate) const CHUNK: usize = 512;
 
 neighbour_pass! {
-    /// Writes u* into `out` for freely moving particles and copies the velocity of the others.
+    /// Writes u* into `out` for freely moving particles and copies the velocity of the others
+    /// and of those marked in `skip` (halo copies of a split run's other ranks; empty: none).
     /// `viscosity_scale(i)` is rho0 / rho_i: a rigid particle of density rho_s gets the reaction of
     /// the fluid's viscous force, not the same acceleration.
     pub(crate) fn predict_velocity(
@@ -35,6 +36,7 @@ neighbour_pass! {
         gravity: DVec3,
         dt: f64,
         viscosity_scale: &(impl Fn(usize) -> f64 + Sync),
+        skip: &[bool],
         out: &mut [DVec3],
     ) {
         let re2 = re * re;
@@ -42,7 +44,7 @@ neighbour_pass! {
         out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
             for (k, o) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
-                if !kind[i].moves_freely() {
+                if !kind[i].moves_freely() || skip.get(i) == Some(&true) {
                     *o = vel[i];
                     continue;
                 }
