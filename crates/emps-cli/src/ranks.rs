@@ -106,6 +106,38 @@ mod over_mpi {
             recv_counts.iter().zip(&recv_displs).map(|(&c, &d)| got[d as usize..(d + c) as usize].to_vec()).collect()
         }
 
+        /// MPI_Allgatherv (after an MPI_Allgather of the lengths).
+        fn all_gather(&self, data: Vec<u8>) -> Vec<Vec<u8>> {
+            let count = i32::try_from(data.len()).expect("a gather of over 2 GiB from one rank");
+            let mut counts = vec![0i32; self.size()];
+            self.world.all_gather_into(&count, &mut counts[..]);
+            let displs: Vec<i32> = counts.iter().scan(0i32, |acc, &x| Some(std::mem::replace(acc, *acc + x))).collect();
+            let total: usize = counts.iter().map(|&c| c as usize).sum();
+            // A heap buffer of at least a byte on each side (see all_to_all).
+            let mut send = Vec::with_capacity(data.len().max(1));
+            send.extend_from_slice(&data);
+            let mut got = vec![0u8; total.max(1)];
+            {
+                let mut into = PartitionMut::new(&mut got[..], &counts[..], &displs[..]);
+                self.world.all_gather_varcount_into(&send[..], &mut into);
+            }
+            counts.iter().zip(&displs).map(|(&c, &d)| got[d as usize..(d + c) as usize].to_vec()).collect()
+        }
+
+        /// Non-blocking sends to the partners, blocking receives from them (the halo refreshes:
+        /// two slab neighbours, where an all-to-all would touch every rank).
+        fn exchange(&self, send: Vec<(usize, Vec<u8>)>, from: &[usize]) -> Vec<Vec<u8>> {
+            mpi::request::scope(|scope| {
+                let requests: Vec<_> =
+                    send.iter().map(|(to, bytes)| self.world.process_at_rank(*to as i32).immediate_send(scope, &bytes[..])).collect();
+                let got = from.iter().map(|&r| self.world.process_at_rank(r as i32).receive_vec::<u8>().0).collect();
+                for r in requests {
+                    r.wait();
+                }
+                got
+            })
+        }
+
         fn abort(&self, code: i32) {
             self.world.abort(code)
         }

@@ -40,8 +40,8 @@ body = "tetrapod"
 fn outputs(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut out = Vec::new();
     for sub in ["", "snapshots", "instruments"] {
-        let mut names: Vec<_> =
-            std::fs::read_dir(dir.join(sub)).unwrap().flatten().filter(|e| e.path().is_file()).map(|e| e.path()).collect();
+        let Ok(entries) = std::fs::read_dir(dir.join(sub)) else { continue };
+        let mut names: Vec<_> = entries.flatten().filter(|e| e.path().is_file()).map(|e| e.path()).collect();
         names.sort();
         for p in names {
             let name = p.strip_prefix(dir).unwrap().display().to_string();
@@ -138,4 +138,21 @@ fn mpirun_with_two_ranks_writes_the_same_bytes_as_one_process() {
     assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
     ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
     same_outputs(&one, &part);
+}
+
+#[test]
+fn a_split_resume_from_another_cases_checkpoint_is_refused_on_every_rank() {
+    let dir = tempfile::tempdir().unwrap();
+    let dam = concat!(env!("CARGO_MANIFEST_DIR"), "/../../cases/dam_break.toml");
+    let still = concat!(env!("CARGO_MANIFEST_DIR"), "/../../cases/still_water.toml");
+    let out = dir.path().join("out");
+    ok(emps(&["run", dam, "-o", s(&out), "--quiet", "--end-time", "0.01"]));
+    let before = outputs(&out);
+    let run = emps(&["run", still, "--resume", s(&out), "--quiet", "--ranks", "2"]);
+    assert_eq!(run.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("differ from the checkpoint's"), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    // Nothing of the first run was touched.
+    assert!(before == outputs(&out));
 }

@@ -36,6 +36,18 @@ pub trait Comm: Send + Sync {
     fn all_gather(&self, data: Vec<u8>) -> Vec<Vec<u8>> {
         self.all_to_all(vec![data; self.size()])
     }
+    /// Sends `send[k].1` to rank `send[k].0` and returns what each rank of `from` sent to this
+    /// one, in the order of `from`: an exchange between partners only. Every rank calls it,
+    /// each with its own partners (a rank that sends to r is in r's `from`). By default it goes
+    /// through [`all_to_all`](Self::all_to_all).
+    fn exchange(&self, send: Vec<(usize, Vec<u8>)>, from: &[usize]) -> Vec<Vec<u8>> {
+        let mut out = vec![Vec::new(); self.size()];
+        for (s, b) in send {
+            out[s] = b;
+        }
+        let mut got = self.all_to_all(out);
+        from.iter().map(|&s| std::mem::take(&mut got[s])).collect()
+    }
     /// Stops every rank after an error on this one, which has said why: the others stop at
     /// their next exchange (or are stopped by the MPI runtime).
     fn abort(&self, code: i32);

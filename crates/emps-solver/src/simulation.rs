@@ -21,7 +21,7 @@ use crate::wall_pressure::{extrapolate, OneRank, NOT_NEEDED};
 
 mod distributed;
 pub use distributed::CommStats;
-use distributed::{DENSITY, POS, PRESSURE, STATUS, VEL};
+use distributed::{POS, PRESSURE, STATUS, VEL};
 
 /// Wall-clock time spent in each stage since the simulation was made.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
@@ -479,7 +479,7 @@ impl Simulation {
             if mode == WallPressure::Extrapolated {
                 d.return_marks(&self.status);
             }
-            d.refresh(p, &self.status, PRESSURE | DENSITY | STATUS);
+            d.refresh(p, &self.status, PRESSURE | STATUS);
         }
         if mode == WallPressure::Extrapolated {
             let (grid, status, params) = (&self.grid, &self.status, &self.params);

@@ -124,8 +124,9 @@ neighbour_pass! {
 pub(crate) trait Ranks {
     /// Whether local particle i is this rank's own (not a halo copy of another's).
     fn owned(&self, i: usize) -> bool;
-    /// Gives the halo copies their owners' number densities, pressures and statuses.
-    fn sync(&mut self, n: &mut [f64], pressure: &mut [f64], status: &[AtomicU8]);
+    /// Gives the halo copies their owners' pressures and statuses (their number densities are
+    /// read by nobody but themselves).
+    fn sync(&mut self, pressure: &mut [f64], status: &[AtomicU8]);
     /// The sum over ranks.
     fn sum(&mut self, x: usize) -> usize;
 }
@@ -137,7 +138,7 @@ impl Ranks for OneRank {
     fn owned(&self, _: usize) -> bool {
         true
     }
-    fn sync(&mut self, _: &mut [f64], _: &mut [f64], _: &[AtomicU8]) {}
+    fn sync(&mut self, _: &mut [f64], _: &[AtomicU8]) {}
     fn sum(&mut self, x: usize) -> usize {
         x
     }
@@ -194,7 +195,7 @@ pub(crate) fn extrapolate(
             status[i].store(SET, Ordering::Relaxed);
         }
     }
-    ranks.sync(n, pressure, status);
+    ranks.sync(pressure, status);
     let mut sweep = vec![0.0; waiting.len()];
     let mut left = ranks.sum(waiting.len());
     for _ in 0..SWEEPS {
@@ -219,7 +220,7 @@ pub(crate) fn extrapolate(
             }
         }
         waiting = still;
-        ranks.sync(n, pressure, status);
+        ranks.sync(pressure, status);
         left = ranks.sum(waiting.len());
         if left == before {
             break;

@@ -17,15 +17,13 @@ use crate::particles::{Kind, Particles};
 pub(crate) const POS: u8 = 1;
 pub(crate) const VEL: u8 = 2;
 pub(crate) const PRESSURE: u8 = 4;
-pub(crate) const DENSITY: u8 = 8;
-pub(crate) const STATUS: u8 = 16;
+pub(crate) const STATUS: u8 = 8;
 
 /// The arrays a halo refresh overwrites (None: not carried).
 struct Parts<'a> {
     pos: Option<&'a mut [DVec3]>,
     vel: Option<&'a mut [DVec3]>,
     pressure: Option<&'a mut [f64]>,
-    density: Option<&'a mut [f64]>,
     status: Option<&'a [AtomicU8]>,
 }
 
@@ -39,6 +37,9 @@ pub(crate) struct Dist {
     /// Per rank: local indices of the halo copies of its particles, in local order (the same
     /// particles in the same order as its `send` to this rank: both are by cell, then id).
     recv: Vec<Vec<u32>>,
+    /// The ranks with a non-empty `send` list, and with a non-empty `recv` list.
+    to: Vec<usize>,
+    from: Vec<usize>,
     /// Rank r owns the grid's x columns `cuts[r]..cuts[r + 1]` (unpadded column numbers).
     pub cuts: Vec<usize>,
     /// Halo width in columns.
@@ -80,6 +81,21 @@ impl Dist {
         (c + self.width >= lo && c < lo) || (c >= hi && c < hi + self.width)
     }
 
+    /// `out[s]` to each rank s of `to`; what each rank of `from` sent, by rank (empty for the
+    /// others).
+    fn between(&mut self, mut out: Vec<Vec<u8>>, to: &[usize], from: &[usize]) -> Vec<Vec<u8>> {
+        let t = Instant::now();
+        let send: Vec<(usize, Vec<u8>)> = to.iter().map(|&s| (s, std::mem::take(&mut out[s]))).collect();
+        self.bytes_sent += send.iter().map(|(_, b)| b.len() as u64).sum::<u64>();
+        let got = self.comm.exchange(send, from);
+        let mut by_rank = vec![Vec::new(); self.comm.size()];
+        for (&s, b) in from.iter().zip(got) {
+            by_rank[s] = b;
+        }
+        self.comm_time += t.elapsed();
+        by_rank
+    }
+
     fn exchange(&mut self, send: Vec<Vec<u8>>) -> Vec<Vec<u8>> {
         let t = Instant::now();
         let me = self.rank();
@@ -97,7 +113,6 @@ impl Dist {
             pos: pick(POS).then_some(&mut p.pos[..]),
             vel: pick(VEL).then_some(&mut p.vel[..]),
             pressure: pick(PRESSURE).then_some(&mut p.pressure[..]),
-            density: pick(DENSITY).then_some(&mut p.number_density[..]),
             status: pick(STATUS).then_some(status),
         };
         self.refresh_parts(parts);
@@ -119,16 +134,14 @@ impl Dist {
                 if let Some(v) = &f.pressure {
                     w.f64(v[i]);
                 }
-                if let Some(v) = &f.density {
-                    w.f64(v[i]);
-                }
                 if let Some(v) = f.status {
                     w.u8(v.get(i).map_or(0, |s| s.load(Ordering::Relaxed)));
                 }
             }
             out.push(w.0);
         }
-        let got = self.exchange(out);
+        let (to, from) = (self.to.clone(), self.from.clone());
+        let got = self.between(out, &to, &from);
         for (s, bytes) in got.iter().enumerate() {
             let mut r = Reader::new(bytes);
             for &i in &self.recv[s] {
@@ -140,9 +153,6 @@ impl Dist {
                     v[i] = r.vec3();
                 }
                 if let Some(v) = &mut f.pressure {
-                    v[i] = r.f64();
-                }
-                if let Some(v) = &mut f.density {
                     v[i] = r.f64();
                 }
                 if let Some(v) = f.status {
@@ -161,7 +171,8 @@ impl Dist {
         let size = self.comm.size();
         let out: Vec<Vec<u8>> =
             (0..size).map(|s| self.recv[s].iter().map(|&i| status[i as usize].load(Ordering::Relaxed)).collect()).collect();
-        let got = self.exchange(out);
+        let (to, from) = (self.from.clone(), self.to.clone());
+        let got = self.between(out, &to, &from);
         for (s, bytes) in got.iter().enumerate() {
             for (&i, &m) in self.send[s].iter().zip(bytes) {
                 status[i as usize].fetch_max(m, Ordering::Relaxed);
@@ -221,8 +232,8 @@ impl crate::wall_pressure::Ranks for Dist {
         !self.halo[i]
     }
 
-    fn sync(&mut self, n: &mut [f64], pressure: &mut [f64], status: &[AtomicU8]) {
-        self.refresh_parts(Parts { pos: None, vel: None, pressure: Some(pressure), density: Some(n), status: Some(status) });
+    fn sync(&mut self, pressure: &mut [f64], status: &[AtomicU8]) {
+        self.refresh_parts(Parts { pos: None, vel: None, pressure: Some(pressure), status: Some(status) });
     }
 
     fn sum(&mut self, x: usize) -> usize {
@@ -295,6 +306,8 @@ impl Simulation {
             halo: Vec::new(),
             send: Vec::new(),
             recv: Vec::new(),
+            to: Vec::new(),
+            from: Vec::new(),
             cuts,
             width: pad,
             pad,
@@ -405,6 +418,8 @@ impl Simulation {
                 }
             }
         }
+        d.to = (0..size).filter(|&s| !send[s].is_empty()).collect();
+        d.from = (0..size).filter(|&s| !recv[s].is_empty()).collect();
         d.send = send;
         d.recv = recv;
     }
