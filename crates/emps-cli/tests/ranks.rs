@@ -105,6 +105,19 @@ fn more_ranks_than_the_tank_has_cells_along_x_are_refused_before_anything_is_wri
     assert!(!out.exists());
 }
 
+/// `mpirun -n 2 emps ARGS`, which must succeed.
+#[cfg(feature = "mpi")]
+fn mpirun(args: &[&str]) {
+    let run = std::process::Command::new("mpirun")
+        .args(["--oversubscribe", "-n", "2", env!("CARGO_BIN_EXE_emps")])
+        .args(args)
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+}
+
 /// Over MPI: `mpirun -n 2` gives the bytes of one process. Built with `--features mpi`; skips
 /// where mpirun is not installed.
 #[cfg(feature = "mpi")]
@@ -119,23 +132,11 @@ fn mpirun_with_two_ranks_writes_the_same_bytes_as_one_process() {
     let one = dir.path().join("one");
     ok(emps(&["run", s(&case), "-o", s(&one), "--quiet"]));
     let two = dir.path().join("two");
-    let run = std::process::Command::new("mpirun")
-        .args(["--oversubscribe", "-n", "2", env!("CARGO_BIN_EXE_emps"), "run", s(&case), "-o", s(&two), "--quiet", "--threads", "1"])
-        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
-        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
-        .output()
-        .unwrap();
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    mpirun(&["run", s(&case), "-o", s(&two), "--quiet", "--threads", "1"]);
     same_outputs(&one, &two);
     // A 2-rank checkpoint resumed on one process continues bitwise.
     let part = dir.path().join("part");
-    let first = std::process::Command::new("mpirun")
-        .args(["--oversubscribe", "-n", "2", env!("CARGO_BIN_EXE_emps"), "run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.1"])
-        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
-        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
-        .output()
-        .unwrap();
-    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    mpirun(&["run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.1"]);
     ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
     same_outputs(&one, &part);
 }

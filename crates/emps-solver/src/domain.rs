@@ -102,7 +102,8 @@ impl LocalComm {
         while st.generation == generation && !st.aborted {
             st = self.shared.turn.wait(st).unwrap_or_else(|e| e.into_inner());
         }
-        if st.aborted {
+        // Stopped while waiting (a rank that got through before the stop goes on).
+        if st.generation == generation {
             drop(st);
             std::panic::resume_unwind(Box::new(Aborted));
         }
@@ -136,8 +137,9 @@ impl Comm for LocalComm {
     }
 }
 
-/// Cost of a fluid or body particle against a wall or dummy particle's 1 (walls far from the
-/// water skip most passes).
+/// Cost of a fluid or body particle against a wall or dummy particle's 1. Dry walls skip most
+/// passes. Set on `emps bench` (the waiting of the wall-heavy rank fell from 15 ms per step
+/// with 4 to 6 ms with 25) and checked on the study's case (docs/scaling.md).
 pub const MOVING_COST: u64 = 25;
 
 /// The largest value over all ranks (exact whatever the order).

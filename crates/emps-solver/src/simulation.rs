@@ -116,6 +116,18 @@ pub struct GridState {
     pub drift: f64,
 }
 
+/// Work arrays of the grid rebuild (their contents mean nothing between rebuilds).
+#[derive(Default)]
+struct Scratch {
+    /// The cell of each particle, before the sort.
+    cells: Vec<u32>,
+    /// New index -> old index.
+    permutation: Vec<u32>,
+    kind: Vec<Kind>,
+    u16: Vec<u16>,
+    u32: Vec<u32>,
+}
+
 /// The state and the stepping machinery.
 pub struct Simulation {
     pub params: Parameters,
@@ -146,11 +158,7 @@ pub struct Simulation {
     pub sorts: u64,
     grid: CellGrid,
     next_vel: Vec<DVec3>,
-    cells: Vec<u32>,
-    permutation: Vec<u32>,
-    scratch_kind: Vec<Kind>,
-    scratch_u16: Vec<u16>,
-    scratch_u32: Vec<u32>,
+    scratch: Scratch,
     /// Upper bound of how far any particle has moved since the grid was built.
     drift: f64,
     /// Per particle, whether its extrapolated wall pressure is needed or set (see
@@ -258,11 +266,7 @@ impl Simulation {
             sorts: 0,
             grid,
             next_vel: Vec::new(),
-            cells: Vec::new(),
-            permutation: Vec::new(),
-            scratch_kind: Vec::new(),
-            scratch_u16: Vec::new(),
-            scratch_u32: Vec::new(),
+            scratch: Scratch::default(),
             drift: f64::INFINITY,
             status: Vec::new(),
             unreached: 0,
@@ -373,11 +377,11 @@ impl Simulation {
             + per(p.pressure.capacity(), 8)
             + per(p.number_density.capacity(), 8)
             + per(self.next_vel.capacity(), 24)
-            + per(self.cells.capacity(), 4)
-            + per(self.permutation.capacity(), 4)
-            + per(self.scratch_kind.capacity(), 1)
-            + per(self.scratch_u16.capacity(), 2)
-            + per(self.scratch_u32.capacity(), 4)
+            + per(self.scratch.cells.capacity(), 4)
+            + per(self.scratch.permutation.capacity(), 4)
+            + per(self.scratch.kind.capacity(), 1)
+            + per(self.scratch.u16.capacity(), 2)
+            + per(self.scratch.u32.capacity(), 4)
             + per(self.status.capacity(), 1)
             + self.grid.heap_bytes() as f64;
         arrays / n
@@ -400,26 +404,26 @@ impl Simulation {
         }
         let grid = &self.grid;
         let pos = &self.particles.pos;
-        self.cells.resize(n, 0);
-        self.cells.par_chunks_mut(4096).enumerate().for_each(|(c, chunk)| {
+        self.scratch.cells.resize(n, 0);
+        self.scratch.cells.par_chunks_mut(4096).enumerate().for_each(|(c, chunk)| {
             for (k, cell) in chunk.iter_mut().enumerate() {
                 let p = pos[c * 4096 + k];
                 *cell = if p.is_finite() { grid.cell_of(p) } else { OUTSIDE };
             }
         });
         for i in 0..n {
-            if self.cells[i] == OUTSIDE {
+            if self.scratch.cells[i] == OUTSIDE {
                 self.removed[self.particles.kind[i] as usize] += 1;
             }
         }
-        self.grid.sort(&self.cells, &self.particles.id, &mut self.permutation);
-        let perm = &self.permutation;
+        self.grid.sort(&self.scratch.cells, &self.particles.id, &mut self.scratch.permutation);
+        let perm = &self.scratch.permutation;
         let p = &mut self.particles;
         permute(&mut p.pos, perm, &mut self.next_vel);
         permute(&mut p.vel, perm, &mut self.next_vel);
-        permute(&mut p.kind, perm, &mut self.scratch_kind);
-        permute(&mut p.group, perm, &mut self.scratch_u16);
-        permute(&mut p.id, perm, &mut self.scratch_u32);
+        permute(&mut p.kind, perm, &mut self.scratch.kind);
+        permute(&mut p.group, perm, &mut self.scratch.u16);
+        permute(&mut p.id, perm, &mut self.scratch.u32);
         let kept = perm.len();
         p.pressure.resize(kept, 0.0);
         p.number_density.resize(kept, 0.0);

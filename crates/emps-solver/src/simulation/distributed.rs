@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use glam::DVec3;
 
-use super::{SetupError, Simulation};
+use super::{Scratch, SetupError, Simulation};
 use crate::domain::{all_any, all_max, all_sum, cuts, Comm, Reader, Writer, MOVING_COST};
 use crate::neighbours::OUTSIDE;
 use crate::particles::{Kind, Particles};
@@ -327,7 +327,8 @@ impl Simulation {
         select_particles(&mut self.particles, &keep);
         let cells: Vec<u32> = keep.iter().map(|&i| self.grid.cell[i as usize]).collect();
         // A subset of particles in (cell, id) order is still in that order.
-        self.grid.restore(&cells);
+        let restored = self.grid.restore(&cells);
+        debug_assert!(restored);
         dist.halo = halo;
         self.dist = Some(dist);
         self.index_halo();
@@ -517,14 +518,14 @@ impl Simulation {
         }
         let mut halo: Vec<bool> = (0..self.particles.len()).map(|i| i >= owned_count).collect();
         // Sort everything held by cell, then id.
-        self.grid.sort(&cells, &self.particles.id, &mut self.permutation);
-        let perm = &self.permutation;
+        self.grid.sort(&cells, &self.particles.id, &mut self.scratch.permutation);
+        let perm = &self.scratch.permutation;
         let p = &mut self.particles;
         super::permute(&mut p.pos, perm, &mut self.next_vel);
         super::permute(&mut p.vel, perm, &mut self.next_vel);
-        super::permute(&mut p.kind, perm, &mut self.scratch_kind);
-        super::permute(&mut p.group, perm, &mut self.scratch_u16);
-        super::permute(&mut p.id, perm, &mut self.scratch_u32);
+        super::permute(&mut p.kind, perm, &mut self.scratch.kind);
+        super::permute(&mut p.group, perm, &mut self.scratch.u16);
+        super::permute(&mut p.id, perm, &mut self.scratch.u32);
         let mut scratch_f = Vec::new();
         super::permute(&mut p.pressure, perm, &mut scratch_f);
         super::permute(&mut p.number_density, perm, &mut scratch_f);
@@ -592,11 +593,7 @@ impl Simulation {
             sorts: self.sorts,
             grid,
             next_vel: Vec::new(),
-            cells: Vec::new(),
-            permutation: Vec::new(),
-            scratch_kind: Vec::new(),
-            scratch_u16: Vec::new(),
-            scratch_u32: Vec::new(),
+            scratch: Scratch::default(),
             drift: self.drift,
             status: Vec::new(),
             unreached,
