@@ -7,12 +7,12 @@
 //! `Comm` over MPI.
 //!
 //! The decomposition (issue 10):
-//! - The tank is cut along x into slabs of whole columns of neighbour cells. A rank owns the
-//!   particles binned in its columns. The cuts balance a cost per column (a freely moving
+//! - The tank is cut into slabs of whole columns of neighbour cells along x or y, whichever is
+//!   longer (x where y is periodic). A rank owns the particles binned in its columns. The cuts balance a cost per column (a freely moving
 //!   particle counts [`MOVING_COST`], a wall or dummy 1), and they are made again at every
 //!   rebuild of the neighbour grid, so the slabs follow the water.
-//! - Each rank also holds halo copies of the particles in the `per_reach[0]` columns on either
-//!   side of its slab: every cell its particles scan. The copies are refreshed before every pass
+//! - Each rank also holds halo copies of the particles in the `per_reach` columns on either
+//!   side of its slab (one search reach): every cell its particles scan. The copies are refreshed before every pass
 //!   that reads neighbours' fields.
 //! - Within a cell particles are ordered by id (see [`CellGrid::sort`](crate::neighbours::CellGrid::sort)),
 //!   so a particle sums its neighbours in the same order as on one process, and the result is

@@ -9,14 +9,19 @@ use glam::DVec3;
 
 /// A dam break released by a gate into a tank holding a heavy block: gate, body, contact, wall
 /// extrapolation and migration between slabs all take part.
-fn dam_break(slip: WallSlip, periodic: bool) -> (Parameters, Particles, Vec<Motion>, Vec<RigidBody>, Box3) {
+fn dam_break(slip: WallSlip, periodic: bool, along_y: bool) -> (Parameters, Particles, Vec<Motion>, Vec<RigidBody>, Box3) {
     let l0 = 0.01;
-    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.32, 0.08, 0.2) };
+    // With `along_y` the same tank with x and y swapped (so the slabs are cut along y).
+    let sw = |v: DVec3| if along_y { DVec3::new(v.y, v.x, v.z) } else { v };
+    let b = |min: DVec3, max: DVec3| Box3 { min: sw(min), max: sw(max) };
+    let interior = b(DVec3::ZERO, DVec3::new(0.32, 0.08, 0.2));
     let gate = GateSpec {
-        region: Box3 { min: DVec3::new(0.1, -0.03, 0.0), max: DVec3::new(0.11, 0.11, 0.25) },
+        region: b(DVec3::new(0.1, -0.03, 0.0), DVec3::new(0.11, 0.11, 0.25)),
         motion: Motion::Gate(Gate { velocity: DVec3::new(0.0, 0.0, 1.5), start_time: 0.01, travel: 0.2 }),
     };
-    let cells = (0..3).flat_map(|k| (0..3).flat_map(move |j| (0..3).map(move |i| [20 + i, 2 + j, k]))).collect();
+    let cells = (0..3)
+        .flat_map(|k| (0..3).flat_map(move |j| (0..3).map(move |i| if along_y { [2 + j, 20 + i, k] } else { [20 + i, 2 + j, k] })))
+        .collect();
     let block = BodySpec {
         name: "block".into(),
         cells,
@@ -30,7 +35,7 @@ fn dam_break(slip: WallSlip, periodic: bool) -> (Parameters, Particles, Vec<Moti
         spacing: l0,
         origin: DVec3::ZERO,
         tank: Some(TankSpec { interior, wall_layers: 1, dummy_layers: 2, periodic_y: periodic }),
-        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(0.1, 0.08, 0.15) }],
+        fluids: vec![b(DVec3::ZERO, DVec3::new(0.1, 0.08, 0.15))],
         gates: if periodic { vec![] } else { vec![gate] },
         solids: vec![],
         bodies: if periodic { vec![] } else { vec![block] },
@@ -48,9 +53,9 @@ fn dam_break(slip: WallSlip, periodic: bool) -> (Parameters, Particles, Vec<Moti
 }
 
 /// The state after `steps` on `ranks` ranks, gathered in the one-process order.
-fn run(ranks: usize, steps: usize, slip: WallSlip, periodic: bool) -> (Particles, Vec<RigidBody>, u64, Vec<CommStats>) {
+fn run(ranks: usize, steps: usize, slip: WallSlip, periodic: bool, along_y: bool) -> (Particles, Vec<RigidBody>, u64, Vec<CommStats>) {
     let make = || {
-        let (params, particles, gates, bodies, interior) = dam_break(slip, periodic);
+        let (params, particles, gates, bodies, interior) = dam_break(slip, periodic, along_y);
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
         sim.tank = Some(interior);
         sim
@@ -113,16 +118,16 @@ fn same_bits(a: &Particles, b: &Particles) {
 #[test]
 fn a_dam_break_with_a_gate_and_a_block_gives_the_same_bits_on_two_and_three_ranks() {
     let steps = 500;
-    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false);
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false);
     // The surge has reached the block and the grid was rebuilt along the way.
     assert!(b1[0].fluid_force.length() > 0.0 && sorts > 3, "sorts {sorts}");
     for ranks in [2, 3] {
-        let (p, b, s, stats) = run(ranks, steps, WallSlip::Study, false);
+        let (p, b, s, stats) = run(ranks, steps, WallSlip::Study, false, false);
         same_bits(&p1, &p);
         assert_eq!(b1, b, "bodies on {ranks} ranks");
         assert_eq!(s, sorts);
         // Every rank owned particles and exchanged some.
-        assert!(stats.iter().all(|s| s.owned > 0 && s.halo > 0 && s.bytes_sent > 0), "{stats:?}");
+        assert!(stats.iter().all(|s| s.owned > 0 && s.halo > 0 && s.bytes_sent > 0 && s.slab_axis == 0), "{stats:?}");
         eprintln!("{ranks} ranks: {stats:?}");
     }
 }
@@ -130,14 +135,24 @@ fn a_dam_break_with_a_gate_and_a_block_gives_the_same_bits_on_two_and_three_rank
 #[test]
 fn free_slip_in_a_periodic_tank_gives_the_same_bits_on_two_ranks() {
     let steps = 300;
-    let (p1, _, _, _) = run(1, steps, WallSlip::Free, true);
-    let (p2, _, _, _) = run(2, steps, WallSlip::Free, true);
+    let (p1, _, _, _) = run(1, steps, WallSlip::Free, true, false);
+    let (p2, _, _, _) = run(2, steps, WallSlip::Free, true, false);
     same_bits(&p1, &p2);
 }
 
 #[test]
+fn a_tank_longer_in_y_is_cut_along_y_with_the_same_bits() {
+    let steps = 300;
+    let (p1, b1, _, _) = run(1, steps, WallSlip::Study, false, true);
+    let (p2, b2, _, stats) = run(2, steps, WallSlip::Study, false, true);
+    assert!(stats.iter().all(|s| s.slab_axis == 1 && s.halo > 0), "{stats:?}");
+    same_bits(&p1, &p2);
+    assert_eq!(b1, b2);
+}
+
+#[test]
 fn more_ranks_than_cells_along_x_is_refused() {
-    let (params, particles, gates, bodies, _) = dam_break(WallSlip::Study, false);
+    let (params, particles, gates, bodies, _) = dam_break(WallSlip::Study, false, false);
     let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
     let comm = LocalComm::ranks(1000).into_iter().next().unwrap();
     // A lone rank of a thousand: the refusal comes before any exchange.

@@ -40,8 +40,13 @@ pub(crate) struct Dist {
     /// The ranks with a non-empty `send` list, and with a non-empty `recv` list.
     to: Vec<usize>,
     from: Vec<usize>,
-    /// Rank r owns the grid's x columns `cuts[r]..cuts[r + 1]` (unpadded column numbers).
+    /// Rank r owns the grid's columns `cuts[r]..cuts[r + 1]` across the slab axis (unpadded
+    /// column numbers).
     pub cuts: Vec<usize>,
+    /// The slab axis (0: x, 1: y) and the cell-index stride and grid size along it.
+    axis: usize,
+    stride: usize,
+    dim: usize,
     /// Halo width in columns.
     width: usize,
     /// Padding columns before column 0 of the grid.
@@ -57,6 +62,8 @@ pub(crate) struct Dist {
 pub struct CommStats {
     pub rank: usize,
     pub ranks: usize,
+    /// The axis cut into slabs (0: x, 1: y).
+    pub slab_axis: usize,
     /// Particles this rank owns now.
     pub owned: usize,
     /// Halo copies it holds now.
@@ -68,6 +75,12 @@ pub struct CommStats {
 impl Dist {
     fn rank(&self) -> usize {
         self.comm.rank()
+    }
+
+    /// Unpadded column (along the slab axis) of grid cell `c`.
+    #[inline]
+    fn column(&self, c: u32) -> usize {
+        (c as usize / self.stride) % self.dim - self.pad
     }
 
     /// Owner of unpadded column c.
@@ -292,13 +305,17 @@ impl Simulation {
         if size <= 1 {
             return Ok(());
         }
-        let pad = self.grid.per_reach[0];
-        let columns = self.grid.dims[0] - 2 * pad;
+        let axis = Simulation::slab_axis(&self.params);
+        let pad = self.grid.per_reach[axis];
+        let columns = self.grid.dims[axis] - 2 * pad;
         debug_assert_eq!(columns, Simulation::slab_columns(&self.params));
+        let stride = if axis == 0 { 1 } else { self.grid.dims[0] };
+        let dim = self.grid.dims[axis];
+        let column = |c: u32| (c as usize / stride) % dim - pad;
         // Every rank holds the whole case: the costs are global already.
         let mut cost = vec![0u64; columns];
         for (i, &c) in self.grid.cell.iter().enumerate() {
-            cost[c as usize % self.grid.dims[0] - pad] += if self.particles.kind[i].moves_freely() { MOVING_COST } else { 1 };
+            cost[column(c)] += if self.particles.kind[i].moves_freely() { MOVING_COST } else { 1 };
         }
         let cuts = cuts(&cost, size).ok_or(SetupError::TooManyRanks { ranks: size, columns })?;
         let mut dist = Dist {
@@ -309,6 +326,9 @@ impl Simulation {
             to: Vec::new(),
             from: Vec::new(),
             cuts,
+            axis,
+            stride,
+            dim,
             width: pad,
             pad,
             bytes_sent: 0,
@@ -317,7 +337,7 @@ impl Simulation {
         let me = dist.rank();
         let (mut keep, mut halo) = (Vec::new(), Vec::new());
         for (i, &c) in self.grid.cell.iter().enumerate() {
-            let col = c as usize % self.grid.dims[0] - pad;
+            let col = dist.column(c);
             let own = dist.owner(col) == me;
             if own || dist.halo_of(me, col) {
                 keep.push(i as u32);
@@ -338,12 +358,29 @@ impl Simulation {
         Ok(())
     }
 
-    /// How many columns of neighbour cells the grid of `params` has along x: the most ranks a
-    /// split run can have (each slab is at least one column).
-    pub fn slab_columns(params: &crate::Parameters) -> usize {
+    /// The axis a split run cuts into slabs: the longer of x and y (x where they are equal,
+    /// and where y is periodic: a slab would then meet its own images across the seam).
+    pub fn slab_axis(params: &crate::Parameters) -> usize {
+        let size = params.domain_max - params.domain_min;
+        if !params.periodic_y && size.y > size.x {
+            1
+        } else {
+            0
+        }
+    }
+
+    /// Unpadded neighbour cells of the grid of `params` along x and y (as the grid counts
+    /// them on a non-periodic axis).
+    fn cells_along(params: &crate::Parameters) -> [usize; 2] {
         let reach = params.re() + 2.0 * params.skin * params.spacing;
-        let cell = reach / params.cells_per_reach[0].max(1) as f64;
-        ((params.domain_max.x - params.domain_min.x) / cell).ceil().max(1.0) as usize
+        let along = |a: usize, len: f64| (len / (reach / params.cells_per_reach[a].max(1) as f64)).ceil().max(1.0) as usize;
+        [along(0, params.domain_max.x - params.domain_min.x), along(1, params.domain_max.y - params.domain_min.y)]
+    }
+
+    /// How many columns of neighbour cells the grid of `params` has along its slab axis: the
+    /// most ranks a split run can have (each slab is at least one column).
+    pub fn slab_columns(params: &crate::Parameters) -> usize {
+        Simulation::cells_along(params)[Simulation::slab_axis(params)]
     }
 
     /// Refuses `ranks` ranks for the grid of `params` (before anything is built or written).
@@ -371,6 +408,7 @@ impl Simulation {
             Some(d) => CommStats {
                 rank: d.rank(),
                 ranks: d.comm.size(),
+                slab_axis: d.axis,
                 owned: d.halo.iter().filter(|h| !**h).count(),
                 halo: d.halo.iter().filter(|h| **h).count(),
                 bytes_sent: d.bytes_sent,
@@ -408,7 +446,7 @@ impl Simulation {
         let me = d.rank();
         let (mut send, mut recv) = (vec![Vec::new(); size], vec![Vec::new(); size]);
         for (i, &c) in self.grid.cell.iter().enumerate() {
-            let col = c as usize % self.grid.dims[0] - d.pad;
+            let col = d.column(c);
             if d.halo[i] {
                 recv[d.owner(col)].push(i as u32);
             } else {
@@ -465,9 +503,8 @@ impl Simulation {
         select_particles(&mut self.particles, &inside);
         select(&mut cells, &inside);
         // New cuts from the cost of every rank's particles.
-        let dims0 = self.grid.dims[0];
-        let pad = d.pad;
-        let column = |c: u32| c as usize % dims0 - pad;
+        let (stride, dim, pad) = (d.stride, d.dim, d.pad);
+        let column = |c: u32| (c as usize / stride) % dim - pad;
         let mut cost = vec![0u64; d.cuts[size]];
         for (i, &c) in cells.iter().enumerate() {
             cost[column(c)] += if self.particles.kind[i].moves_freely() { MOVING_COST } else { 1 };
