@@ -701,6 +701,7 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
     let mut last_good = LastGood::of(view.as_ref().unwrap_or(&sim), &observer);
     let mut failure = None;
     let schedule = Schedule { every, checkpoint_every, end_step };
+    let instrument_list = observer.instruments();
     while sim.step < end_step {
         if let Err(e) = sim.advance() {
             failure = Some(e);
@@ -708,10 +709,15 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         }
         progress.update(a.quiet, &sim, end_step, first);
         if split {
-            if !(schedule.output(sim.step) || observer.due(sim.step)) {
+            if schedule.output(sim.step) {
+                view = sim.gathered();
+            } else if observer.due(sim.step) {
+                // Only the particles the instruments read at this step.
+                let boxes = emps_io::instruments::support(&instrument_list, sim.step, &sim);
+                view = sim.gathered_within(boxes.as_deref());
+            } else {
                 continue;
             }
-            view = sim.gathered();
         }
         let seen = view.as_ref().unwrap_or(&sim);
         observer.observe(seen)?;
@@ -890,8 +896,11 @@ fn worker(a: &RunArgs, comm: Arc<dyn Comm>) -> Result<()> {
             failed = true;
             break;
         }
-        if schedule.output(sim.step) || emps_io::instruments::due(&instruments, sim.step) {
+        if schedule.output(sim.step) {
             sim.gathered();
+        } else if emps_io::instruments::due(&instruments, sim.step) {
+            let boxes = emps_io::instruments::support(&instruments, sim.step, &sim);
+            sim.gathered_within(boxes.as_deref());
         }
     }
     sim.gathered();

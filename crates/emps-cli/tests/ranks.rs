@@ -157,3 +157,54 @@ fn a_split_resume_from_another_cases_checkpoint_is_refused_on_every_rank() {
     // Nothing of the first run was touched.
     assert!(before == outputs(&out));
 }
+
+/// Between outputs a split run gathers only the particles around its instruments: every kind
+/// reads the same on 3 ranks as on one process (a gauge, a front, a probe, sensors on the floor
+/// and on two walls, one averaging, face loads).
+#[test]
+fn every_instrument_reads_the_same_on_three_ranks() {
+    let dir = tempfile::tempdir().unwrap();
+    let still = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../cases/still_water.toml")).unwrap();
+    let case = dir.path().join("still.toml");
+    std::fs::write(
+        &case,
+        still
+            + r#"
+[[gauge]]
+name = "g"
+position = [0.05, 0.05]
+[[front]]
+name = "f"
+start = [0.0, 0.05]
+[[probe]]
+name = "p"
+position = [0.1, 0.05, 0.07]
+[[pressure_sensor]]
+name = "floor"
+position = [0.05, 0.05, 0.0]
+[[pressure_sensor]]
+name = "side"
+position = [0.2, 0.05, 0.04]
+average = 0.005
+[[pressure_sensor]]
+name = "side_x0"
+position = [0.0, 0.05, 0.1]
+interval = 0.002
+[[load]]
+name = "fl"
+face = "floor"
+[[load]]
+name = "xmin"
+face = "x_min"
+[[load]]
+name = "ymax"
+face = "y_max"
+"#,
+    )
+    .unwrap();
+    let (one, three) = (dir.path().join("one"), dir.path().join("three"));
+    ok(emps(&["run", s(&case), "-o", s(&one), "--quiet", "--end-time", "0.15"]));
+    ok(emps(&["run", s(&case), "-o", s(&three), "--quiet", "--end-time", "0.15", "--ranks", "3"]));
+    same_outputs(&one, &three);
+    assert_eq!(std::fs::read_dir(one.join("instruments")).unwrap().count(), 9);
+}

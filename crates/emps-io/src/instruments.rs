@@ -221,6 +221,57 @@ pub fn due<'a>(instruments: impl IntoIterator<Item = &'a Instrument>, step: u64)
     instruments.into_iter().any(|i| step % i.every == 0 || matches!(i.measure, Measure::Sensor { window: 1.., .. }))
 }
 
+/// The boxes `(lo, hi)` holding every particle that the instruments sampled at `step` read
+/// (those due then, and the averaging sensors), for a split run to gather only those; None where
+/// one of them reads particles that no box bounds beforehand (a load on a gate, paddle or
+/// obstacle). Computed from
+/// what every rank holds alike (the instruments, the bodies' and gates' poses, the parameters).
+pub fn support(instruments: &[Instrument], step: u64, sim: &Simulation) -> Option<Vec<(DVec3, DVec3)>> {
+    let p = &sim.params;
+    // Two search reaches: the particles a point's neighbours see, and how far any moved since
+    // the grid was built.
+    let m = 2.0 * (p.re() + 2.0 * p.skin * p.spacing);
+    let tall = |x: f64, y: f64, r: f64| (DVec3::new(x - r, y - r, f64::NEG_INFINITY), DVec3::new(x + r, y + r, f64::INFINITY));
+    let mut out = Vec::new();
+    for ins in instruments {
+        let averaging = matches!(ins.measure, Measure::Sensor { window: 1.., .. });
+        if step % ins.every != 0 && !averaging {
+            continue;
+        }
+        match &ins.measure {
+            Measure::Gauge { x, y, radius, .. } => out.push(tall(*x, *y, radius + m)),
+            Measure::Front { start, dir, length, radius, .. } => {
+                let end = *start + *dir * *length;
+                let (lo, hi) = (start.min(end), start.max(end));
+                let r = radius + m;
+                out.push((DVec3::new(lo.x - r, lo.y - r, f64::NEG_INFINITY), DVec3::new(hi.x + r, hi.y + r, f64::INFINITY)));
+            }
+            Measure::Sensor { footprint: Some(f), .. } => out.push((f.lo - DVec3::splat(m), f.hi + DVec3::splat(m))),
+            Measure::Sensor { mount, radius, footprint: None, .. } => {
+                let x = mount.position(sim);
+                out.push((x - DVec3::splat(radius + m), x + DVec3::splat(radius + m)));
+            }
+            Measure::Probe { position, radius } => out.push((*position - DVec3::splat(radius + m), *position + DVec3::splat(radius + m))),
+            // A tank face: everything within reach of its plane and behind it.
+            Measure::WallLoad { part: Part::Face(face, interior), .. } => {
+                let (mut lo, mut hi) = (DVec3::NEG_INFINITY, DVec3::INFINITY);
+                match face {
+                    Face::Floor => hi.z = interior.min.z + m,
+                    Face::XMin => hi.x = interior.min.x + m,
+                    Face::XMax => lo.x = interior.max.x - m,
+                    Face::YMin => hi.y = interior.min.y + m,
+                    Face::YMax => lo.y = interior.max.y - m,
+                }
+                out.push((lo, hi));
+            }
+            // Gates, paddles and obstacles: wherever their particles went.
+            Measure::WallLoad { .. } => return None,
+            Measure::BodyLoad { .. } => {}
+        }
+    }
+    Some(out)
+}
+
 /// Samples and writes the instruments.
 pub struct InstrumentObserver {
     instruments: Vec<(Instrument, SeriesFile)>,
@@ -286,6 +337,11 @@ impl InstrumentObserver {
     /// for that step only).
     pub fn due(&self, step: u64) -> bool {
         due(self.instruments.iter().map(|(i, _)| i), step)
+    }
+
+    /// The instruments, as given.
+    pub fn instruments(&self) -> Vec<Instrument> {
+        self.instruments.iter().map(|(i, _)| i.clone()).collect()
     }
 
     pub fn observe(&mut self, sim: &Simulation) -> Result<(), IoError> {

@@ -581,10 +581,19 @@ impl Simulation {
     /// read an unsplit simulation. Collective; an unsplit simulation returns None (observe it
     /// directly).
     pub fn gathered(&mut self) -> Option<Simulation> {
+        self.gathered_within(None)
+    }
+
+    /// Like [`gathered`](Self::gathered), with only the particles inside one of `boxes` (each
+    /// `(lo, hi)`; None: all). The particles kept are in the one-process order, so what an
+    /// instrument sums over them comes out bitwise as from the whole state, where the boxes hold
+    /// everything it reads. Collective; every rank must pass the same boxes.
+    pub fn gathered_within(&mut self, boxes: Option<&[(DVec3, DVec3)]>) -> Option<Simulation> {
         let mut d = self.dist.take()?;
         let mut w = Writer(Vec::new());
+        let inside = |x: DVec3| boxes.is_none_or(|b| b.iter().any(|(lo, hi)| x.cmpge(*lo).all() && x.cmple(*hi).all()));
         for i in 0..self.particles.len() {
-            if !d.halo[i] {
+            if !d.halo[i] && inside(self.particles.pos[i]) {
                 put_record(&mut w, &self.particles, i, self.grid.cell[i]);
             }
         }
