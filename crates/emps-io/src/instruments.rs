@@ -218,7 +218,7 @@ pub struct Instrument {
 /// Whether any of `instruments` reads the state at `step`: one due then, or an averaging sensor
 /// (sampled every step).
 pub fn due<'a>(instruments: impl IntoIterator<Item = &'a Instrument>, step: u64) -> bool {
-    instruments.into_iter().any(|i| step % i.every == 0 || matches!(i.measure, Measure::Sensor { window: 1.., .. }))
+    instruments.into_iter().any(|i| step.is_multiple_of(i.every) || matches!(i.measure, Measure::Sensor { window: 1.., .. }))
 }
 
 /// The boxes `(lo, hi)` holding every particle that the instruments sampled at `step` read
@@ -235,7 +235,7 @@ pub fn support(instruments: &[Instrument], step: u64, sim: &Simulation) -> Optio
     let mut out = Vec::new();
     for ins in instruments {
         let averaging = matches!(ins.measure, Measure::Sensor { window: 1.., .. });
-        if step % ins.every != 0 && !averaging {
+        if !step.is_multiple_of(ins.every) && !averaging {
             continue;
         }
         match &ins.measure {
