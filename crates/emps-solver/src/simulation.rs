@@ -921,7 +921,8 @@ impl Simulation {
         Ok(())
     }
 
-    /// Energies, extremes and losses of the current state.
+    /// Energies, extremes and losses of the current state (of this rank's particles on a split
+    /// simulation: take them from its [`gathered`](Self::gathered) view).
     pub fn diagnostics(&self) -> Diagnostics {
         let p = &self.particles;
         let m = self.params.density * self.params.spacing.powi(3);

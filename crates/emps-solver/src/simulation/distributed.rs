@@ -299,10 +299,11 @@ fn select_particles(p: &mut Particles, keep: &[u32]) {
 
 impl Simulation {
     /// Splits this simulation, made from the whole case on every rank, over the ranks of `comm`:
-    /// each keeps its slab and the halo around it. Collective. A single rank changes nothing.
+    /// each keeps its slab and the halo around it. Collective. A single rank, or a simulation
+    /// split already, changes nothing.
     pub fn distribute(&mut self, comm: Arc<dyn Comm>) -> Result<(), SetupError> {
         let size = comm.size();
-        if size <= 1 {
+        if size <= 1 || self.dist.is_some() {
             return Ok(());
         }
         let axis = Simulation::slab_axis(&self.params);
