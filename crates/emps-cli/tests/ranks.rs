@@ -230,3 +230,18 @@ fn a_split_run_blows_up_as_one_process_does() {
     same_outputs(&one, &two);
     assert!(two.join("snapshots/last_good.vtu").is_file() && two.join("checkpoint_last_good.bin").is_file());
 }
+
+/// `emps bench --ranks 2` reports the split: both ranks own particles, hold a halo and send bytes.
+#[test]
+fn the_split_benchmark_reports_each_rank() {
+    let out = ok(emps(&["bench", "--steps", "5", "--spacing", "0.01", "--ranks", "2", "--json"]));
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["ranks"], 2);
+    let ranks = j["per_rank"].as_array().unwrap();
+    assert_eq!(ranks.len(), 2);
+    let owned: u64 = ranks.iter().map(|r| r["owned"].as_u64().unwrap()).sum();
+    assert_eq!(owned, j["particles"].as_u64().unwrap());
+    assert!(ranks.iter().all(|r| r["halo"].as_u64().unwrap() > 0 && r["bytes_sent_per_step"].as_f64().unwrap() > 0.0), "{ranks:?}");
+    let refused = emps(&["bench", "--steps", "5", "--spacing", "0.01", "--ranks", "2", "--instruments", "10"]);
+    assert_eq!(refused.status.code(), Some(1));
+}
