@@ -467,6 +467,11 @@ pub fn check(a: CheckArgs) -> Result<()> {
             emps_solver::WallSlip::Free => "free-slip (fixed walls push along their normals only; gates and paddles fully)",
         }
     );
+    println!(
+        "  split runs (mpirun -n N, --ranks N): at most {} ranks, in slabs along {}",
+        Simulation::slab_columns(p),
+        ["x", "y"][Simulation::slab_axis(p)]
+    );
     for (i, info) in case.paddle_info.iter().enumerate() {
         println!("  paddle {i}: {info}");
     }

@@ -100,6 +100,9 @@ fn more_ranks_than_the_tank_has_cells_along_x_are_refused_before_anything_is_wri
     assert!(err.contains("500 ranks for a tank 123 neighbour cells long") && err.contains("run on at most 123"), "{err}");
     assert_eq!(err.lines().count(), 1, "{err}");
     assert!(!out.exists());
+    // `emps check` tells the limit beforehand.
+    let check = ok(emps(&["check", case]));
+    assert!(String::from_utf8_lossy(&check.stdout).contains("at most 123 ranks, in slabs along x"));
     let zero = emps(&["run", case, "-o", s(&out), "--ranks", "0"]);
     assert_eq!(zero.status.code(), Some(1));
     assert!(!out.exists());
