@@ -778,7 +778,7 @@ impl Case {
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| err(at("simulation", 0, "spacing"), "simulation", e.to_string()))?;
         if periodic_y {
-            let reach = params.re() + 2.0 * params.skin * l0;
+            let reach = params.search_reach();
             if tmax.y - tmin.y < 3.0 * reach {
                 return Err(err(
                     at("tank", 0, "periodic"),

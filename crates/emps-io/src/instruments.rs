@@ -230,7 +230,7 @@ pub fn support(instruments: &[Instrument], step: u64, sim: &Simulation) -> Optio
     let p = &sim.params;
     // Two search reaches: the particles a point's neighbours see, and how far any moved since
     // the grid was built.
-    let m = 2.0 * (p.re() + 2.0 * p.skin * p.spacing);
+    let m = 2.0 * p.search_reach();
     let tall = |x: f64, y: f64, r: f64| (DVec3::new(x - r, y - r, f64::NEG_INFINITY), DVec3::new(x + r, y + r, f64::INFINITY));
     let mut out = Vec::new();
     for ins in instruments {

@@ -202,6 +202,14 @@ impl CellGrid {
         Some(Self::build(min, max, reach, skin, per_reach, true))
     }
 
+    /// Cells per axis inside the padding, for a box `[min, max]` without a periodic axis.
+    pub fn unpadded_cells(min: DVec3, max: DVec3, reach: f64, per_reach: [usize; 3]) -> [usize; 3] {
+        let m = per_reach.map(|m| m.max(1));
+        let cell_size = DVec3::new(reach / m[0] as f64, reach / m[1] as f64, reach / m[2] as f64);
+        let n = ((max - min) / cell_size).ceil().max(DVec3::ONE);
+        [n.x as usize, n.y as usize, n.z as usize]
+    }
+
     fn build(min: DVec3, max: DVec3, reach: f64, skin: f64, per_reach: [usize; 3], periodic_y: bool) -> CellGrid {
         let m = per_reach.map(|m| m.max(1));
         let mut cell_size = DVec3::new(reach / m[0] as f64, reach / m[1] as f64, reach / m[2] as f64);
@@ -212,11 +220,11 @@ impl CellGrid {
             cell_size.y = length / cells as f64;
             periodic = Some(PeriodicY { min: min.y, length, cells });
         }
-        let mut n = ((max - min) / cell_size).ceil().max(DVec3::ONE);
+        let mut n = CellGrid::unpadded_cells(min, max, reach, per_reach);
         if let Some(p) = periodic {
-            n.y = p.cells as f64;
+            n[1] = p.cells;
         }
-        let dims = [n.x as usize + 2 * m[0], n.y as usize + 2 * m[1], n.z as usize + 2 * m[2]];
+        let dims = [n[0] + 2 * m[0], n[1] + 2 * m[1], n[2] + 2 * m[2]];
         let (gx, gxy) = (dims[0] as isize, (dims[0] * dims[1]) as isize);
         let mi = m.map(|m| m as isize);
         let (mut rows, mut row_dy) = (Vec::new(), Vec::new());

@@ -128,6 +128,11 @@ impl Parameters {
         self.effective_radius * self.spacing
     }
 
+    /// The neighbour search's reach (m): re plus twice the skin (see [`crate::neighbours`]).
+    pub fn search_reach(&self) -> f64 {
+        self.re() + 2.0 * self.skin * self.spacing
+    }
+
     /// The largest dt within both Courant limits.
     pub fn auto_dt(&self) -> f64 {
         (ACOUSTIC_COURANT * self.spacing / self.sound_speed).min(VELOCITY_COURANT * self.spacing / self.max_speed)

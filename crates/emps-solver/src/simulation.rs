@@ -219,7 +219,7 @@ impl Simulation {
                 }
             }
         }
-        let reach = params.re() + 2.0 * params.skin * params.spacing;
+        let reach = params.search_reach();
         // The collision scan covers one cell around a particle's cell.
         let finest = *params.cells_per_reach.iter().max().unwrap_or(&1) as f64;
         if (params.collision_distance + 2.0 * params.skin) * params.spacing > reach / finest {
@@ -446,10 +446,13 @@ impl Simulation {
     }
 
     /// A rebuild within a step (after the predictor or the collision moved particles).
-    fn ensure_grid(&mut self) {
-        if self.rebuild_grid_if_needed() {
+    /// Returns whether it rebuilt (a split simulation's halo is then fresh).
+    fn ensure_grid(&mut self) -> bool {
+        let rebuilt = self.rebuild_grid_if_needed();
+        if rebuilt {
             self.extra_sorts += 1;
         }
+        rebuilt
     }
 
     /// Number density and pressure at the current positions.
@@ -542,7 +545,8 @@ impl Simulation {
 
         // Sort by cell at r^n (and drop particles that left the domain) when some particle may
         // have moved farther than the skin since the last sort; the search reach covers the rest.
-        if self.rebuild_grid_if_needed() {
+        let rebuilt = self.rebuild_grid_if_needed();
+        if rebuilt {
             self.sorts += 1;
         }
 
@@ -576,8 +580,12 @@ impl Simulation {
             });
         }
 
-        // The halo copies take their owners' positions and velocities (gates' included).
-        self.refresh_halo(POS | VEL);
+        // The halo copies take their owners' positions and velocities (gates' included). After a
+        // rebuild they hold them already: the rebuild sent whole records, and a gate's or
+        // paddle's velocity above comes out the same on every rank from the same position.
+        if !rebuilt {
+            self.refresh_halo(POS | VEL);
+        }
 
         // Contact forces on rigid bodies at r^n.
         let t = Instant::now();
@@ -635,8 +643,9 @@ impl Simulation {
         self.timers.viscosity += t.elapsed();
 
         // 3. Collision at r*.
-        self.ensure_grid();
-        self.refresh_halo(POS | VEL);
+        if !self.ensure_grid() {
+            self.refresh_halo(POS | VEL);
+        }
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
         {
@@ -659,8 +668,9 @@ impl Simulation {
 
         // 4. Number density and pressure at the corrected r*: the passes up to the pressure
         // gradient read the halo's positions, not its velocities.
-        self.ensure_grid();
-        self.refresh_halo(POS);
+        if !self.ensure_grid() {
+            self.refresh_halo(POS);
+        }
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
         self.update_pressure();
@@ -708,7 +718,7 @@ impl Simulation {
         self.timers.bodies += t.elapsed();
         let t = Instant::now();
         self.step += 1;
-        let check = self.check_blow_up_everywhere();
+        let check = self.check_blow_up();
         self.timers.update += t.elapsed();
         check
     }
@@ -874,44 +884,24 @@ impl Simulation {
         }
     }
 
-    /// [`check_blow_up`](Self::check_blow_up) over all ranks.
-    fn check_blow_up_everywhere(&mut self) -> Result<(), StepError> {
-        if self.dist.is_none() {
-            return self.check_blow_up();
-        }
-        let p = &self.particles;
-        let local = (0..p.len())
-            .filter(|&i| !self.is_halo(i))
-            .map(|i| (i, if p.vel[i].is_finite() && p.pos[i].is_finite() { p.vel[i].length_squared() } else { f64::INFINITY }))
-            .fold(None, |a: Option<(usize, f64)>, b| if a.is_none_or(|a| b.1 > a.1) { Some(b) } else { a })
-            .map(|(i, s)| (s, i));
-        let Some((speed2, id, kind)) = self.worst_particle(local) else { return Ok(()) };
-        let limit = self.params.blow_up_factor * self.params.max_speed;
-        let (time, step, kind) = (self.time(), self.step, kind.name());
-        if !speed2.is_finite() {
-            return Err(StepError::NotFinite { time, step, id, kind });
-        }
-        if speed2 > limit * limit {
-            return Err(StepError::BlowUp { time, step, id, kind, speed: speed2.sqrt(), limit });
-        }
-        Ok(())
-    }
-
     /// Stops on a non-finite value or a speed far beyond u_max.
-    fn check_blow_up(&self) -> Result<(), StepError> {
+    /// Over all ranks on a split simulation (halo copies left out): the fastest particle, the
+    /// first in the one-process order among equals.
+    fn check_blow_up(&mut self) -> Result<(), StepError> {
         let p = &self.particles;
         let limit = self.params.blow_up_factor * self.params.max_speed;
+        let halo = self.dist.as_ref().map(|d| &d.halo[..]);
         let (worst, speed2) = p
             .vel
             .par_iter()
             .zip(p.pos.par_iter())
             .enumerate()
+            .filter(|(i, _)| !halo.is_some_and(|h| h[*i]))
             .map(|(i, (v, x))| if v.is_finite() && x.is_finite() { (i, v.length_squared()) } else { (i, f64::INFINITY) })
             .reduce(|| (usize::MAX, -1.0), |a, b| if b.1 > a.1 || (b.1 == a.1 && b.0 < a.0) { b } else { a });
-        if worst == usize::MAX {
-            return Ok(());
-        }
-        let (time, step, id, kind) = (self.time(), self.step, p.id[worst], p.kind[worst].name());
+        let local = (worst != usize::MAX).then_some((speed2, worst));
+        let Some((speed2, id, kind)) = self.worst_particle(local) else { return Ok(()) };
+        let (time, step, kind) = (self.time(), self.step, kind.name());
         if !speed2.is_finite() {
             return Err(StepError::NotFinite { time, step, id, kind });
         }

@@ -10,7 +10,7 @@ use glam::DVec3;
 
 use super::{Scratch, SetupError, Simulation};
 use crate::domain::{all_any, all_max, all_sum, cuts, Comm, Reader, Writer, MOVING_COST};
-use crate::neighbours::OUTSIDE;
+use crate::neighbours::{CellGrid, OUTSIDE};
 use crate::particles::{Kind, Particles};
 
 /// Fields a halo refresh carries.
@@ -86,6 +86,13 @@ impl Dist {
     /// Owner of unpadded column c.
     fn owner(&self, c: usize) -> usize {
         self.cuts.partition_point(|&x| x <= c) - 1
+    }
+
+    /// The ranks whose slabs lie within a halo width of column c: the only ones whose halo can
+    /// take it (so a particle is not tested against every rank).
+    fn near(&self, c: usize) -> std::ops::RangeInclusive<usize> {
+        let last = self.cuts[self.cuts.len() - 1] - 1;
+        self.owner(c.saturating_sub(self.width))..=self.owner((c + self.width).min(last))
     }
 
     /// Whether rank s's halo takes column c (within `width` of its slab, outside it).
@@ -283,8 +290,8 @@ fn get_record(r: &mut Reader, p: &mut Particles, cells: &mut Vec<u32>) {
 }
 
 /// Keeps entries `keep` (increasing) of `v`.
-fn select<T: Copy>(v: &mut Vec<T>, keep: &[u32]) {
-    *v = keep.iter().map(|&i| v[i as usize]).collect();
+fn select<T: Copy + Send + Sync>(v: &mut Vec<T>, keep: &[u32]) {
+    super::permute(v, keep, &mut Vec::new());
 }
 
 fn select_particles(p: &mut Particles, keep: &[u32]) {
@@ -370,18 +377,11 @@ impl Simulation {
         }
     }
 
-    /// Unpadded neighbour cells of the grid of `params` along x and y (as the grid counts
-    /// them on a non-periodic axis).
-    fn cells_along(params: &crate::Parameters) -> [usize; 2] {
-        let reach = params.re() + 2.0 * params.skin * params.spacing;
-        let along = |a: usize, len: f64| (len / (reach / params.cells_per_reach[a].max(1) as f64)).ceil().max(1.0) as usize;
-        [along(0, params.domain_max.x - params.domain_min.x), along(1, params.domain_max.y - params.domain_min.y)]
-    }
-
     /// How many columns of neighbour cells the grid of `params` has along its slab axis: the
     /// most ranks a split run can have (each slab is at least one column).
     pub fn slab_columns(params: &crate::Parameters) -> usize {
-        Simulation::cells_along(params)[Simulation::slab_axis(params)]
+        let reach = params.search_reach();
+        CellGrid::unpadded_cells(params.domain_min, params.domain_max, reach, params.cells_per_reach)[Simulation::slab_axis(params)]
     }
 
     /// Refuses `ranks` ranks for the grid of `params` (before anything is built or written).
@@ -451,9 +451,9 @@ impl Simulation {
             if d.halo[i] {
                 recv[d.owner(col)].push(i as u32);
             } else {
-                for (s, list) in send.iter_mut().enumerate() {
+                for s in d.near(col) {
                     if s != me && d.halo_of(s, col) {
-                        list.push(i as u32);
+                        send[s].push(i as u32);
                     }
                 }
             }
@@ -540,9 +540,9 @@ impl Simulation {
         let mut out: Vec<Writer> = (0..size).map(|_| Writer(Vec::new())).collect();
         for (i, &c) in cells.iter().enumerate() {
             let col = column(c);
-            for (s, w) in out.iter_mut().enumerate() {
+            for s in d.near(col) {
                 if s != me && d.halo_of(s, col) {
-                    put_record(w, &self.particles, i, c);
+                    put_record(&mut out[s], &self.particles, i, c);
                 }
             }
         }
@@ -592,18 +592,37 @@ impl Simulation {
     pub fn gathered_within(&mut self, boxes: Option<&[(DVec3, DVec3)]>) -> Option<Simulation> {
         let mut d = self.dist.take()?;
         let mut w = Writer(Vec::new());
-        let inside = |x: DVec3| boxes.is_none_or(|b| b.iter().any(|(lo, hi)| x.cmpge(*lo).all() && x.cmple(*hi).all()));
-        for i in 0..self.particles.len() {
-            if !d.halo[i] && inside(self.particles.pos[i]) {
-                put_record(&mut w, &self.particles, i, self.grid.cell[i]);
+        let picked: Vec<usize> = match boxes {
+            None => (0..self.particles.len()).filter(|&i| !d.halo[i]).collect(),
+            Some(boxes) => {
+                // The particles binned in the cells over each box (widened by how far any has
+                // moved since), then those inside it; in particle order, each once.
+                let (pos, margin) = (&self.particles.pos, DVec3::splat(self.drift.min(1e30)));
+                let finite = |v: DVec3| v.clamp(DVec3::splat(-1e30), DVec3::splat(1e30));
+                let mut picked = Vec::new();
+                for (lo, hi) in boxes {
+                    self.grid.for_each_in_box(finite(*lo - margin), finite(*hi + margin), |i| {
+                        if !d.halo[i] && pos[i].cmpge(*lo).all() && pos[i].cmple(*hi).all() {
+                            picked.push(i);
+                        }
+                    });
+                }
+                picked.sort_unstable();
+                picked.dedup();
+                picked
             }
+        };
+        for i in picked {
+            put_record(&mut w, &self.particles, i, self.grid.cell[i]);
         }
         let size = d.comm.size();
         let mut out = vec![Vec::new(); size];
         out[0] = w.0;
         let got = d.exchange(out);
-        let removed = all_sum(&*d.comm, &self.removed);
-        let unreached = d.sum(self.unreached);
+        // The counts in one reduction: particles out by kind, then the unreached walls.
+        let r = self.removed;
+        let counts = all_sum(&*d.comm, &[r[0], r[1], r[2], r[3], self.unreached as u64]);
+        let (removed, unreached) = ([counts[0], counts[1], counts[2], counts[3]], counts[4] as usize);
         let is_root = d.rank() == 0;
         self.dist = Some(d);
         if !is_root {
@@ -634,7 +653,7 @@ impl Simulation {
             bodies: self.bodies.clone(),
             tank: self.tank,
             step: self.step,
-            removed: removed.try_into().unwrap_or([0; 4]),
+            removed,
             timers: self.timers,
             extra_sorts: self.extra_sorts,
             sorts: self.sorts,
