@@ -670,9 +670,8 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         eprintln!("warning: {w}");
     }
     let dt = sim.params.dt;
-    let end_step = (case.end_time / dt).round() as u64;
-    let every = ((case.output_interval / dt).round() as u64).max(1);
-    let checkpoint_every = if case.checkpoint_interval > 0.0 { ((case.checkpoint_interval / dt).round() as u64).max(1) } else { u64::MAX };
+    let schedule = Schedule::of(&case, dt);
+    let end_step = schedule.end_step;
     let snapshots = case.parsed.output.snapshots;
     let walls_in_snapshots = case.parsed.output.wall_pressure;
     let instrument_definitions = instruments.definitions.clone();
@@ -705,7 +704,6 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
     let mut progress = Progress::new(a.quiet, end_step, first);
     let mut last_good = LastGood::of(view.as_ref().unwrap_or(&sim), &observer);
     let mut failure = None;
-    let schedule = Schedule { every, checkpoint_every, end_step };
     let instrument_list = observer.instruments();
     while sim.step < end_step {
         if let Err(e) = sim.advance() {
@@ -856,6 +854,15 @@ struct Schedule {
 }
 
 impl Schedule {
+    /// The case's end, output and checkpoint intervals in steps of `dt`.
+    fn of(case: &Case, dt: f64) -> Schedule {
+        let end_step = (case.end_time / dt).round() as u64;
+        let every = ((case.output_interval / dt).round() as u64).max(1);
+        let checkpoint_every =
+            if case.checkpoint_interval > 0.0 { ((case.checkpoint_interval / dt).round() as u64).max(1) } else { u64::MAX };
+        Schedule { every, checkpoint_every, end_step }
+    }
+
     fn record(&self, step: u64) -> bool {
         step.is_multiple_of(self.every) || step == self.end_step
     }
@@ -890,10 +897,8 @@ fn worker(a: &RunArgs, comm: Arc<dyn Comm>) -> Result<()> {
     sim.damping = case.damping.clone();
     sim.distribute(comm.clone())?;
     let dt = sim.params.dt;
-    let end_step = (case.end_time / dt).round() as u64;
-    let every = ((case.output_interval / dt).round() as u64).max(1);
-    let checkpoint_every = if case.checkpoint_interval > 0.0 { ((case.checkpoint_interval / dt).round() as u64).max(1) } else { u64::MAX };
-    let schedule = Schedule { every, checkpoint_every, end_step };
+    let schedule = Schedule::of(&case, dt);
+    let end_step = schedule.end_step;
     sim.gathered();
     let mut failed = false;
     while sim.step < end_step {
