@@ -138,6 +138,29 @@ mod over_mpi {
             })
         }
 
+        /// Non-blocking receives (into buffers of the known lengths) and sends posted, then
+        /// `work`, then the waits.
+        fn exchange_while(&self, send: Vec<(usize, Vec<u8>)>, from: &[(usize, usize)], work: &mut dyn FnMut()) -> Vec<Vec<u8>> {
+            let mut got: Vec<Vec<u8>> = from.iter().map(|&(_, len)| vec![0u8; len]).collect();
+            mpi::request::scope(|scope| {
+                let receives: Vec<_> = from
+                    .iter()
+                    .zip(got.iter_mut())
+                    .map(|(&(r, _), buf)| self.world.process_at_rank(r as i32).immediate_receive_into(scope, &mut buf[..]))
+                    .collect();
+                let sends: Vec<_> =
+                    send.iter().map(|(to, bytes)| self.world.process_at_rank(*to as i32).immediate_send(scope, &bytes[..])).collect();
+                work();
+                for r in receives {
+                    r.wait();
+                }
+                for r in sends {
+                    r.wait();
+                }
+            });
+            got
+        }
+
         fn abort(&self, code: i32) {
             self.world.abort(code)
         }

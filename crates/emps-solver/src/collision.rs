@@ -14,12 +14,15 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
+use crate::domain::Zones;
 use crate::neighbours::{neighbour_pass, CellGrid};
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
 
 neighbour_pass! {
-    /// Writes the post-collision velocity into `out`; returns the largest |du| (for the skin test).
+    /// Writes the post-collision velocity into `out` for the particles that `zones` runs (halo
+    /// copies too: their velocity changes are thrown away with the next refresh); returns the
+    /// largest |du|.
     pub(crate) fn collide(
         grid: &CellGrid,
         pos: &[DVec3],
@@ -28,6 +31,7 @@ neighbour_pass! {
         mass: &(impl Fn(usize) -> f64 + Sync),
         distance: f64,
         restitution: f64,
+        zones: Zones<'_>,
         out: &mut [DVec3],
     ) -> f64 {
         let d2 = distance * distance;
@@ -37,6 +41,9 @@ neighbour_pass! {
                 let mut largest: f64 = 0.0;
                 for (k, o) in chunk.iter_mut().enumerate() {
                     let i = c * CHUNK + k;
+                    if !zones.runs(i) {
+                        continue;
+                    }
                     let ui = vel[i];
                     if !kind[i].moves_freely() {
                         *o = ui;

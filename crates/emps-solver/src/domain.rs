@@ -48,6 +48,15 @@ pub trait Comm: Send + Sync {
         let mut got = self.all_to_all(out);
         from.iter().map(|&s| std::mem::take(&mut got[s])).collect()
     }
+    /// Like [`exchange`](Self::exchange), with `work` done while the messages travel: the
+    /// sends (and, where the transport can, the receives of `from[k].1` bytes from rank
+    /// `from[k].0`) are posted first, then `work` runs, then the messages are waited for.
+    /// `work` must not need what arrives. By default it runs before a plain exchange.
+    fn exchange_while(&self, send: Vec<(usize, Vec<u8>)>, from: &[(usize, usize)], work: &mut dyn FnMut()) -> Vec<Vec<u8>> {
+        work();
+        let ranks: Vec<usize> = from.iter().map(|&(r, _)| r).collect();
+        self.exchange(send, &ranks)
+    }
     /// Stops every rank after an error on this one, which has said why: the others stop at
     /// their next exchange (or are stopped by the MPI runtime).
     fn abort(&self, code: i32);
@@ -131,9 +140,62 @@ impl Comm for LocalComm {
         got
     }
 
+    /// The sends are left in the shared slots before `work`; the ranks meet after it.
+    fn exchange_while(&self, send: Vec<(usize, Vec<u8>)>, from: &[(usize, usize)], work: &mut dyn FnMut()) -> Vec<Vec<u8>> {
+        let mut out = vec![Vec::new(); self.shared.size];
+        for (s, b) in send {
+            out[s] = b;
+        }
+        // The last exchange ended after every rank had read its slots: they are free.
+        self.lock().slots[self.rank] = out;
+        work();
+        let mut st = self.barrier(self.lock());
+        let got: Vec<Vec<u8>> = from.iter().map(|&(s, _)| std::mem::take(&mut st.slots[s][self.rank])).collect();
+        for (b, &(s, len)) in got.iter().zip(from) {
+            debug_assert_eq!(b.len(), len, "rank {s} sent {} bytes where {len} were expected", b.len());
+        }
+        drop(self.barrier(st));
+        got
+    }
+
     fn abort(&self, _code: i32) {
         self.lock().aborted = true;
         self.shared.turn.notify_all();
+    }
+}
+
+/// Where a local particle lies in a split run, for passes that overlap a halo refresh:
+/// [`INTERIOR`] particles scan no halo cell, so they are computed while the refresh travels;
+/// [`EDGE`] particles (owned, within a search reach of another rank's slab) and the [`HALO`]
+/// copies after it arrives.
+pub(crate) const INTERIOR: u8 = 1;
+pub(crate) const EDGE: u8 = 2;
+pub(crate) const HALO: u8 = 4;
+
+/// Which local particles a pass computes: those whose zone is in `run` (every one on a single
+/// process, where `zone` is empty). The others are left untouched, so a pass run once over
+/// [`INTERIOR`] and once over `EDGE | HALO` writes what one run over all writes.
+#[derive(Clone, Copy)]
+pub(crate) struct Zones<'a> {
+    pub zone: &'a [u8],
+    pub run: u8,
+}
+
+impl Zones<'_> {
+    /// Every particle, none a halo copy.
+    pub const ALL: Zones<'static> = Zones { zone: &[], run: INTERIOR | EDGE | HALO };
+
+    /// Whether the pass computes particle i.
+    #[inline(always)]
+    pub fn runs(&self, i: usize) -> bool {
+        self.zone.get(i).is_none_or(|&z| z & self.run != 0)
+    }
+
+    /// Whether particle i is a halo copy (computed by its owner; passes that skip halo copies
+    /// give them the value they give particles they do not compute).
+    #[inline(always)]
+    pub fn is_halo(&self, i: usize) -> bool {
+        self.zone.get(i) == Some(&HALO)
     }
 }
 

@@ -614,6 +614,20 @@ impl CellGrid {
         });
     }
 
+    /// Like [`refresh_positions`](Self::refresh_positions) for particles `which` only (the
+    /// others' positions unchanged since the last refresh); the filter's margin only grows.
+    pub fn refresh_positions_of(&mut self, pos: &[DVec3], which: &[u32]) {
+        let mut largest: f64 = 0.0;
+        for &i in which {
+            let (i, p) = (i as usize, pos[i as usize]);
+            largest = largest.max(p.abs().max_element());
+            self.xs[i] = p.x as f32;
+            self.ys[i] = p.y as f32;
+            self.zs[i] = p.z as f32;
+        }
+        self.filter_slack = self.filter_slack.max(4.0 * f32::EPSILON as f64 * largest.max(1e-30));
+    }
+
     /// Calls `f(j, r_j - r_i, |r_j - r_i|^2)` for every particle j != i closer than `sqrt(r2max)`
     /// to particle i, in a fixed order (the order of the sorted particles within each row).
     ///

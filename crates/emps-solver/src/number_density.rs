@@ -18,6 +18,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use glam::DVec3;
 use rayon::prelude::*;
 
+use crate::domain::Zones;
 use crate::kernel::weights;
 use crate::neighbours::{neighbour_pass, CellGrid, Pair};
 use crate::params::WallPressure;
@@ -27,8 +28,8 @@ use crate::wall_pressure::NEEDED;
 
 neighbour_pass! {
     /// Fills `n` and `pressure`; under `Extrapolated`, marks in `status` the particles a body
-    /// needs an extrapolated pressure of (`status` all zero on entry). Particles marked in
-    /// `halo` (copies of other ranks' particles; empty: none) get zeros.
+    /// needs an extrapolated pressure of (`status` all zero on entry). Only the particles that
+    /// `zones` runs; halo copies (other ranks' particles) get zeros.
     pub(crate) fn number_density_and_pressure(
         grid: &CellGrid,
         pos: &[DVec3],
@@ -40,7 +41,7 @@ neighbour_pass! {
         sound_speed: f64,
         mode: WallPressure,
         status: &[AtomicU8],
-        halo: &[bool],
+        zones: Zones<'_>,
         n: &mut [f64],
         pressure: &mut [f64],
     ) {
@@ -51,6 +52,9 @@ neighbour_pass! {
         n.par_chunks_mut(CHUNK).zip(pressure.par_chunks_mut(CHUNK)).enumerate().for_each(|(c, (nc, pc))| {
             for k in 0..nc.len() {
                 let i = c * CHUNK + k;
+                if !zones.runs(i) {
+                    continue;
+                }
                 let skip = match kind[i] {
                     Kind::Fluid => false,
                     Kind::Rigid => false,
@@ -58,7 +62,7 @@ neighbour_pass! {
                     Kind::Dummy => true,
                     Kind::Wall => extrapolated || !grid.near_busy(i),
                 };
-                if skip || halo.get(i) == Some(&true) {
+                if skip || zones.is_halo(i) {
                     nc[k] = 0.0;
                     pc[k] = 0.0;
                     continue;

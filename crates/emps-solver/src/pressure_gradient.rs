@@ -32,6 +32,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use glam::{DMat3, DVec3};
 use rayon::prelude::*;
 
+use crate::domain::Zones;
 use crate::kernel::weights;
 use crate::neighbours::{neighbour_pass, CellGrid, Pair};
 use crate::params::{GradientForm, WallPressure};
@@ -40,8 +41,8 @@ use crate::viscosity::CHUNK;
 use crate::wall_pressure::SET;
 
 neighbour_pass! {
-    /// Writes the corrected velocity of freely moving particles into `out` (others, and those
-    /// marked in `skip`, copied).
+    /// Writes the corrected velocity of freely moving particles into `out` (others, and halo
+    /// copies, copied), for the particles that `zones` runs.
     pub(crate) fn correct_velocity(
         grid: &CellGrid,
         pos: &[DVec3],
@@ -58,7 +59,7 @@ neighbour_pass! {
         mode: WallPressure,
         status: &[AtomicU8],
         dt: f64,
-        skip: &[bool],
+        zones: Zones<'_>,
         out: &mut [DVec3],
     ) {
         let re2 = re * re;
@@ -67,7 +68,10 @@ neighbour_pass! {
         out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
             for (k, o) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
-                if !kind[i].moves_freely() || skip.get(i) == Some(&true) {
+                if !zones.runs(i) {
+                    continue;
+                }
+                if !kind[i].moves_freely() || zones.is_halo(i) {
                     *o = vel[i];
                     continue;
                 }

@@ -20,6 +20,7 @@ use crate::viscosity::{predict_velocity, CHUNK};
 use crate::wall_pressure::{extrapolate, OneRank, NOT_NEEDED};
 
 mod distributed;
+use crate::domain::{Zones, EDGE, HALO, INTERIOR};
 pub use distributed::CommStats;
 use distributed::{POS, PRESSURE, STATUS, VEL};
 
@@ -291,7 +292,7 @@ impl Simulation {
             _ => sim.sort(),
         }
         sim.grid.refresh_positions(&sim.particles.pos);
-        sim.update_pressure();
+        sim.update_pressure(0);
         Ok(sim)
     }
 
@@ -455,32 +456,37 @@ impl Simulation {
         rebuilt
     }
 
-    /// Number density and pressure at the current positions.
-    fn update_pressure(&mut self) {
-        let p = &mut self.particles;
+    /// Number density and pressure at the current positions, the halo's positions refreshed
+    /// with `fields` (none: fresh) while the interior's densities are summed.
+    fn update_pressure(&mut self, fields: u8) {
         let mode = self.params.wall_pressure;
         if mode == WallPressure::Extrapolated {
-            if self.status.len() != p.len() {
-                self.status = (0..p.len()).map(|_| AtomicU8::new(NOT_NEEDED)).collect();
+            let n = self.particles.len();
+            if self.status.len() != n {
+                self.status = (0..n).map(|_| AtomicU8::new(NOT_NEEDED)).collect();
             } else {
                 self.status.par_iter().for_each(|s| s.store(NOT_NEEDED, Ordering::Relaxed));
             }
         }
-        number_density_and_pressure(
-            &self.grid,
-            &p.pos,
-            &p.kind,
-            &p.group,
-            self.params.re(),
-            self.reference.n0,
-            self.params.density,
-            self.params.sound_speed,
-            mode,
-            &self.status,
-            self.dist.as_ref().map_or(&[], |d| &d.halo[..]),
-            &mut p.number_density,
-            &mut p.pressure,
-        );
+        self.refresh_halo_during(fields, |s, zones| {
+            let p = &mut s.particles;
+            number_density_and_pressure(
+                &s.grid,
+                &p.pos,
+                &p.kind,
+                &p.group,
+                s.params.re(),
+                s.reference.n0,
+                s.params.density,
+                s.params.sound_speed,
+                mode,
+                &s.status,
+                zones,
+                &mut p.number_density,
+                &mut p.pressure,
+            );
+        });
+        let p = &mut self.particles;
         if let Some(d) = &mut self.dist {
             // Marks made here on other ranks' walls go home; then the halo gets the owners' values.
             if mode == WallPressure::Extrapolated {
@@ -580,45 +586,22 @@ impl Simulation {
             });
         }
 
-        // The halo copies take their owners' positions and velocities (gates' included). After a
-        // rebuild they hold them already: the rebuild sent whole records, and a gate's or
-        // paddle's velocity above comes out the same on every rank from the same position.
-        if !rebuilt {
-            self.refresh_halo(POS | VEL);
-        }
+        // 1-2. Viscosity and gravity at r^n; predictor u* = u + a dt, r* = r + u* dt. The halo
+        // copies take their owners' positions and velocities (gates' included) while the
+        // interior's viscosity is summed. After a rebuild they hold them already: the rebuild
+        // sent whole records, and a gate's or paddle's velocity above comes out the same on
+        // every rank from the same position.
+        let t = Instant::now();
+        self.grid.refresh_positions(&self.particles.pos);
+        self.refresh_halo_during(if rebuilt { 0 } else { POS | VEL }, |s, zones| s.viscosity_pass(zones));
+        self.timers.viscosity += t.elapsed();
 
         // Contact forces on rigid bodies at r^n.
         let t = Instant::now();
-        self.grid.refresh_positions(&self.particles.pos);
         let contacts = self.body_contacts();
         self.timers.bodies += t.elapsed();
 
-        // 1-2. Viscosity and gravity at r^n; predictor u* = u + a dt, r* = r + u* dt.
         let t = Instant::now();
-        let lambda_coeff = 2.0 * 3.0 / (self.reference.lambda0 * self.reference.n0);
-        {
-            let p = &self.particles;
-            let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
-            let fluid_mass = self.params.density * self.params.spacing.powi(3);
-            let scale = |i: usize| fluid_mass / mass(i);
-            predict_velocity(
-                &self.grid,
-                &p.pos,
-                &p.vel,
-                &p.kind,
-                &p.group,
-                &p.id,
-                self.slip.as_ref(),
-                self.params.re(),
-                lambda_coeff,
-                self.params.viscosity,
-                self.params.gravity,
-                dt,
-                &scale,
-                self.dist.as_ref().map_or(&[], |d| &d.halo[..]),
-                &mut self.next_vel,
-            );
-        }
         std::mem::swap(&mut self.particles.vel, &mut self.next_vel);
         let halo = self.dist.as_ref().map(|d| &d.halo[..]);
         let p = &mut self.particles;
@@ -642,38 +625,21 @@ impl Simulation {
         self.drift += self.global_max(moved);
         self.timers.viscosity += t.elapsed();
 
-        // 3. Collision at r*.
-        if !self.ensure_grid() {
-            self.refresh_halo(POS | VEL);
-        }
+        // 3. Collision at r* (the halo refreshed while the interior collides).
+        let rebuilt = self.ensure_grid();
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
-        {
-            let p = &self.particles;
-            let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
-            collide(
-                &self.grid,
-                &p.pos,
-                &p.vel,
-                &p.kind,
-                &mass,
-                self.params.collision_distance * self.params.spacing,
-                self.params.restitution,
-                &mut self.next_vel,
-            );
-        }
+        self.refresh_halo_during(if rebuilt { 0 } else { POS | VEL }, |s, zones| s.collision_pass(zones));
         let moved = self.apply_velocity_change();
         self.drift += self.global_max(moved);
         self.timers.collision += t.elapsed();
 
         // 4. Number density and pressure at the corrected r*: the passes up to the pressure
         // gradient read the halo's positions, not its velocities.
-        if !self.ensure_grid() {
-            self.refresh_halo(POS);
-        }
+        let rebuilt = self.ensure_grid();
         let t = Instant::now();
         self.grid.refresh_positions(&self.particles.pos);
-        self.update_pressure();
+        self.update_pressure(if rebuilt { 0 } else { POS });
         self.timers.density += t.elapsed();
 
         // 5-6. Pressure gradient; corrector u = u* + a dt, r = r* + a dt^2.
@@ -699,7 +665,7 @@ impl Simulation {
                 self.params.wall_pressure,
                 &self.status,
                 dt,
-                self.dist.as_ref().map_or(&[], |d| &d.halo[..]),
+                self.dist.as_ref().map_or(Zones::ALL, |d| Zones { zone: &d.zone, run: INTERIOR | EDGE | HALO }),
                 &mut self.next_vel,
             );
         }
@@ -721,6 +687,49 @@ impl Simulation {
         let check = self.check_blow_up();
         self.timers.update += t.elapsed();
         check
+    }
+
+    /// Viscosity and gravity, then the predictor velocity u* into `next_vel`, for `zones`.
+    fn viscosity_pass(&mut self, zones: Zones<'_>) {
+        let lambda_coeff = 2.0 * 3.0 / (self.reference.lambda0 * self.reference.n0);
+        let p = &self.particles;
+        let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
+        let fluid_mass = self.params.density * self.params.spacing.powi(3);
+        let scale = |i: usize| fluid_mass / mass(i);
+        predict_velocity(
+            &self.grid,
+            &p.pos,
+            &p.vel,
+            &p.kind,
+            &p.group,
+            &p.id,
+            self.slip.as_ref(),
+            self.params.re(),
+            lambda_coeff,
+            self.params.viscosity,
+            self.params.gravity,
+            self.params.dt,
+            &scale,
+            zones,
+            &mut self.next_vel,
+        );
+    }
+
+    /// The collision's velocities into `next_vel`, for `zones`.
+    fn collision_pass(&mut self, zones: Zones<'_>) {
+        let p = &self.particles;
+        let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
+        collide(
+            &self.grid,
+            &p.pos,
+            &p.vel,
+            &p.kind,
+            &mass,
+            self.params.collision_distance * self.params.spacing,
+            self.params.restitution,
+            zones,
+            &mut self.next_vel,
+        );
     }
 
     /// Contact force and torque (about the centre of mass) on each body, from spring-dashpot

@@ -11,6 +11,7 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
+use crate::domain::Zones;
 use crate::kernel::weights;
 use crate::neighbours::{neighbour_pass, CellGrid, Pair};
 use crate::particles::Kind;
@@ -19,7 +20,8 @@ pub(crate) const CHUNK: usize = 512;
 
 neighbour_pass! {
     /// Writes u* into `out` for freely moving particles and copies the velocity of the others
-    /// and of those marked in `skip` (halo copies of a split run's other ranks; empty: none).
+    /// and of halo copies (a split run's other ranks' particles), for the particles that
+    /// `zones` runs.
     /// `viscosity_scale(i)` is rho0 / rho_i: a rigid particle of density rho_s gets the reaction of
     /// the fluid's viscous force, not the same acceleration.
     pub(crate) fn predict_velocity(
@@ -36,7 +38,7 @@ neighbour_pass! {
         gravity: DVec3,
         dt: f64,
         viscosity_scale: &(impl Fn(usize) -> f64 + Sync),
-        skip: &[bool],
+        zones: Zones<'_>,
         out: &mut [DVec3],
     ) {
         let re2 = re * re;
@@ -44,7 +46,10 @@ neighbour_pass! {
         out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
             for (k, o) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
-                if !kind[i].moves_freely() || skip.get(i) == Some(&true) {
+                if !zones.runs(i) {
+                    continue;
+                }
+                if !kind[i].moves_freely() || zones.is_halo(i) {
                     *o = vel[i];
                     continue;
                 }

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use glam::DVec3;
 
 use super::{Scratch, SetupError, Simulation};
-use crate::domain::{all_any, all_max, all_sum, cuts, Comm, Reader, Writer, MOVING_COST};
+use crate::domain::{all_any, all_max, all_sum, cuts, Comm, Reader, Writer, Zones, EDGE, HALO, INTERIOR, MOVING_COST};
 use crate::neighbours::{CellGrid, OUTSIDE};
 use crate::particles::{Kind, Particles};
 
@@ -27,11 +27,26 @@ struct Parts<'a> {
     status: Option<&'a [AtomicU8]>,
 }
 
+impl<'a> Parts<'a> {
+    /// The particles' arrays of `fields`.
+    fn of(p: &'a mut Particles, status: &'a [AtomicU8], fields: u8) -> Parts<'a> {
+        let pick = |f: u8| fields & f != 0;
+        Parts {
+            pos: pick(POS).then_some(&mut p.pos[..]),
+            vel: pick(VEL).then_some(&mut p.vel[..]),
+            pressure: pick(PRESSURE).then_some(&mut p.pressure[..]),
+            status: pick(STATUS).then_some(status),
+        }
+    }
+}
+
 /// What one rank holds of the decomposition.
 pub(crate) struct Dist {
     pub comm: Arc<dyn Comm>,
     /// Per local particle: a halo copy of another rank's particle (in the particles' order).
     pub halo: Vec<bool>,
+    /// Per local particle: [`INTERIOR`], [`EDGE`] or [`HALO`] (see [`Zones`]).
+    pub zone: Vec<u8>,
     /// Per rank: local indices of owned particles whose fields go to it, in local order.
     send: Vec<Vec<u32>>,
     /// Per rank: local indices of the halo copies of its particles, in local order (the same
@@ -128,17 +143,24 @@ impl Dist {
     /// Sends `fields` of the owned particles in the other ranks' halos and overwrites the halo
     /// copies here with their owners' values.
     pub fn refresh(&mut self, p: &mut Particles, status: &[AtomicU8], fields: u8) {
-        let pick = |f: u8| fields & f != 0;
-        let parts = Parts {
-            pos: pick(POS).then_some(&mut p.pos[..]),
-            vel: pick(VEL).then_some(&mut p.vel[..]),
-            pressure: pick(PRESSURE).then_some(&mut p.pressure[..]),
-            status: pick(STATUS).then_some(status),
-        };
-        self.refresh_parts(parts);
+        self.refresh_parts(Parts::of(p, status, fields));
     }
 
     fn refresh_parts(&mut self, mut f: Parts) {
+        let out = self.pack(&f);
+        let (to, from) = (self.to.clone(), self.from.clone());
+        let got = self.between(out, &to, &from);
+        self.unpack(&got, &mut f);
+    }
+
+    /// Bytes per particle of a refresh of `fields`.
+    fn record_bytes(fields: u8) -> usize {
+        let pick = |f: u8, b: usize| if fields & f != 0 { b } else { 0 };
+        pick(POS, 24) + pick(VEL, 24) + pick(PRESSURE, 8) + pick(STATUS, 1)
+    }
+
+    /// What each rank gets of a refresh (empty for ranks not in `to`).
+    fn pack(&self, f: &Parts) -> Vec<Vec<u8>> {
         let size = self.comm.size();
         let mut out = Vec::with_capacity(size);
         for s in 0..size {
@@ -160,8 +182,11 @@ impl Dist {
             }
             out.push(w.0);
         }
-        let (to, from) = (self.to.clone(), self.from.clone());
-        let got = self.between(out, &to, &from);
+        out
+    }
+
+    /// Overwrites the halo copies with what their owners sent (`got[s]` from rank s).
+    fn unpack(&self, got: &[Vec<u8>], f: &mut Parts) {
         for (s, bytes) in got.iter().enumerate() {
             let mut r = Reader::new(bytes);
             for &i in &self.recv[s] {
@@ -329,6 +354,7 @@ impl Simulation {
         let mut dist = Dist {
             comm,
             halo: Vec::new(),
+            zone: Vec::new(),
             send: Vec::new(),
             recv: Vec::new(),
             to: Vec::new(),
@@ -433,21 +459,73 @@ impl Simulation {
         }
     }
 
-    /// Refreshes the halo copies' `fields`.
-    pub(crate) fn refresh_halo(&mut self, fields: u8) {
+    /// Refreshes the halo copies' `fields` (none: they are fresh) while `pass` computes the
+    /// particles that read no halo copy ([`INTERIOR`]), then runs `pass` on the others
+    /// (`EDGE | HALO`) once the refresh is in. Each particle's result is the same as from one
+    /// pass over all (the passes write only the particles they compute, from their
+    /// neighbours). One process: `pass` over all.
+    pub(crate) fn refresh_halo_during(&mut self, fields: u8, pass: impl Fn(&mut Simulation, Zones<'_>)) {
+        let Some(mut d) = self.dist.take() else {
+            pass(self, Zones::ALL);
+            return;
+        };
+        let zone = std::mem::take(&mut d.zone);
+        if fields == 0 {
+            self.dist = Some(d);
+            pass(self, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
+        } else {
+            let mut out = d.pack(&Parts::of(&mut self.particles, &self.status, fields));
+            let send: Vec<(usize, Vec<u8>)> = d.to.iter().map(|&s| (s, std::mem::take(&mut out[s]))).collect();
+            d.bytes_sent += send.iter().map(|(_, b)| b.len() as u64).sum::<u64>();
+            let bytes = Dist::record_bytes(fields);
+            let from: Vec<(usize, usize)> = d.from.iter().map(|&s| (s, d.recv[s].len() * bytes)).collect();
+            let t = Instant::now();
+            let mut busy = Duration::ZERO;
+            // The interior's pass runs without the decomposition (it reads no halo copy).
+            let got = d.comm.exchange_while(send, &from, &mut || {
+                let t = Instant::now();
+                pass(self, Zones { zone: &zone, run: INTERIOR });
+                busy += t.elapsed();
+            });
+            d.comm_time += t.elapsed().saturating_sub(busy);
+            let mut by_rank = vec![Vec::new(); d.comm.size()];
+            for (&(s, _), b) in from.iter().zip(got) {
+                by_rank[s] = b;
+            }
+            d.unpack(&by_rank, &mut Parts::of(&mut self.particles, &self.status, fields));
+            if fields & POS != 0 {
+                for &s in &d.from {
+                    self.grid.refresh_positions_of(&self.particles.pos, &d.recv[s]);
+                }
+            }
+            self.dist = Some(d);
+            pass(self, Zones { zone: &zone, run: EDGE | HALO });
+        }
         if let Some(d) = &mut self.dist {
-            d.refresh(&mut self.particles, &self.status, fields);
+            d.zone = zone;
         }
     }
 
-    /// Send and receive lists from the sorted particles, the cuts and the halo flags.
+    /// Send and receive lists from the sorted particles, the cuts and the halo flags; the
+    /// particles' zones.
     fn index_halo(&mut self) {
         let Some(d) = &mut self.dist else { return };
         let size = d.comm.size();
         let me = d.rank();
+        let (lo, hi, last) = (d.cuts[me], d.cuts[me + 1], d.cuts[size]);
         let (mut send, mut recv) = (vec![Vec::new(); size], vec![Vec::new(); size]);
+        let mut zone = Vec::with_capacity(self.grid.cell.len());
         for (i, &c) in self.grid.cell.iter().enumerate() {
             let col = d.column(c);
+            // A particle scans the columns within `width` of its own: interior where they are
+            // all this rank's (or beyond the tank's ends).
+            zone.push(if d.halo[i] {
+                HALO
+            } else if (lo > 0 && col < lo + d.width) || (hi < last && col + d.width >= hi) {
+                EDGE
+            } else {
+                INTERIOR
+            });
             if d.halo[i] {
                 recv[d.owner(col)].push(i as u32);
             } else {
@@ -462,6 +540,7 @@ impl Simulation {
         d.from = (0..size).filter(|&s| !recv[s].is_empty()).collect();
         d.send = send;
         d.recv = recv;
+        d.zone = zone;
     }
 
     /// Marks the blocks with freely moving particles, over all ranks' particles.
