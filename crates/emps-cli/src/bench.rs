@@ -109,7 +109,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     sim.timers = Default::default();
     (sim.sorts, sim.extra_sorts) = (0, 0);
-    let n = sim.particles.len();
+    let n = sim.state.particles.len();
     let folder = std::env::temp_dir().join(format!("emps-bench-{}", std::process::id()));
     let mut observer = emps_io::instruments::InstrumentObserver::new(&folder, bench_instruments(a.instruments, a.loads, a.spacing), None)?;
     let mut observing = std::time::Duration::ZERO;
@@ -127,7 +127,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let observing = observing.as_secs_f64() * 1e3 / a.steps as f64;
     let _ = std::fs::remove_dir_all(&folder);
     let rate = (n as f64 * a.steps as f64) / wall;
-    let counts = sim.particles.counts();
+    let counts = sim.state.particles.counts();
     let stages: Vec<(String, f64)> =
         sim.timers.stages().iter().map(|(k, d)| (k.to_string(), d.as_secs_f64() * 1e3 / a.steps as f64)).collect();
     if a.json {
@@ -199,7 +199,7 @@ fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<(
     }
     let mut sim = dam_break(a.spacing)?;
     set_filter(&mut sim, a)?;
-    let n = sim.particles.len();
+    let n = sim.state.particles.len();
     Simulation::check_ranks(&sim.params, comm.size())?;
     sim.distribute(comm.clone())?;
     for _ in 0..20 {
@@ -218,6 +218,7 @@ fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<(
         "rank": after.rank,
         "owned": after.owned,
         "halo": after.halo,
+        "interior": after.interior,
         "bytes_sent_per_step": (after.bytes_sent - before.bytes_sent) as f64 / steps,
         "exchange_ms_per_step": (after.seconds - before.seconds) * 1e3 / steps,
         "seconds": wall,
@@ -248,9 +249,10 @@ fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<(
         println!("{} steps in {wall:.3} s: {:.3} million particle-steps/s", a.steps, rate / 1e6);
         for r in &all {
             println!(
-                "rank {}: {} particles + {} halo, {:.0} bytes sent per step, {:.3} ms per step in exchanges",
+                "rank {}: {} particles ({} interior) + {} halo, {:.0} bytes sent per step, {:.3} ms per step in exchanges",
                 r["rank"],
                 r["owned"],
+                r["interior"],
                 r["halo"],
                 r["bytes_sent_per_step"].as_f64().unwrap_or(0.0),
                 r["exchange_ms_per_step"].as_f64().unwrap_or(0.0)

@@ -180,20 +180,20 @@ impl Progress {
 
     fn update(&mut self, quiet: bool, sim: &Simulation, end_step: u64, first: u64) {
         if let Some(b) = &self.bar {
-            if sim.step % 16 == 0 || sim.step == end_step {
-                b.set_position(sim.step);
+            if sim.state.step % 16 == 0 || sim.state.step == end_step {
+                b.set_position(sim.state.step);
                 b.set_message(format!("{:.4} / {:.4} s", sim.time(), end_step as f64 * sim.params.dt));
             }
         } else if !quiet && self.last_line.elapsed() > Duration::from_secs(5) {
             self.last_line = Instant::now();
-            let done = (sim.step - first) as f64;
+            let done = (sim.state.step - first) as f64;
             let rate = done / self.start.elapsed().as_secs_f64();
-            let eta = (end_step - sim.step) as f64 / rate.max(1e-9);
+            let eta = (end_step - sim.state.step) as f64 / rate.max(1e-9);
             eprintln!(
                 "t = {:.4} / {:.4} s, step {} / {end_step}, {rate:.0} steps/s, ETA {eta:.0} s",
                 sim.time(),
                 end_step as f64 * sim.params.dt,
-                sim.step
+                sim.state.step
             );
         }
     }
@@ -292,7 +292,7 @@ impl Outputs {
         if let Some(file) = &mut self.bodies {
             // Through the csv crate, so a body name with a comma or a quote is quoted.
             let mut w = csv::WriterBuilder::new().has_headers(false).from_writer(Vec::new());
-            for (b, body) in sim.bodies.iter().enumerate() {
+            for (b, body) in sim.state.bodies.iter().enumerate() {
                 let (x, q, v, wv) = (body.position, body.orientation, body.velocity, body.angular_velocity);
                 let (f, t, fc) = (body.fluid_force, body.fluid_torque, body.contact_force);
                 let mut record = vec![sim.time().to_string(), b.to_string(), body.name.clone()];
@@ -311,14 +311,14 @@ impl Outputs {
             let name = format!("snapshots/particles_{:05}.vtu", self.next_snapshot);
             write_snapshot(
                 &self.dir.join(&name),
-                &sim.particles,
+                &sim.state.particles,
                 if self.walls_in_snapshots { Selection::All } else { Selection::Moving },
                 self.format,
                 sim.time(),
             )?;
             let mut files = Vec::new();
             for (b, mesh) in self.meshes.iter().enumerate() {
-                let body = &sim.bodies[b];
+                let body = &sim.state.bodies[b];
                 let now = mesh.at(body.position, body.orientation);
                 let last = self.body_files.last().and_then(|(_, f)| f.get(b).copied());
                 let reuse = last.filter(|(_, pose)| {
@@ -337,8 +337,8 @@ impl Outputs {
                 };
                 files.push(entry);
             }
-            self.body_files.push((sim.step, files));
-            self.pvd.push((sim.step, sim.time(), name));
+            self.body_files.push((sim.state.step, files));
+            self.pvd.push((sim.state.step, sim.time(), name));
             self.next_snapshot += 1;
             self.write_pvd()?;
         }
@@ -411,10 +411,10 @@ struct LastGood {
 impl LastGood {
     fn of(sim: &Simulation, observer: &InstrumentObserver) -> LastGood {
         LastGood {
-            step: sim.step,
-            particles: sim.particles.clone(),
-            removed: sim.removed,
-            bodies: sim.bodies.clone(),
+            step: sim.state.step,
+            particles: sim.state.particles.clone(),
+            removed: sim.state.removed,
+            bodies: sim.state.bodies.clone(),
             instruments: observer.state(),
         }
     }
@@ -422,12 +422,12 @@ impl LastGood {
 
 fn header(sim: &Simulation, outputs: &Outputs) -> Header {
     Header {
-        step: sim.step,
-        removed: sim.removed,
-        particles: sim.particles.len(),
+        step: sim.state.step,
+        removed: sim.state.removed,
+        particles: sim.state.particles.len(),
         params: sim.params,
-        gates: sim.moving.clone(),
-        bodies: sim.bodies.clone(),
+        gates: sim.state.moving.clone(),
+        bodies: sim.state.bodies.clone(),
         extra: outputs.state(),
         grid_drift: None,
     }
@@ -601,8 +601,8 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         let mut sim = Simulation::resume(h.params, particles, h.gates, h.bodies, grid)?;
         sim.tank = case.spec.tank.map(|t| t.interior);
         sim.damping = case.damping.clone();
-        sim.step = h.step;
-        sim.removed = h.removed;
+        sim.state.step = h.step;
+        sim.state.removed = h.removed;
         if let Some(c) = &comm {
             sim.distribute(c.clone())?;
         }
@@ -614,13 +614,13 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
             every,
             case.parsed.output.wall_pressure,
             format,
-            (h.step, h.params.dt, !sim.bodies.is_empty()),
+            (h.step, h.params.dt, !sim.state.bodies.is_empty()),
         )?;
         let initial: [usize; 4] = serde_json::from_value(h.extra["initial_counts"].clone()).unwrap_or_default();
         let overlap = h.extra["fluid_overlap_removed"].as_u64().unwrap_or(0) as usize;
         observer_state = h.extra["instruments"].clone();
         let initial_bodies: Vec<(glam::DVec3, glam::DQuat)> = serde_json::from_value(h.extra["initial_bodies"].clone()).unwrap_or_default();
-        eprintln!("resuming {} at t = {:.4} s (step {})", dir.display(), sim.time(), sim.step);
+        eprintln!("resuming {} at t = {:.4} s (step {})", dir.display(), sim.time(), sim.state.step);
         (sim, outputs, initial, overlap, initial_bodies, h.extra["initial_state"].clone())
     } else {
         let (particles, gates, bodies, report) = built;
@@ -630,7 +630,7 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         if let Some(c) = &comm {
             sim.distribute(c.clone())?;
         }
-        let (log, bodies) = Outputs::series(&dir, !sim.bodies.is_empty(), None)?;
+        let (log, bodies) = Outputs::series(&dir, !sim.state.bodies.is_empty(), None)?;
         let outputs = Outputs {
             dir: dir.clone(),
             log,
@@ -642,7 +642,7 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
             meshes: Vec::new(),
             body_files: Vec::new(),
         };
-        let initial_bodies = sim.bodies.iter().map(|b| (b.position, b.orientation)).collect();
+        let initial_bodies = sim.state.bodies.iter().map(|b| (b.position, b.orientation)).collect();
         let initial_state = match &report.hydrostatic {
             Some(r) => {
                 json!({ "kind": "hydrostatic", "water_bodies": r.water_bodies, "max_pressure": r.max_pressure, "max_shift": r.max_shift })
@@ -675,18 +675,18 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
     let snapshots = case.parsed.output.snapshots;
     let walls_in_snapshots = case.parsed.output.wall_pressure;
     let instrument_definitions = instruments.definitions.clone();
-    let mut observer = InstrumentObserver::new(&dir, instruments.list, a.resume.as_ref().map(|_| (sim.step, dt)))
+    let mut observer = InstrumentObserver::new(&dir, instruments.list, a.resume.as_ref().map(|_| (sim.state.step, dt)))
         .context("cannot open the instruments' files")?;
     observer.restore(&observer_state);
     // A split run observes the state gathered on this rank (at the start, at the steps due for
     // output or an instrument, and at the end).
     let split = sim.is_distributed();
     let mut view = sim.gathered();
-    if sim.step == 0 {
+    if sim.state.step == 0 {
         let seen = view.as_ref().unwrap_or(&sim);
         observer.observe(seen)?;
         if snapshots && !walls_in_snapshots {
-            write_snapshot(&dir.join("snapshots/boundary.vtu"), &seen.particles, Selection::Static, outputs.format, seen.time())?;
+            write_snapshot(&dir.join("snapshots/boundary.vtu"), &seen.state.particles, Selection::Static, outputs.format, seen.time())?;
         }
         outputs.record(seen, snapshots)?;
     }
@@ -699,24 +699,24 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         v["initial_state"] = initial_state.clone();
         v
     };
-    let first = sim.step;
+    let first = sim.state.step;
     let started = Instant::now();
     let mut progress = Progress::new(a.quiet, end_step, first);
     let mut last_good = LastGood::of(view.as_ref().unwrap_or(&sim), &observer);
     let mut failure = None;
     let instrument_list = observer.instruments();
-    while sim.step < end_step {
+    while sim.state.step < end_step {
         if let Err(e) = sim.advance() {
             failure = Some(e);
             break;
         }
         progress.update(a.quiet, &sim, end_step, first);
         if split {
-            if schedule.output(sim.step) {
+            if schedule.output(sim.state.step) {
                 view = sim.gathered();
-            } else if observer.due(sim.step) {
+            } else if observer.due(sim.state.step) {
                 // Only the particles the instruments read at this step.
-                let boxes = emps_io::instruments::support(&instrument_list, sim.step, &sim);
+                let boxes = emps_io::instruments::support(&instrument_list, sim.state.step, &sim);
                 view = sim.gathered_within(boxes.as_deref());
             } else {
                 continue;
@@ -724,16 +724,16 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         }
         let seen = view.as_ref().unwrap_or(&sim);
         observer.observe(seen)?;
-        if schedule.record(sim.step) {
+        if schedule.record(sim.state.step) {
             observer.flush()?;
             outputs.record(seen, snapshots)?;
             last_good = LastGood::of(seen, &observer);
         }
-        if schedule.checkpoint(sim.step) {
+        if schedule.checkpoint(sim.state.step) {
             let mut h = header(seen, &outputs);
             h.extra = extra_state(&outputs, &observer);
             observer.flush()?;
-            write_checkpoint(&dir.join("checkpoint.bin"), &h, &seen.particles, Some(&seen.grid_state()))?;
+            write_checkpoint(&dir.join("checkpoint.bin"), &h, &seen.state.particles, Some(&seen.grid_state()))?;
         }
     }
     progress.finish();
@@ -745,8 +745,8 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         view = sim.gathered();
     }
     let sim = view.as_ref().unwrap_or(&sim);
-    let steps_done = sim.step - first;
-    let n = sim.particles.len();
+    let steps_done = sim.state.step - first;
+    let n = sim.state.particles.len();
     let d = sim.diagnostics();
     let timers: serde_json::Map<String, serde_json::Value> =
         sim.timers.stages().iter().map(|(k, v)| (k.to_string(), json!(v.as_secs_f64()))).collect();
@@ -754,13 +754,13 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         "case": a.case.display().to_string(),
         "status": if failure.is_some() { "blow-up" } else { "finished" },
         "particles_initial": counts_json(initial_counts),
-        "particles_final": counts_json(sim.particles.counts()),
-        "particles_out": { "fluid": sim.removed[0], "wall": sim.removed[1], "dummy": sim.removed[2], "rigid": sim.removed[3] },
+        "particles_final": counts_json(sim.state.particles.counts()),
+        "particles_out": { "fluid": sim.state.removed[0], "wall": sim.state.removed[1], "dummy": sim.state.removed[2], "rigid": sim.state.removed[3] },
         "fluid_overlap_removed": overlap,
         "initial_state": initial_state,
         "paddles": case.paddle_info,
         "damping": case.damping,
-        "steps": sim.step,
+        "steps": sim.state.step,
         "steps_this_run": steps_done,
         "simulated_time": sim.time(),
         "wall_seconds": wall,
@@ -781,7 +781,7 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
             d["file"] = json!(format!("instruments/{}.csv", d["name"].as_str().unwrap_or("")));
             d
         }).collect::<Vec<_>>(),
-        "bodies": sim.bodies.iter().enumerate().map(|(b, body)| {
+        "bodies": sim.state.bodies.iter().enumerate().map(|(b, body)| {
             let (x0, q0) = initial_bodies.get(b).copied().unwrap_or((body.position, body.orientation));
             let info = case.body_info.get(b);
             let turn = (body.orientation * q0.inverse()).normalize();
@@ -836,7 +836,7 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
             "{}: t = {:.4} s in {} steps ({wall:.1} s, {:.2} million particle-steps/s); {} particles out; results in {}",
             a.case.display(),
             sim.time(),
-            sim.step,
+            sim.state.step,
             summary["particle_steps_per_second"].as_f64().unwrap_or(0.0) / 1e6,
             d.particles_out,
             dir.display()
@@ -886,8 +886,8 @@ fn worker(a: &RunArgs, comm: Arc<dyn Comm>) -> Result<()> {
     let mut sim = if let Some(rdir) = &a.resume {
         let (h, particles, grid) = read_checkpoint(&rdir.join("checkpoint.bin")).with_context(|| "cannot resume".to_string())?;
         let mut sim = Simulation::resume(h.params, particles, h.gates, h.bodies, grid)?;
-        sim.step = h.step;
-        sim.removed = h.removed;
+        sim.state.step = h.step;
+        sim.state.removed = h.removed;
         sim
     } else {
         let (particles, gates, bodies, _) = built;
@@ -901,15 +901,15 @@ fn worker(a: &RunArgs, comm: Arc<dyn Comm>) -> Result<()> {
     let end_step = schedule.end_step;
     sim.gathered();
     let mut failed = false;
-    while sim.step < end_step {
+    while sim.state.step < end_step {
         if sim.advance().is_err() {
             failed = true;
             break;
         }
-        if schedule.output(sim.step) {
+        if schedule.output(sim.state.step) {
             sim.gathered();
-        } else if emps_io::instruments::due(&instruments, sim.step) {
-            let boxes = emps_io::instruments::support(&instruments, sim.step, &sim);
+        } else if emps_io::instruments::due(&instruments, sim.state.step) {
+            let boxes = emps_io::instruments::support(&instruments, sim.state.step, &sim);
             sim.gathered_within(boxes.as_deref());
         }
     }

@@ -245,6 +245,8 @@ fn the_split_benchmark_reports_each_rank() {
     let owned: u64 = ranks.iter().map(|r| r["owned"].as_u64().unwrap()).sum();
     assert_eq!(owned, j["particles"].as_u64().unwrap());
     assert!(ranks.iter().all(|r| r["halo"].as_u64().unwrap() > 0 && r["bytes_sent_per_step"].as_f64().unwrap() > 0.0), "{ranks:?}");
+    // Each slab has particles to compute while its halo refreshes travel, and an edge that waits.
+    assert!(ranks.iter().all(|r| (1..r["owned"].as_u64().unwrap()).contains(&r["interior"].as_u64().unwrap())), "{ranks:?}");
     let refused = emps(&["bench", "--steps", "5", "--spacing", "0.01", "--ranks", "2", "--instruments", "10"]);
     assert_eq!(refused.status.code(), Some(1));
 }

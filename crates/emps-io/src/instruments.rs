@@ -112,7 +112,7 @@ impl Footprint {
 
     /// Whether particle i is part of the patch.
     pub fn holds(&self, sim: &Simulation, i: usize) -> bool {
-        let p = &sim.particles;
+        let p = &sim.state.particles;
         let n = self.face.outward();
         if p.kind[i].moves_freely() || p.group[i] != 0 || (p.pos[i] - self.face.plane_point(&self.interior)).dot(n) <= 0.0 {
             return false;
@@ -136,9 +136,9 @@ impl Mount {
     pub fn position(&self, sim: &Simulation) -> DVec3 {
         match *self {
             Mount::Fixed(x) => x,
-            Mount::Gate(g, x) => sim.moving[g].position(x, sim.step, sim.params.dt),
+            Mount::Gate(g, x) => sim.state.moving[g].position(x, sim.state.step, sim.params.dt),
             Mount::Body(b, q) => {
-                let body = &sim.bodies[b];
+                let body = &sim.state.bodies[b];
                 body.position + body.orientation * q
             }
         }
@@ -347,7 +347,7 @@ impl InstrumentObserver {
     pub fn observe(&mut self, sim: &Simulation) -> Result<(), IoError> {
         let sorts = sim.sorts + sim.extra_sorts;
         for (k, (ins, file)) in self.instruments.iter_mut().enumerate() {
-            let due = sim.step % ins.every == 0;
+            let due = sim.state.step % ins.every == 0;
             let mut reading = None;
             if let Measure::Sensor { mount, radius, footprint, window } = &ins.measure {
                 if *window > 0 || due {
@@ -388,13 +388,13 @@ impl InstrumentObserver {
                     self.values.extend([v.pressure, u.x, u.y, u.z, if v.weight > 0.0 { 1.0 } else { 0.0 }]);
                 }
                 Measure::WallLoad { part, about } => {
-                    let p = &sim.particles;
+                    let p = &sim.state.particles;
                     let member = |i: usize| part_holds(part, sim, i);
                     // The part's particles are re-indexed only when the grid is rebuilt (their
                     // box is found again then) and move only with a gate or paddle; the box of
                     // a flap, which turns, is found again at every sample.
                     let shift = |sim: &Simulation| match part {
-                        Part::Gate(g) => sim.moving[*g].translation(sim.step, sim.params.dt),
+                        Part::Gate(g) => sim.state.moving[*g].translation(sim.state.step, sim.params.dt),
                         _ => Some(DVec3::ZERO),
                     };
                     let (lo, hi) = match (self.members[k], shift(sim)) {
@@ -412,7 +412,7 @@ impl InstrumentObserver {
                     self.values.extend(load.moment.to_array());
                 }
                 Measure::BodyLoad { body } => {
-                    let b = &sim.bodies[*body];
+                    let b = &sim.state.bodies[*body];
                     for v in [b.fluid_force, b.fluid_torque, b.contact_force, b.contact_torque] {
                         self.values.extend(v.to_array());
                     }
@@ -446,7 +446,7 @@ fn sensor_pressure(sim: &Simulation, mount: &Mount, radius: f64, footprint: Opti
 
 /// Whether particle i belongs to the wall part.
 fn part_holds(part: &Part, sim: &Simulation, i: usize) -> bool {
-    let p = &sim.particles;
+    let p = &sim.state.particles;
     if p.kind[i].moves_freely() {
         return false;
     }

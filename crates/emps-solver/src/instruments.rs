@@ -63,7 +63,7 @@ pub fn water_level(sim: &Simulation, x: f64, y: f64, radius: f64, floor: f64) ->
 /// The level at (x, y) and the largest coordinate along `along` (a horizontal unit vector) of
 /// the particles of its connected column (NEG_INFINITY when dry).
 fn column(sim: &Simulation, x: f64, y: f64, radius: f64, floor: f64, along: glam::DVec2) -> (Level, f64) {
-    let p = &sim.particles;
+    let p = &sim.state.particles;
     let l0 = sim.params.spacing;
     let mut fluid: Vec<(f64, f64)> = Vec::new();
     let mut solid: Vec<f64> = Vec::new();
@@ -150,7 +150,7 @@ pub fn wendland(q: f64) -> f64 {
 
 /// Pressure and velocity of the fluid at `x` within `radius` (see the module docs).
 pub fn point_value(sim: &Simulation, x: DVec3, radius: f64) -> PointValue {
-    let p = &sim.particles;
+    let p = &sim.state.particles;
     let (rho0, g) = (sim.params.density, sim.params.gravity);
     let (mut num, mut vel, mut den) = (0.0, DVec3::ZERO, 0.0);
     sim.for_each_near_point(x, radius, |i| {
@@ -179,7 +179,7 @@ pub struct Load {
 /// its moment about `about` (see the module docs). `[lo, hi]` bounds the members' positions.
 pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) -> bool + Sync, about: DVec3) -> Load {
     use rayon::prelude::*;
-    let p = &sim.particles;
+    let p = &sim.state.particles;
     let re = sim.params.re();
     let l0 = sim.params.spacing;
     // The fluid particles that may lie within re of a member, in index order.

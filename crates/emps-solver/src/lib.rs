@@ -11,13 +11,17 @@
 //! - [`instruments`]: water level, pressure, velocity and loads read off the state;
 //! - [`gate`]: walls with prescribed motion (the gate, wave makers), [`waves`]: wave theory,
 //!   [`damping`]: absorbing zones; [`scene`]: building particles on the global lattice;
-//! - [`simulation`]: the state and [`Simulation::advance`], one time step; [`domain`]: one case
-//!   split over ranks (slabs, halos, the [`Comm`] seam that MPI plugs into).
+//! - [`simulation`]: [`Simulation::advance`], one time step as a list of stages over a
+//!   [`State`]; [`backend`]: the [`Backend`] that runs them, [`cpu`] for one process and
+//!   [`split`] for one rank of a case split over several; [`domain`]: the slabs, halos and the
+//!   [`Comm`] seam that MPI plugs into.
 //!
 //! Results are bitwise independent of the number of threads: every per-particle sum runs over its
 //! neighbours in a fixed order, and reductions use fixed chunks.
 
+pub mod backend;
 pub mod collision;
+pub mod cpu;
 pub mod damping;
 pub mod domain;
 pub mod gate;
@@ -33,10 +37,12 @@ pub mod rigid_body;
 pub mod scene;
 pub mod simulation;
 pub mod slip;
+pub mod split;
 pub mod viscosity;
 pub mod wall_pressure;
 pub mod waves;
 
+pub use backend::{Backend, Setup, State};
 pub use damping::Damping;
 pub use domain::{Aborted, Comm, LocalComm};
 pub use gate::{Gate, Motion, Paddle, Signal};

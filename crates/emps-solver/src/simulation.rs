@@ -1,28 +1,26 @@
-//! The E-MPS time step (METHOD.md section 5) and the simulation state.
+//! The E-MPS time step (METHOD.md section 5): the stages in order over a [`State`], each run
+//! by the simulation's [`Backend`], with the couplings (moving walls, rigid bodies, damping)
+//! between them.
 
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use glam::DVec3;
 use rayon::prelude::*;
 use thiserror::Error;
 
-use crate::collision::collide;
+use crate::backend::{Backend, Gathered, Setup, State};
+use crate::cpu::Cpu;
+use crate::domain::Comm;
 use crate::gate::Motion;
 use crate::kernel::ReferenceValues;
-use crate::neighbours::{CellGrid, OUTSIDE};
-use crate::number_density::number_density_and_pressure;
-use crate::params::{ParameterError, Parameters, WallPressure};
+use crate::neighbours::CellGrid;
+use crate::params::{ParameterError, Parameters};
 use crate::particles::{Kind, Particles};
-use crate::pressure_gradient::correct_velocity;
 use crate::rigid_body::{contact_force, spring_dashpot, ContactModel, RigidBody, TangentialSpring, PLANE};
-use crate::viscosity::{predict_velocity, CHUNK};
-use crate::wall_pressure::{extrapolate, OneRank, NOT_NEEDED};
+use crate::viscosity::CHUNK;
 
-mod distributed;
-use crate::domain::{Zones, EDGE, HALO, INTERIOR};
-pub use distributed::CommStats;
-use distributed::{POS, PRESSURE, STATUS, VEL};
+pub use crate::split::CommStats;
 
 /// Wall-clock time spent in each stage since the simulation was made.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
@@ -117,39 +115,28 @@ pub struct GridState {
     pub drift: f64,
 }
 
-/// Work arrays of the grid rebuild (their contents mean nothing between rebuilds).
-#[derive(Default)]
-struct Scratch {
-    /// The cell of each particle, before the sort.
-    cells: Vec<u32>,
-    /// New index -> old index.
-    permutation: Vec<u32>,
-    kind: Vec<Kind>,
-    u16: Vec<u16>,
-    u32: Vec<u32>,
+/// The constants the stages read, borrowed from a simulation's fields (so the state and the
+/// backend stay free to borrow mutably).
+macro_rules! setup {
+    ($s:ident) => {
+        Setup { params: &$s.params, reference: &$s.reference, body_density: &$s.body_density }
+    };
 }
 
-/// The state and the stepping machinery.
+/// A simulation: the state, the case's constants and couplings, and the backend that runs the
+/// stages.
 pub struct Simulation {
     pub params: Parameters,
     pub reference: ReferenceValues,
-    pub particles: Particles,
-    /// Walls with a prescribed motion (gates, wave makers); wall particle group g > 0 moves
-    /// with entry g - 1.
-    pub moving: Vec<Motion>,
+    /// What the stages change and a checkpoint holds.
+    pub state: State,
     /// Zones where the fluid's velocity is relaxed (wave absorption at a flume's far end).
     pub damping: Vec<crate::damping::Damping>,
     /// Density of each rigid body (kg/m^3), indexed by group - 1 of its particles.
     pub body_density: Vec<f64>,
-    /// The rigid bodies; particle group g > 0 of kind Rigid belongs to body g - 1.
-    pub bodies: Vec<RigidBody>,
     /// The tank's interior: bodies touch its floor and sides as planes (the particle centre rests
     /// l0 / 2 from the face), not as the bumps of its wall particles.
     pub tank: Option<crate::scene::Box3>,
-    /// Steps done.
-    pub step: u64,
-    /// Particles taken out of the computation, by kind.
-    pub removed: [u64; 4],
     pub timers: StageTimers,
     /// Grid rebuilds (sorts by cell) within a step, after the predictor or the collision moved
     /// particles past the skin.
@@ -157,21 +144,11 @@ pub struct Simulation {
     /// Grid rebuilds at the start of a step. The grid is rebuilt only when some particle may
     /// have moved farther than the skin since the last rebuild, not every step.
     pub sorts: u64,
-    grid: CellGrid,
-    next_vel: Vec<DVec3>,
-    scratch: Scratch,
-    /// Upper bound of how far any particle has moved since the grid was built.
-    drift: f64,
-    /// Per particle, whether its extrapolated wall pressure is needed or set (see
-    /// [`crate::wall_pressure`]).
-    status: Vec<AtomicU8>,
     /// Boundary particles that needed an extrapolated pressure and got none at the last step.
     pub unreached: usize,
-    /// Wall normals for free-slip walls (fixed walls do not move, so a resumed run makes the
-    /// same ones).
-    slip: Option<crate::slip::Slip>,
-    /// This rank's part of a split simulation (None on one process).
-    dist: Option<distributed::Dist>,
+    /// One process's CPU backend, or one rank's split backend after
+    /// [`distribute`](Self::distribute).
+    backend: Box<dyn Backend>,
 }
 
 impl Simulation {
@@ -251,124 +228,104 @@ impl Simulation {
         } else {
             CellGrid::new(params.domain_min, params.domain_max, reach, params.skin * params.spacing, params.cells_per_reach)
         };
-        let mut sim = Simulation {
+        let slip = (params.wall_slip == crate::slip::WallSlip::Free).then(|| crate::slip::Slip::new(&particles, &params));
+        let mut cpu = Cpu::new(grid, slip);
+        let mut state = State { particles, bodies, moving: gates, step: 0, removed: [0; 4] };
+        let unreached = cpu.start(&mut state, Setup { params: &params, reference: &reference, body_density: &body_density }, saved_grid);
+        Ok(Simulation {
             params,
             reference,
-            particles,
-            moving: gates,
+            state,
             damping: Vec::new(),
             body_density,
-            bodies,
             tank: None,
-            step: 0,
-            removed: [0; 4],
             timers: StageTimers::default(),
             extra_sorts: 0,
             sorts: 0,
-            grid,
-            next_vel: Vec::new(),
-            scratch: Scratch::default(),
-            drift: f64::INFINITY,
-            status: Vec::new(),
-            unreached: 0,
-            slip: None,
-            dist: None,
-        };
-        if sim.params.wall_slip == crate::slip::WallSlip::Free {
-            sim.slip = Some(crate::slip::Slip::new(&sim.particles, &sim.params));
-        }
-        match saved_grid {
-            Some(g)
-                if g.cells.len() == sim.particles.len()
-                    && g.drift.is_finite()
-                    && sim.grid.restore(&g.cells)
-                    && sim.grid.ids_ordered(&sim.particles.id) =>
-            {
-                let kind = &sim.particles.kind;
-                sim.grid.mark_blocks(|i| kind[i].moves_freely());
-                sim.next_vel.resize(sim.particles.len(), DVec3::ZERO);
-                sim.drift = g.drift;
-            }
-            _ => sim.sort(),
-        }
-        sim.grid.refresh_positions(&sim.particles.pos);
-        sim.update_pressure(0);
-        Ok(sim)
+            unreached,
+            backend: Box::new(cpu),
+        })
     }
 
     /// Uses the AVX-512 neighbour filter where the CPU has it (the default), or the SSE2 one.
     /// Results are bitwise the same either way; this exists to check that.
     pub fn set_wide_filter(&mut self, on: bool) {
-        self.grid.set_wide_filter(on);
+        self.backend.set_filter(if on { crate::neighbours::Filter::Avx512 } else { crate::neighbours::Filter::Sse2 });
     }
 
     /// Whether the AVX-512 neighbour filter is in use.
     pub fn wide_filter(&self) -> bool {
-        self.grid.wide_filter()
+        self.backend.grid().wide_filter()
     }
 
     /// Uses the neighbour filter `f` where the CPU has it, else the best below it (results are
     /// bitwise the same with every filter). Returns the one in use.
     pub fn set_filter(&mut self, f: crate::neighbours::Filter) -> crate::neighbours::Filter {
-        self.grid.set_filter(f)
+        self.backend.set_filter(f)
     }
 
     /// The neighbour filter in use.
     pub fn filter(&self) -> crate::neighbours::Filter {
-        self.grid.filter()
+        self.backend.grid().filter()
     }
 
     /// Calls `f(i)` for every particle within `radius` of `x` (the point query of the
     /// instruments), in a fixed order.
     pub fn for_each_near_point(&self, x: DVec3, radius: f64, f: impl FnMut(usize)) {
-        let margin = if self.drift.is_finite() { self.drift } else { 0.0 };
-        self.grid.for_each_near_point(x, radius, margin, &self.particles.pos, f);
+        let drift = self.backend.drift();
+        let margin = if drift.is_finite() { drift } else { 0.0 };
+        self.backend.grid().for_each_near_point(x, radius, margin, &self.state.particles.pos, f);
     }
 
     /// Calls `f(i)` for every particle whose centre lies within `radius` of the vertical line
     /// through (x, y), from the bottom of the grid to its top, in a fixed order.
     pub fn for_each_in_column(&self, x: f64, y: f64, radius: f64, mut f: impl FnMut(usize)) {
-        let margin = if self.drift.is_finite() { self.drift } else { 0.0 };
+        let drift = self.backend.drift();
+        let margin = if drift.is_finite() { drift } else { 0.0 };
         let reach = radius + margin;
         let (lo, hi) = (self.params.domain_min, self.params.domain_max);
-        let pos = &self.particles.pos;
-        self.grid.for_each_in_box(DVec3::new(x - reach, y - reach, lo.z - reach), DVec3::new(x + reach, y + reach, hi.z + reach), |j| {
-            let d = pos[j];
-            if (d.x - x) * (d.x - x) + (d.y - y) * (d.y - y) < radius * radius {
-                f(j);
-            }
-        });
+        let pos = &self.state.particles.pos;
+        self.backend.grid().for_each_in_box(
+            DVec3::new(x - reach, y - reach, lo.z - reach),
+            DVec3::new(x + reach, y + reach, hi.z + reach),
+            |j| {
+                let d = pos[j];
+                if (d.x - x) * (d.x - x) + (d.y - y) * (d.y - y) < radius * radius {
+                    f(j);
+                }
+            },
+        );
     }
 
     /// The neighbour grid (its cells hold the particles as binned at the last rebuild).
     pub fn grid(&self) -> &CellGrid {
-        &self.grid
+        self.backend.grid()
     }
 
     /// The free-slip walls' normals (with `wall_slip = Free`).
     pub fn slip(&self) -> Option<&crate::slip::Slip> {
-        self.slip.as_ref()
+        self.backend.slip()
     }
 
     /// Bound on how far any particle has moved since the grid was last built (m).
     pub fn drift(&self) -> f64 {
-        self.drift
+        self.backend.drift()
     }
 
     /// The neighbour grid's state, for a checkpoint.
     pub fn grid_state(&self) -> GridState {
-        GridState { cells: self.grid.cell.clone(), drift: self.drift }
+        self.backend.grid_state()
     }
 
     /// Simulated time (s): steps times dt, so it never drifts.
     pub fn time(&self) -> f64 {
-        self.step as f64 * self.params.dt
+        self.state.step as f64 * self.params.dt
     }
 
     /// Bytes held per particle by the particle arrays and the solver's work arrays.
     pub fn bytes_per_particle(&self) -> f64 {
-        let n = self.particles.len().max(1) as f64;
-        let p = &self.particles;
+        let p = &self.state.particles;
+        let n = p.len().max(1) as f64;
         let per = |cap: usize, size: usize| (cap * size) as f64;
         let arrays = per(p.pos.capacity(), 24)
             + per(p.vel.capacity(), 24)
@@ -377,171 +334,8 @@ impl Simulation {
             + per(p.id.capacity(), 4)
             + per(p.pressure.capacity(), 8)
             + per(p.number_density.capacity(), 8)
-            + per(self.next_vel.capacity(), 24)
-            + per(self.scratch.cells.capacity(), 4)
-            + per(self.scratch.permutation.capacity(), 4)
-            + per(self.scratch.kind.capacity(), 1)
-            + per(self.scratch.u16.capacity(), 2)
-            + per(self.scratch.u32.capacity(), 4)
-            + per(self.status.capacity(), 1)
-            + self.grid.heap_bytes() as f64;
+            + self.backend.work_bytes();
         arrays / n
-    }
-
-    /// Sorts the particles by cell (dropping those outside the domain) and rebuilds the grid.
-    fn sort(&mut self) {
-        if self.dist.is_some() {
-            self.sort_distributed();
-            return;
-        }
-        let n = self.particles.len();
-        if self.grid.periodic_y().is_some() {
-            let grid = &self.grid;
-            self.particles.pos.par_iter_mut().for_each(|p| {
-                if p.is_finite() {
-                    *p = grid.wrap(*p);
-                }
-            });
-        }
-        let grid = &self.grid;
-        let pos = &self.particles.pos;
-        self.scratch.cells.resize(n, 0);
-        self.scratch.cells.par_chunks_mut(4096).enumerate().for_each(|(c, chunk)| {
-            for (k, cell) in chunk.iter_mut().enumerate() {
-                let p = pos[c * 4096 + k];
-                *cell = if p.is_finite() { grid.cell_of(p) } else { OUTSIDE };
-            }
-        });
-        for i in 0..n {
-            if self.scratch.cells[i] == OUTSIDE {
-                self.removed[self.particles.kind[i] as usize] += 1;
-            }
-        }
-        self.grid.sort(&self.scratch.cells, &self.particles.id, &mut self.scratch.permutation);
-        let perm = &self.scratch.permutation;
-        let p = &mut self.particles;
-        permute(&mut p.pos, perm, &mut self.next_vel);
-        permute(&mut p.vel, perm, &mut self.next_vel);
-        permute(&mut p.kind, perm, &mut self.scratch.kind);
-        permute(&mut p.group, perm, &mut self.scratch.u16);
-        permute(&mut p.id, perm, &mut self.scratch.u32);
-        let kept = perm.len();
-        p.pressure.resize(kept, 0.0);
-        p.number_density.resize(kept, 0.0);
-        self.next_vel.resize(kept, DVec3::ZERO);
-        let kind = &self.particles.kind;
-        self.grid.mark_blocks(|i| kind[i].moves_freely());
-        self.drift = 0.0;
-    }
-
-    /// Rebuilds the grid if particles may have moved farther than the skin since it was built.
-    /// Returns whether it did.
-    fn rebuild_grid_if_needed(&mut self) -> bool {
-        if self.drift <= self.params.skin * self.params.spacing {
-            return false;
-        }
-        let t = Instant::now();
-        self.sort();
-        self.timers.sort += t.elapsed();
-        true
-    }
-
-    /// A rebuild within a step (after the predictor or the collision moved particles).
-    /// Returns whether it rebuilt (a split simulation's halo is then fresh).
-    fn ensure_grid(&mut self) -> bool {
-        let rebuilt = self.rebuild_grid_if_needed();
-        if rebuilt {
-            self.extra_sorts += 1;
-        }
-        rebuilt
-    }
-
-    /// Number density and pressure at the current positions, the halo's positions refreshed
-    /// with `fields` (none: fresh) while the interior's densities are summed.
-    fn update_pressure(&mut self, fields: u8) {
-        let mode = self.params.wall_pressure;
-        if mode == WallPressure::Extrapolated {
-            let n = self.particles.len();
-            if self.status.len() != n {
-                self.status = (0..n).map(|_| AtomicU8::new(NOT_NEEDED)).collect();
-            } else {
-                self.status.par_iter().for_each(|s| s.store(NOT_NEEDED, Ordering::Relaxed));
-            }
-        }
-        self.refresh_halo_during(fields, |s, zones| {
-            let p = &mut s.particles;
-            number_density_and_pressure(
-                &s.grid,
-                &p.pos,
-                &p.kind,
-                &p.group,
-                s.params.re(),
-                s.reference.n0,
-                s.params.density,
-                s.params.sound_speed,
-                mode,
-                &s.status,
-                zones,
-                &mut p.number_density,
-                &mut p.pressure,
-            );
-        });
-        let p = &mut self.particles;
-        if let Some(d) = &mut self.dist {
-            // Marks made here on other ranks' walls go home; then the halo gets the owners' values.
-            if mode == WallPressure::Extrapolated {
-                d.return_marks(&self.status);
-            }
-            d.refresh(p, &self.status, PRESSURE | STATUS);
-        }
-        if mode == WallPressure::Extrapolated {
-            let (grid, status, params) = (&self.grid, &self.status, &self.params);
-            let args = (grid, &p.pos, &p.kind, status, params.density, params.gravity, params.re());
-            self.unreached = match &mut self.dist {
-                Some(d) => extrapolate(args.0, args.1, args.2, args.3, args.4, args.5, args.6, &mut p.number_density, &mut p.pressure, d),
-                None => extrapolate(
-                    args.0,
-                    args.1,
-                    args.2,
-                    args.3,
-                    args.4,
-                    args.5,
-                    args.6,
-                    &mut p.number_density,
-                    &mut p.pressure,
-                    &mut OneRank,
-                ),
-            };
-        }
-    }
-
-    /// Moves every particle by its velocity change (new - old) times dt, and swaps in the new
-    /// velocities. Returns the largest move.
-    fn apply_velocity_change(&mut self) -> f64 {
-        let dt = self.params.dt;
-        let halo = self.dist.as_ref().map(|d| &d.halo[..]);
-        let p = &mut self.particles;
-        let largest = p
-            .pos
-            .par_chunks_mut(CHUNK)
-            .zip(p.vel.par_chunks_mut(CHUNK))
-            .zip(self.next_vel.par_chunks(CHUNK))
-            .enumerate()
-            .map(|(c, ((pos, vel), next))| {
-                let mut largest: f64 = 0.0;
-                for k in 0..pos.len() {
-                    let dr = (next[k] - vel[k]) * dt;
-                    pos[k] += dr;
-                    vel[k] = next[k];
-                    // Halo copies move by what their partial neighbourhoods gave; their owners' moves count.
-                    if !halo.is_some_and(|h| h[c * CHUNK + k]) {
-                        largest = largest.max(dr.length());
-                    }
-                }
-                largest
-            })
-            .reduce(|| 0.0, f64::max);
-        largest
     }
 
     /// One time step, in the order of METHOD.md section 5.
@@ -551,16 +345,14 @@ impl Simulation {
 
         // Sort by cell at r^n (and drop particles that left the domain) when some particle may
         // have moved farther than the skin since the last sort; the search reach covers the rest.
-        let rebuilt = self.rebuild_grid_if_needed();
-        if rebuilt {
-            self.sorts += 1;
-        }
+        let rebuilt = self.rebuild(false);
 
         // Prescribed wall velocities: gates and paddles move, other walls rest. One pass over
         // the particles for all of them (a gate's velocity is the same for its whole plate).
-        if !self.moving.is_empty() {
-            let t_end = (self.step + 1) as f64 * dt;
+        if !self.state.moving.is_empty() {
+            let t_end = (self.state.step + 1) as f64 * dt;
             let gate_velocity: Vec<DVec3> = self
+                .state
                 .moving
                 .iter()
                 .map(|m| match m {
@@ -568,8 +360,8 @@ impl Simulation {
                     Motion::Paddle(_) => DVec3::ZERO,
                 })
                 .collect();
-            let moving = &self.moving;
-            let p = &mut self.particles;
+            let moving = &self.state.moving;
+            let p = &mut self.state.particles;
             let (pos, group, kind) = (&p.pos, &p.group, &p.kind);
             p.vel.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
                 for (k, v) in chunk.iter_mut().enumerate() {
@@ -586,14 +378,9 @@ impl Simulation {
             });
         }
 
-        // 1-2. Viscosity and gravity at r^n; predictor u* = u + a dt, r* = r + u* dt. The halo
-        // copies take their owners' positions and velocities (gates' included) while the
-        // interior's viscosity is summed. After a rebuild they hold them already: the rebuild
-        // sent whole records, and a gate's or paddle's velocity above comes out the same on
-        // every rank from the same position.
+        // 1. Viscosity and gravity at r^n.
         let t = Instant::now();
-        self.grid.refresh_positions(&self.particles.pos);
-        self.refresh_halo_during(if rebuilt { 0 } else { POS | VEL }, |s, zones| s.viscosity_pass(zones));
+        self.backend.viscosity(&mut self.state, setup!(self), rebuilt);
         self.timers.viscosity += t.elapsed();
 
         // Contact forces on rigid bodies at r^n.
@@ -601,80 +388,32 @@ impl Simulation {
         let contacts = self.body_contacts();
         self.timers.bodies += t.elapsed();
 
+        // 2. Predictor u* = u + a dt, r* = r + u* dt.
         let t = Instant::now();
-        std::mem::swap(&mut self.particles.vel, &mut self.next_vel);
-        let halo = self.dist.as_ref().map(|d| &d.halo[..]);
-        let p = &mut self.particles;
-        let moved = p
-            .pos
-            .par_chunks_mut(CHUNK)
-            .zip(p.vel.par_chunks(CHUNK))
-            .enumerate()
-            .map(|(c, (pos, vel))| {
-                let mut largest: f64 = 0.0;
-                for k in 0..pos.len() {
-                    let dr = vel[k] * dt;
-                    pos[k] += dr;
-                    if !halo.is_some_and(|h| h[c * CHUNK + k]) {
-                        largest = largest.max(dr.length());
-                    }
-                }
-                largest
-            })
-            .reduce(|| 0.0, f64::max);
-        self.drift += self.global_max(moved);
+        self.backend.predictor(&mut self.state, setup!(self));
         self.timers.viscosity += t.elapsed();
 
-        // 3. Collision at r* (the halo refreshed while the interior collides).
-        let rebuilt = self.ensure_grid();
+        // 3. Collision at r*.
+        let rebuilt = self.rebuild(true);
         let t = Instant::now();
-        self.grid.refresh_positions(&self.particles.pos);
-        self.refresh_halo_during(if rebuilt { 0 } else { POS | VEL }, |s, zones| s.collision_pass(zones));
-        let moved = self.apply_velocity_change();
-        self.drift += self.global_max(moved);
+        self.backend.collision(&mut self.state, setup!(self), rebuilt);
         self.timers.collision += t.elapsed();
 
-        // 4. Number density and pressure at the corrected r*: the passes up to the pressure
-        // gradient read the halo's positions, not its velocities.
-        let rebuilt = self.ensure_grid();
+        // 4. Number density and pressure at the corrected r*.
+        let rebuilt = self.rebuild(true);
         let t = Instant::now();
-        self.grid.refresh_positions(&self.particles.pos);
-        self.update_pressure(if rebuilt { 0 } else { POS });
+        self.unreached = self.backend.density_pressure(&mut self.state, setup!(self), rebuilt);
         self.timers.density += t.elapsed();
 
         // 5-6. Pressure gradient; corrector u = u* + a dt, r = r* + a dt^2.
         let t = Instant::now();
-        {
-            let cell = self.params.spacing.powi(3);
-            let p = &self.particles;
-            let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
-            let density = |i: usize| mass(i) / cell;
-            correct_velocity(
-                &self.grid,
-                &p.pos,
-                &p.vel,
-                &p.kind,
-                &p.group,
-                &p.id,
-                self.slip.as_ref(),
-                &p.pressure,
-                &density,
-                self.params.re(),
-                self.reference.n0_grad,
-                self.params.gradient,
-                self.params.wall_pressure,
-                &self.status,
-                dt,
-                self.dist.as_ref().map_or(Zones::ALL, |d| Zones { zone: &d.zone, run: INTERIOR | EDGE | HALO }),
-                &mut self.next_vel,
-            );
-        }
+        self.backend.gradient(&mut self.state, setup!(self));
         self.timers.gradient += t.elapsed();
         let t = Instant::now();
-        let moved = self.apply_velocity_change();
-        self.drift += self.global_max(moved);
+        self.backend.corrector(&mut self.state, setup!(self));
         if !self.damping.is_empty() {
-            crate::damping::relax(&self.damping, &self.particles.pos, &self.particles.kind, dt, &mut self.particles.vel);
+            let p = &mut self.state.particles;
+            crate::damping::relax(&self.damping, &p.pos, &p.kind, dt, &mut p.vel);
         }
         self.timers.update += t.elapsed();
 
@@ -683,81 +422,56 @@ impl Simulation {
         self.move_bodies(&contacts);
         self.timers.bodies += t.elapsed();
         let t = Instant::now();
-        self.step += 1;
+        self.state.step += 1;
         let check = self.check_blow_up();
         self.timers.update += t.elapsed();
         check
     }
 
-    /// Viscosity and gravity, then the predictor velocity u* into `next_vel`, for `zones`.
-    fn viscosity_pass(&mut self, zones: Zones<'_>) {
-        let lambda_coeff = 2.0 * 3.0 / (self.reference.lambda0 * self.reference.n0);
-        let p = &self.particles;
-        let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
-        let fluid_mass = self.params.density * self.params.spacing.powi(3);
-        let scale = |i: usize| fluid_mass / mass(i);
-        predict_velocity(
-            &self.grid,
-            &p.pos,
-            &p.vel,
-            &p.kind,
-            &p.group,
-            &p.id,
-            self.slip.as_ref(),
-            self.params.re(),
-            lambda_coeff,
-            self.params.viscosity,
-            self.params.gravity,
-            self.params.dt,
-            &scale,
-            zones,
-            &mut self.next_vel,
-        );
-    }
-
-    /// The collision's velocities into `next_vel`, for `zones`.
-    fn collision_pass(&mut self, zones: Zones<'_>) {
-        let p = &self.particles;
-        let mass = mass_fn(&self.params, &p.kind, &p.group, &self.body_density);
-        collide(
-            &self.grid,
-            &p.pos,
-            &p.vel,
-            &p.kind,
-            &mass,
-            self.params.collision_distance * self.params.spacing,
-            self.params.restitution,
-            zones,
-            &mut self.next_vel,
-        );
+    /// Rebuilds the grid if particles may have moved farther than the skin since it was built
+    /// (`within`: inside a step, after the predictor or the collision moved particles). Returns
+    /// whether it did (a split backend's halo is then fresh).
+    fn rebuild(&mut self, within: bool) -> bool {
+        let t = Instant::now();
+        let rebuilt = self.backend.rebuild_if_needed(&mut self.state, setup!(self));
+        if rebuilt {
+            self.timers.sort += t.elapsed();
+            if within {
+                self.extra_sorts += 1;
+            } else {
+                self.sorts += 1;
+            }
+        }
+        rebuilt
     }
 
     /// Contact force and torque (about the centre of mass) on each body, from spring-dashpot
     /// contacts of its particles with walls, dummies and other bodies' particles within l0, and
     /// with the tank's faces; each body's tangential springs are advanced to this step.
     fn body_contacts(&mut self) -> Vec<(DVec3, DVec3)> {
-        let mut out = vec![(DVec3::ZERO, DVec3::ZERO); self.bodies.len()];
-        if self.bodies.is_empty() {
+        let bodies = &self.state.bodies;
+        let mut out = vec![(DVec3::ZERO, DVec3::ZERO); bodies.len()];
+        if bodies.is_empty() {
             return out;
         }
-        let p = &self.particles;
+        let p = &self.state.particles;
         let l0 = self.params.spacing;
         let dt = self.params.dt;
-        let models: Vec<ContactModel> = self
-            .bodies
+        let models: Vec<ContactModel> = bodies
             .iter()
             .map(|b| ContactModel::sized(b.mass, dt, (b.offsets.len() as f64).powf(2.0 / 3.0).ceil() as usize, b.friction, l0))
             .collect();
-        let mut springs: Vec<Vec<TangentialSpring>> = vec![Vec::new(); self.bodies.len()];
+        let mut springs: Vec<Vec<TangentialSpring>> = vec![Vec::new(); bodies.len()];
         let mut terms = Vec::new();
+        let (grid, halo) = (self.backend.grid(), self.backend.halo());
         // Fixed order: particle index order after the sort (by cell, then id), neighbours in
         // grid order.
         for i in 0..p.len() {
-            if p.kind[i] != Kind::Rigid || self.is_halo(i) {
+            if p.kind[i] != Kind::Rigid || halo.is_some_and(|h| h[i]) {
                 continue;
             }
             let b = p.group[i] as usize - 1;
-            let (model, body) = (&models[b], &self.bodies[b]);
+            let (model, body) = (&models[b], &bodies[b]);
             let mut f = DVec3::ZERO;
             let in_tank_walls = |x: DVec3| self.tank.is_some_and(|t| !t.contains(x));
             let mut touch = |other: u32, force_and_stretch: Option<(DVec3, DVec3)>| {
@@ -766,7 +480,7 @@ impl Simulation {
                     springs[b].push(TangentialSpring { particle: p.id[i], other, stretch });
                 }
             };
-            self.grid.for_each_neighbour(i, &p.pos, l0 * l0, |j, d, _| {
+            grid.for_each_neighbour(i, &p.pos, l0 * l0, |j, d, _| {
                 let other_body = p.kind[j] == Kind::Rigid && p.group[j] != p.group[i];
                 let wall = matches!(p.kind[j], Kind::Wall | Kind::Dummy) && !(p.group[j] == 0 && in_tank_walls(p.pos[j]));
                 if wall || other_body {
@@ -787,34 +501,15 @@ impl Simulation {
                 }
             }
             if f != DVec3::ZERO {
-                terms.push((self.grid.cell[i], p.id[i], (b as u16, f, (p.pos[i] - self.bodies[b].position).cross(f))));
+                terms.push((grid.cell[i], p.id[i], (b as u16, f, (p.pos[i] - bodies[b].position).cross(f))));
             }
         }
-        for (b, f, torque) in self.body_terms(terms) {
+        for (b, f, torque) in self.backend.body_terms(terms) {
             out[b as usize].0 += f;
             out[b as usize].1 += torque;
         }
-        if let Some(d) = &mut self.dist {
-            // Every rank gets every body's springs (each pair's key is unique, so the order
-            // after the sort below is the one-process one).
-            let terms =
-                springs.iter().enumerate().flat_map(|(b, s)| s.iter().map(move |t| (t.particle, t.other, (b as u16, *t)))).collect();
-            let gathered = d.in_global_order(
-                terms,
-                |w, (b, t)| {
-                    w.u16(*b);
-                    w.u32(t.particle);
-                    w.u32(t.other);
-                    w.vec3(t.stretch);
-                },
-                |r| (r.u16(), TangentialSpring { particle: r.u32(), other: r.u32(), stretch: r.vec3() }),
-            );
-            springs = vec![Vec::new(); self.bodies.len()];
-            for (b, t) in gathered {
-                springs[b as usize].push(t);
-            }
-        }
-        for (body, mut s) in self.bodies.iter_mut().zip(springs) {
+        let springs = self.backend.springs(springs);
+        for (body, mut s) in self.state.bodies.iter_mut().zip(springs) {
             s.sort_unstable_by_key(TangentialSpring::key);
             body.springs = s;
         }
@@ -824,36 +519,36 @@ impl Simulation {
     /// Turns each body's particle velocities after the fluid-like step into a force and torque,
     /// moves the body rigidly, and rebuilds its particles from the pose.
     fn move_bodies(&mut self, contacts: &[(DVec3, DVec3)]) {
-        if self.bodies.is_empty() {
+        if self.state.bodies.is_empty() {
             return;
         }
         let dt = self.params.dt;
         let g = self.params.gravity;
         let cell = self.params.spacing.powi(3);
-        let nb = self.bodies.len();
+        let nb = self.state.bodies.len();
         let mut force = vec![DVec3::ZERO; nb];
         let mut torque = vec![DVec3::ZERO; nb];
         let mut terms = Vec::new();
-        let p = &self.particles;
+        let p = &self.state.particles;
+        let (grid, halo) = (self.backend.grid(), self.backend.halo());
         for i in 0..p.len() {
-            if p.kind[i] != Kind::Rigid || self.is_halo(i) {
+            if p.kind[i] != Kind::Rigid || halo.is_some_and(|h| h[i]) {
                 continue;
             }
             let b = p.group[i] as usize - 1;
-            let body = &self.bodies[b];
+            let body = &self.state.bodies[b];
             let k = (p.id[i] - body.first_id) as usize;
             let (r0, u0) = body.particle_state(k);
             // Momentum change less the particle's weight: what the fluid (and stabiliser) did.
             let f = body.density * cell * ((p.vel[i] - u0) / dt - g);
-            terms.push((self.grid.cell[i], p.id[i], (b as u16, f, (r0 - body.position).cross(f))));
+            terms.push((grid.cell[i], p.id[i], (b as u16, f, (r0 - body.position).cross(f))));
         }
-        for (b, f, t) in self.body_terms(terms) {
+        for (b, f, t) in self.backend.body_terms(terms) {
             force[b as usize] += f;
             torque[b as usize] += t;
         }
-        let p = &mut self.particles;
         for b in 0..nb {
-            let body = &mut self.bodies[b];
+            let body = &mut self.state.bodies[b];
             body.fluid_force = force[b];
             body.fluid_torque = torque[b];
             body.contact_force = contacts[b].0;
@@ -861,10 +556,11 @@ impl Simulation {
             body.integrate(force[b] + contacts[b].0, torque[b] + contacts[b].1, g, dt);
         }
         let mut moved: f64 = 0.0;
-        let halo = self.dist.as_ref().map(|d| &d.halo[..]);
+        let halo = self.backend.halo();
+        let (p, bodies) = (&mut self.state.particles, &self.state.bodies);
         for i in 0..p.len() {
             if p.kind[i] == Kind::Rigid {
-                let body = &self.bodies[p.group[i] as usize - 1];
+                let body = &bodies[p.group[i] as usize - 1];
                 let (r, u) = body.particle_state((p.id[i] - body.first_id) as usize);
                 if !halo.is_some_and(|h| h[i]) {
                     moved = moved.max((r - p.pos[i]).length());
@@ -873,33 +569,16 @@ impl Simulation {
                 p.vel[i] = u;
             }
         }
-        self.drift += self.global_max(moved);
-    }
-
-    /// Per-particle terms `(cell, id, (body, force, torque))` of the sums over bodies' particles,
-    /// in the one-process order (by cell, then id) over all ranks.
-    fn body_terms(&mut self, terms: Vec<(u32, u32, (u16, DVec3, DVec3))>) -> Vec<(u16, DVec3, DVec3)> {
-        match &mut self.dist {
-            None => terms.into_iter().map(|t| t.2).collect(),
-            Some(d) => d.in_global_order(
-                terms,
-                |w, t| {
-                    w.u16(t.0);
-                    w.vec3(t.1);
-                    w.vec3(t.2);
-                },
-                |r| (r.u16(), r.vec3(), r.vec3()),
-            ),
-        }
+        self.backend.moved(moved);
     }
 
     /// Stops on a non-finite value or a speed far beyond u_max.
     /// Over all ranks on a split simulation (halo copies left out): the fastest particle, the
     /// first in the one-process order among equals.
     fn check_blow_up(&mut self) -> Result<(), StepError> {
-        let p = &self.particles;
+        let p = &self.state.particles;
         let limit = self.params.blow_up_factor * self.params.max_speed;
-        let halo = self.dist.as_ref().map(|d| &d.halo[..]);
+        let halo = self.backend.halo();
         let (worst, speed2) = p
             .vel
             .par_iter()
@@ -909,8 +588,8 @@ impl Simulation {
             .map(|(i, (v, x))| if v.is_finite() && x.is_finite() { (i, v.length_squared()) } else { (i, f64::INFINITY) })
             .reduce(|| (usize::MAX, -1.0), |a, b| if b.1 > a.1 || (b.1 == a.1 && b.0 < a.0) { b } else { a });
         let local = (worst != usize::MAX).then_some((speed2, worst));
-        let Some((speed2, id, kind)) = self.worst_particle(local) else { return Ok(()) };
-        let (time, step, kind) = (self.time(), self.step, kind.name());
+        let Some((speed2, id, kind)) = self.backend.worst_particle(&self.state, local) else { return Ok(()) };
+        let (time, step, kind) = (self.time(), self.state.step, kind.name());
         if !speed2.is_finite() {
             return Err(StepError::NotFinite { time, step, id, kind });
         }
@@ -923,7 +602,7 @@ impl Simulation {
     /// Energies, extremes and losses of the current state (of this rank's particles on a split
     /// simulation: take them from its [`gathered`](Self::gathered) view).
     pub fn diagnostics(&self) -> Diagnostics {
-        let p = &self.particles;
+        let p = &self.state.particles;
         let m = self.params.density * self.params.spacing.powi(3);
         let g = self.params.gravity;
         // Fixed chunks summed in order: the same bits whatever the thread count.
@@ -946,29 +625,109 @@ impl Simulation {
             .collect();
         let (ke, pe, vmax) = parts.iter().fold((0.0, 0.0, 0.0f64), |a, b| (a.0 + b.0, a.1 + b.1, a.2.max(b.2)));
         let pmax = p.pressure.par_iter().copied().reduce(|| 0.0, f64::max);
+        let removed = self.state.removed;
         Diagnostics {
             time: self.time(),
-            step: self.step,
+            step: self.state.step,
             kinetic_energy: ke,
             potential_energy: pe,
             max_speed: vmax,
             max_pressure: pmax,
-            fluid_out: self.removed[Kind::Fluid as usize],
-            particles_out: self.removed.iter().sum(),
+            fluid_out: removed[Kind::Fluid as usize],
+            particles_out: removed.iter().sum(),
         }
     }
-}
 
-/// Mass of particle i (kg): rho l0^3 with the fluid's or its body's density.
-fn mass_fn<'a>(params: &Parameters, kind: &'a [Kind], group: &'a [u16], bodies: &'a [f64]) -> impl Fn(usize) -> f64 + Sync + 'a {
-    let cell = params.spacing.powi(3);
-    let rho0 = params.density;
-    move |i| if kind[i] == Kind::Rigid { bodies[group[i] as usize - 1] * cell } else { rho0 * cell }
-}
+    /// Splits this simulation, made from the whole case on every rank, over the ranks of `comm`:
+    /// each keeps its slab and the halo around it, and steps on the split backend. Collective.
+    /// A single rank, or a simulation split already, changes nothing.
+    pub fn distribute(&mut self, comm: Arc<dyn Comm>) -> Result<(), SetupError> {
+        if comm.size() <= 1 || self.backend.rank().1 > 1 {
+            return Ok(());
+        }
+        // Refused before the backend is taken apart (the only way the split can fail).
+        Simulation::check_ranks(&self.params, comm.size())?;
+        let one = std::mem::replace(&mut self.backend, Box::new(Cpu::default()));
+        self.backend = one.split(&mut self.state, &self.params, comm)?;
+        Ok(())
+    }
 
-/// Reorders `v` by `perm` (new index -> old index) through `scratch`, dropping unlisted entries.
-fn permute<T: Copy + Send + Sync>(v: &mut Vec<T>, perm: &[u32], scratch: &mut Vec<T>) {
-    scratch.clear();
-    scratch.par_extend(perm.par_iter().map(|&o| v[o as usize]));
-    std::mem::swap(v, scratch);
+    /// The axis a split run cuts into slabs: the longer of x and y (x where they are equal,
+    /// and where y is periodic: a slab would then meet its own images across the seam).
+    pub fn slab_axis(params: &Parameters) -> usize {
+        let size = params.domain_max - params.domain_min;
+        if !params.periodic_y && size.y > size.x {
+            1
+        } else {
+            0
+        }
+    }
+
+    /// How many columns of neighbour cells the grid of `params` has along its slab axis: the
+    /// most ranks a split run can have (each slab is at least one column).
+    pub fn slab_columns(params: &Parameters) -> usize {
+        let reach = params.search_reach();
+        CellGrid::unpadded_cells(params.domain_min, params.domain_max, reach, params.cells_per_reach)[Simulation::slab_axis(params)]
+    }
+
+    /// Refuses `ranks` ranks for the grid of `params` (before anything is built or written).
+    pub fn check_ranks(params: &Parameters, ranks: usize) -> Result<(), SetupError> {
+        let columns = Simulation::slab_columns(params);
+        if ranks > columns {
+            return Err(SetupError::TooManyRanks { ranks, columns });
+        }
+        Ok(())
+    }
+
+    /// Whether this simulation is split over ranks.
+    pub fn is_distributed(&self) -> bool {
+        self.backend.rank().1 > 1
+    }
+
+    /// This rank and the rank count (0 and 1 on one process).
+    pub fn rank(&self) -> (usize, usize) {
+        self.backend.rank()
+    }
+
+    /// Exchange traffic and time of this rank.
+    pub fn comm_stats(&self) -> CommStats {
+        self.backend.comm_stats(&self.state)
+    }
+
+    /// The whole state on rank 0 (None on the others), in the order one process would hold it,
+    /// for output to observe: diagnostics, snapshots, instruments and checkpoints read it as they
+    /// read an unsplit simulation. Collective; an unsplit simulation returns None (observe it
+    /// directly).
+    pub fn gathered(&mut self) -> Option<Simulation> {
+        self.gathered_within(None)
+    }
+
+    /// Like [`gathered`](Self::gathered), with only the particles inside one of `boxes` (each
+    /// `(lo, hi)`; None: all). The particles kept are in the one-process order, so what an
+    /// instrument sums over them comes out bitwise as from the whole state, where the boxes hold
+    /// everything it reads. Collective; every rank must pass the same boxes.
+    pub fn gathered_within(&mut self, boxes: Option<&[(DVec3, DVec3)]>) -> Option<Simulation> {
+        match self.backend.gather(&self.state, boxes, self.unreached) {
+            Gathered::Whole | Gathered::Elsewhere => None,
+            Gathered::Here { particles, removed, unreached, cpu } => Some(Simulation {
+                params: self.params,
+                reference: self.reference,
+                state: State {
+                    particles,
+                    bodies: self.state.bodies.clone(),
+                    moving: self.state.moving.clone(),
+                    step: self.state.step,
+                    removed,
+                },
+                damping: self.damping.clone(),
+                body_density: self.body_density.clone(),
+                tank: self.tank,
+                timers: self.timers,
+                extra_sorts: self.extra_sorts,
+                sorts: self.sorts,
+                unreached,
+                backend: cpu,
+            }),
+        }
+    }
 }

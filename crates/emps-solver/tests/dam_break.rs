@@ -67,15 +67,15 @@ fn run_dam_break(
     let start = glam::DVec2::new(0.5 * l0, 0.5 * width);
     while sim.time() * scale < t_end {
         sim.advance().unwrap();
-        if sim.step % every == 0 {
-            let p = &sim.particles;
+        if sim.state.step % every == 0 {
+            let p = &sim.state.particles;
             let x = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.pos[i].x).fold(0.0, f64::max) + 0.5 * l0;
             fronts.farthest.push((sim.time() * scale, x / a));
             let f = instruments::front(&sim, start, glam::DVec2::X, interior.max.x - start.x, 1.5 * l0, 0.5 * l0, 0.0);
             fronts.gauged.push((sim.time() * scale, (start.x + f.distance) / a));
         }
     }
-    (fronts, report.counts[0], sim.particles.counts()[0])
+    (fronts, report.counts[0], sim.state.particles.counts()[0])
 }
 
 /// Simulated Z at T by linear interpolation.
@@ -215,7 +215,7 @@ fn wide_and_narrow_agree(body: bool) {
         for _ in 0..150 {
             sim.advance().unwrap();
         }
-        (sim.particles, used)
+        (sim.state.particles, used)
     };
     let (narrow, used_narrow) = run(Filter::Sse2);
     assert_eq!(used_narrow, Filter::Sse2);
@@ -247,24 +247,24 @@ fn restart_continues_bitwise(body: bool) {
     // Restart late in the life of a grid (particles have crossed cells since it was built) but
     // not just before a rebuild (which would make both restarts the same).
     let skin = whole.params.skin * whole.params.spacing;
-    while whole.step < 300 || !(whole.grid_state().drift > 0.5 * skin && whole.grid_state().drift < 0.8 * skin) {
+    while whole.state.step < 300 || !(whole.grid_state().drift > 0.5 * skin && whole.grid_state().drift < 0.8 * skin) {
         whole.advance().unwrap();
     }
-    let saved = (whole.particles.clone(), whole.grid_state(), whole.step, whole.bodies.clone());
+    let saved = (whole.state.particles.clone(), whole.grid_state(), whole.state.step, whole.state.bodies.clone());
     assert!(saved.1.drift > 0.0, "the restart must fall between two grid rebuilds");
     for _ in 0..300 {
         whole.advance().unwrap();
     }
     let restart = |grid| {
         let mut sim = Simulation::resume(params, saved.0.clone(), gates.clone(), saved.3.clone(), grid).unwrap();
-        sim.step = saved.2;
+        sim.state.step = saved.2;
         for _ in 0..300 {
             sim.advance().unwrap();
         }
-        sim.particles
+        sim.state.particles
     };
-    assert!(same_bits(&restart(Some(saved.1.clone())), &whole.particles));
-    assert!(!same_bits(&restart(None), &whole.particles), "the test cannot tell a restored grid from a rebuilt one");
+    assert!(same_bits(&restart(Some(saved.1.clone())), &whole.state.particles));
+    assert!(!same_bits(&restart(None), &whole.state.particles), "the test cannot tell a restored grid from a rebuilt one");
 }
 
 /// One and two worker threads give bitwise the same run, with a rigid body in the water (the
@@ -279,7 +279,7 @@ fn one_and_two_threads_give_the_same_bits_with_a_body() {
             for _ in 0..150 {
                 sim.advance().unwrap();
             }
-            (sim.particles, sim.bodies)
+            (sim.state.particles, sim.state.bodies)
         })
     };
     let (one, b1) = run(1);

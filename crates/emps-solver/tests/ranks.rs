@@ -65,7 +65,7 @@ fn run(ranks: usize, steps: usize, slip: WallSlip, periodic: bool, along_y: bool
         for _ in 0..steps {
             sim.advance().unwrap();
         }
-        return (sim.particles.clone(), sim.bodies.clone(), sim.sorts + sim.extra_sorts, vec![]);
+        return (sim.state.particles.clone(), sim.state.bodies.clone(), sim.sorts + sim.extra_sorts, vec![]);
     }
     let comms: Vec<Arc<dyn Comm>> = LocalComm::ranks(ranks).into_iter().map(|c| Arc::new(c) as Arc<dyn Comm>).collect();
     let results: Vec<_> = std::thread::scope(|s| {
@@ -80,7 +80,7 @@ fn run(ranks: usize, steps: usize, slip: WallSlip, periodic: bool, along_y: bool
                     }
                     let stats = sim.comm_stats();
                     let view = sim.gathered();
-                    (view.map(|v| (v.particles.clone(), v.bodies.clone(), v.sorts + v.extra_sorts)), stats)
+                    (view.map(|v| (v.state.particles.clone(), v.state.bodies.clone(), v.sorts + v.extra_sorts)), stats)
                 })
             })
             .collect();

@@ -42,19 +42,19 @@ fn vacuum(bodies: Vec<BodySpec>, fluids: Vec<Box3>, gravity: DVec3, gradient: Gr
 fn a_body_in_vacuum_falls_as_g_t2_over_2() {
     let g = DVec3::new(0.0, 0.0, -9.81);
     let mut sim = vacuum(vec![body("cube", block([0, 0, 0], [4, 4, 4]), 2300.0)], vec![], g, GradientForm::Corrected);
-    let z0 = sim.bodies[0].position.z;
+    let z0 = sim.state.bodies[0].position.z;
     let dt = sim.params.dt;
     for _ in 0..300 {
         sim.advance().unwrap();
     }
     let t = sim.time();
-    let z = sim.bodies[0].position.z;
+    let z = sim.state.bodies[0].position.z;
     // Symplectic Euler: z_n = z0 - g dt^2 n (n + 1) / 2, i.e. g t^2 / 2 plus g t dt / 2.
     let exact = z0 - 0.5 * 9.81 * t * t;
     assert!((z - exact).abs() <= 0.5 * 9.81 * t * dt * 1.000001, "z {z} against {exact}");
-    assert!((sim.bodies[0].velocity.z + 9.81 * t).abs() < 1e-9);
+    assert!((sim.state.bodies[0].velocity.z + 9.81 * t).abs() < 1e-9);
     // The particles moved with it, rigidly.
-    let p = &sim.particles;
+    let p = &sim.state.particles;
     let zs: Vec<f64> = (0..p.len()).map(|i| p.pos[i].z).collect();
     let spread = zs.iter().cloned().fold(f64::MIN, f64::max) - zs.iter().cloned().fold(f64::MAX, f64::min);
     assert!((spread - 0.03).abs() < 1e-9, "the body deformed: {spread}");
@@ -65,12 +65,12 @@ fn a_spinning_body_keeps_its_angular_momentum() {
     let mut b = body("box", block([0, 0, 0], [3, 5, 7]), 1500.0);
     b.angular_velocity = DVec3::new(3.0, -2.0, 5.0);
     let mut sim = vacuum(vec![b], vec![], DVec3::ZERO, GradientForm::Corrected);
-    let l0 = sim.bodies[0].angular_momentum();
-    let e0 = 0.5 * sim.bodies[0].angular_velocity.dot(l0);
+    let l0 = sim.state.bodies[0].angular_momentum();
+    let e0 = 0.5 * sim.state.bodies[0].angular_velocity.dot(l0);
     for _ in 0..2000 {
         sim.advance().unwrap();
     }
-    let body = &sim.bodies[0];
+    let body = &sim.state.bodies[0];
     let l = body.angular_momentum();
     let e = 0.5 * body.angular_velocity.dot(l);
     assert!((l - l0).length() / l0.length() < 1e-10, "L {l} against {l0}");
@@ -78,7 +78,7 @@ fn a_spinning_body_keeps_its_angular_momentum() {
     assert!((body.angular_velocity - DVec3::new(3.0, -2.0, 5.0)).length() > 0.1);
     assert!((e - e0).abs() / e0 < 1e-3, "energy {e} against {e0}");
     // Still rigid: particle distances kept.
-    let p = &sim.particles;
+    let p = &sim.state.particles;
     let (a, c) = (0, p.len() - 1);
     let d0 = ((2.0f64).powi(2) + 4.0f64.powi(2) + 6.0f64.powi(2)).sqrt() * 0.01;
     let (ia, ic) = ((0..p.len()).find(|&i| p.id[i] == a as u32).unwrap(), (0..p.len()).find(|&i| p.id[i] == c as u32).unwrap());
@@ -97,9 +97,9 @@ fn momentum_lost_by_the_body_is_gained_by_the_fluid() {
     sim.params.wall_pressure = WallPressure::Density;
     let m = sim.params.density * sim.params.spacing.powi(3);
     let momentum = |sim: &Simulation| {
-        let p = &sim.particles;
+        let p = &sim.state.particles;
         let fluid: DVec3 = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| m * p.vel[i]).sum();
-        (fluid, sim.bodies[0].mass * sim.bodies[0].velocity)
+        (fluid, sim.state.bodies[0].mass * sim.state.bodies[0].velocity)
     };
     let (f0, b0) = momentum(&sim);
     for _ in 0..400 {
@@ -150,7 +150,7 @@ fn a_light_box_floats_at_half_its_height_and_a_heavy_one_rests_on_the_floor() {
     for s in 0..steps {
         sim.advance().unwrap();
         if s > steps / 2 && s % 20 == 0 {
-            let p = &sim.particles;
+            let p = &sim.state.particles;
             // Water level away from the boxes, and the light box's bottom.
             let level = (0..p.len())
                 .filter(|&i| p.kind[i] == Kind::Fluid && p.pos[i].x > 0.12 && p.pos[i].x < 0.18)
@@ -167,8 +167,8 @@ fn a_light_box_floats_at_half_its_height_and_a_heavy_one_rests_on_the_floor() {
     // Archimedes: draft = rho_b / rho0 * height = 0.02 m. The water level and the box bottom are
     // each known to about half a spacing (one particle layer), hence the tolerance.
     assert!((draft - 0.02).abs() < 0.5 * l0, "draft {draft}");
-    let heavy = &sim.bodies[1];
-    let p = &sim.particles;
+    let heavy = &sim.state.bodies[1];
+    let p = &sim.state.particles;
 
     let lowest = (0..p.len()).filter(|&i| p.kind[i] == Kind::Rigid && p.group[i] == 2).map(|i| p.pos[i].z).fold(f64::MAX, f64::min);
     eprintln!(
@@ -203,11 +203,11 @@ fn a_box_on_an_incline_sticks_below_the_friction_angle_and_slides_above_it() {
         for _ in 0..settle {
             sim.advance().unwrap();
         }
-        let (x0, v0, t0) = (sim.bodies[0].position.x, sim.bodies[0].velocity.x, sim.time());
+        let (x0, v0, t0) = (sim.state.bodies[0].position.x, sim.state.bodies[0].velocity.x, sim.time());
         for _ in 0..span {
             sim.advance().unwrap();
         }
-        let b = &sim.bodies[0];
+        let b = &sim.state.bodies[0];
         (b.position.x - x0, (b.velocity.x - v0) / (sim.time() - t0), b.position.z, theta)
     };
     let l0 = 0.01;
@@ -244,12 +244,12 @@ fn a_box_resting_on_the_floor_feels_its_buoyancy() {
         for s in 0..steps {
             sim.advance().unwrap();
             if s >= first {
-                fz += sim.bodies[0].fluid_force.z;
-                torque += sim.bodies[0].fluid_torque;
+                fz += sim.state.bodies[0].fluid_force.z;
+                torque += sim.state.bodies[0].fluid_torque;
                 n += 1;
             }
         }
-        (fz / n as f64, torque / n as f64, sim.bodies[0].orientation)
+        (fz / n as f64, torque / n as f64, sim.state.bodies[0].orientation)
     };
     let buoyancy = 1000.0 * 9.81 * 64.0 * l0.powi(3);
     let (fz, torque, q) = run(WallPressure::Extrapolated);

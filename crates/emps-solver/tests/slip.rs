@@ -39,7 +39,7 @@ fn sliding_layer(slip: WallSlip, speed: f64) -> Simulation {
 }
 
 fn mean_fluid_velocity(sim: &Simulation) -> DVec3 {
-    let p = &sim.particles;
+    let p = &sim.state.particles;
     let (sum, n) = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).fold((DVec3::ZERO, 0), |(s, n), i| (s + p.vel[i], n + 1));
     sum / n as f64
 }
@@ -79,18 +79,18 @@ fn free_slip_still_water_holds_its_weight_and_pressure() {
         sim.advance().unwrap();
         if sim.time() > 0.5 {
             let below = DVec3::new(-0.1, -0.1, -0.1);
-            let load = instruments::wall_load(&sim, below, DVec3::new(0.2, 0.2, 0.0), |j| sim.particles.pos[j].z < 0.0, DVec3::ZERO);
+            let load = instruments::wall_load(&sim, below, DVec3::new(0.2, 0.2, 0.0), |j| sim.state.particles.pos[j].z < 0.0, DVec3::ZERO);
             floor -= load.force.z;
             // The x_min wall above the floor.
             let wall = instruments::wall_load(
                 &sim,
                 below,
                 DVec3::new(0.0, 0.2, 0.2),
-                |j| sim.particles.pos[j].x < 0.0 && sim.particles.pos[j].z > 0.0,
+                |j| sim.state.particles.pos[j].x < 0.0 && sim.state.particles.pos[j].z > 0.0,
                 DVec3::ZERO,
             );
             side += wall.force;
-            let p = &sim.particles;
+            let p = &sim.state.particles;
             let low: Vec<usize> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid && p.pos[i].z < 0.03).collect();
             bottom += low.iter().map(|&i| p.pressure[i] / (1000.0 * 9.81 * (depth - p.pos[i].z))).sum::<f64>() / low.len() as f64;
             samples += 1;
@@ -108,7 +108,7 @@ fn free_slip_still_water_holds_its_weight_and_pressure() {
     // pressure sits a few per cent below rho0 g h on the study's walls too).
     assert!((0.9..1.05).contains(&bottom), "bottom layers read {bottom:.3} of rho0 g h");
     // Nothing came out of the tank.
-    assert_eq!(sim.removed, [0; 4]);
+    assert_eq!(sim.state.removed, [0; 4]);
 }
 
 #[test]
@@ -120,7 +120,7 @@ fn free_slip_results_do_not_depend_on_the_thread_count() {
             for _ in 0..150 {
                 sim.advance().unwrap();
             }
-            (sim.particles.pos.clone(), sim.particles.vel.clone(), sim.particles.pressure.clone())
+            (sim.state.particles.pos.clone(), sim.state.particles.vel.clone(), sim.state.particles.pressure.clone())
         })
     };
     let (a, b) = (run(1), run(2));

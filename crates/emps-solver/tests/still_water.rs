@@ -32,7 +32,7 @@ pub fn still_water_from(l0: f64, depth: f64, width: f64, gradient: GradientForm,
 /// Per depth bin of two layers below the free surface: (sum of P, sum of depth h, samples). The
 /// free surface is the top of the highest layer of fluid particles (their centre plus l0 / 2).
 fn accumulate_layers(sim: &Simulation, acc: &mut Vec<(f64, f64, usize)>) {
-    let p = &sim.particles;
+    let p = &sim.state.particles;
     let l0 = sim.params.spacing;
     let fluid: Vec<usize> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).collect();
     let top = fluid.iter().map(|&i| p.pos[i].z).fold(f64::MIN, f64::max);
@@ -58,7 +58,7 @@ fn still_water_settles_to_hydrostatic_pressure() {
     let mut means = Vec::new();
     for form in [GradientForm::Corrected, GradientForm::Study] {
         let mut sim = still_water(l0, depth, 0.1, form);
-        let fluid0 = sim.particles.counts()[0];
+        let fluid0 = sim.state.particles.counts()[0];
         let settle = (1.5 / sim.params.dt).round() as u64;
         for _ in 0..settle {
             sim.advance().unwrap();
@@ -71,7 +71,7 @@ fn still_water_settles_to_hydrostatic_pressure() {
                 sim.advance().unwrap();
             }
             accumulate_layers(&sim, &mut acc);
-            let p = &sim.particles;
+            let p = &sim.state.particles;
             let v2: Vec<f64> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.vel[i].length_squared()).collect();
             rms_max = rms_max.max((v2.iter().sum::<f64>() / v2.len() as f64).sqrt());
         }
@@ -90,9 +90,9 @@ fn still_water_settles_to_hydrostatic_pressure() {
         let scale = (9.81 * depth).sqrt();
         assert!(rms_max < 0.03 * scale, "still water moves: rms {rms_max} m/s against sqrt(g H) = {scale}");
         // No particle left, none went through a wall.
-        assert_eq!(sim.particles.counts()[0], fluid0);
-        assert_eq!(sim.removed, [0; 4]);
-        let p = &sim.particles;
+        assert_eq!(sim.state.particles.counts()[0], fluid0);
+        assert_eq!(sim.state.removed, [0; 4]);
+        let p = &sim.state.particles;
         assert!((0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).all(|i| {
             let x = p.pos[i];
             x.x > 0.0 && x.y > 0.0 && x.z > 0.0 && x.x < 0.1 && x.y < 0.1
@@ -189,7 +189,9 @@ fn a_hydrostatic_start_begins_at_rest() {
 fn the_hydrostatic_squeeze_does_not_depend_on_the_thread_count() {
     let squeezed = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| still_water_from(0.01, 0.1, 0.1, GradientForm::Corrected, initial::InitialState::Hydrostatic).particles.pos.clone())
+        pool.install(|| {
+            still_water_from(0.01, 0.1, 0.1, GradientForm::Corrected, initial::InitialState::Hydrostatic).state.particles.pos.clone()
+        })
     };
     let (one, two) = (squeezed(1), squeezed(2));
     assert!(one.iter().zip(&two).all(|(a, b)| a.to_array().map(f64::to_bits) == b.to_array().map(f64::to_bits)));

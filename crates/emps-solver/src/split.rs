@@ -1,6 +1,7 @@
-//! The slab decomposition of a [`Simulation`] over ranks (see [`crate::domain`]): migration and
-//! halo exchange at each grid rebuild, halo refreshes between passes, reductions in the
-//! one-process order, and the gathered state that output observes.
+//! The split backend: one rank of a case cut into slabs (see [`crate::domain`]). It wraps the
+//! [`Cpu`] backend over the rank's slab and halo and adds the exchanges: migration and the halo
+//! at each grid rebuild, halo refreshes between passes (overlapped with the interior's work),
+//! reductions in the one-process order, and the gather that output observes.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
@@ -8,10 +9,14 @@ use std::time::{Duration, Instant};
 
 use glam::DVec3;
 
-use super::{Scratch, SetupError, Simulation};
+use crate::backend::{Backend, BodyTerm, Gathered, Setup, State};
+use crate::cpu::{permute, Cpu};
 use crate::domain::{all_any, all_max, all_sum, cuts, Comm, Reader, Writer, Zones, EDGE, HALO, INTERIOR, MOVING_COST};
-use crate::neighbours::{CellGrid, OUTSIDE};
+use crate::neighbours::{CellGrid, Filter, OUTSIDE};
+use crate::params::{Parameters, WallPressure};
 use crate::particles::{Kind, Particles};
+use crate::rigid_body::TangentialSpring;
+use crate::simulation::{GridState, SetupError, Simulation};
 
 /// Fields a halo refresh carries.
 pub(crate) const POS: u8 = 1;
@@ -83,6 +88,8 @@ pub struct CommStats {
     pub owned: usize,
     /// Halo copies it holds now.
     pub halo: usize,
+    /// Owned particles that read no halo copy: computed while a halo refresh travels.
+    pub interior: usize,
     pub bytes_sent: u64,
     pub seconds: f64,
 }
@@ -316,7 +323,7 @@ fn get_record(r: &mut Reader, p: &mut Particles, cells: &mut Vec<u32>) {
 
 /// Keeps entries `keep` (increasing) of `v`.
 fn select<T: Copy + Send + Sync>(v: &mut Vec<T>, keep: &[u32]) {
-    super::permute(v, keep, &mut Vec::new());
+    permute(v, keep, &mut Vec::new());
 }
 
 fn select_particles(p: &mut Particles, keep: &[u32]) {
@@ -329,26 +336,30 @@ fn select_particles(p: &mut Particles, keep: &[u32]) {
     select(&mut p.number_density, keep);
 }
 
-impl Simulation {
-    /// Splits this simulation, made from the whole case on every rank, over the ranks of `comm`:
-    /// each keeps its slab and the halo around it. Collective. A single rank, or a simulation
-    /// split already, changes nothing.
-    pub fn distribute(&mut self, comm: Arc<dyn Comm>) -> Result<(), SetupError> {
+/// One rank of a split simulation: the CPU backend over this rank's slab and halo, and the
+/// decomposition.
+pub struct Split {
+    cpu: Cpu,
+    dist: Dist,
+}
+
+impl Split {
+    /// Cuts `st`, the whole case (every rank builds it), down to this rank's slab and halo.
+    /// Collective.
+    pub(crate) fn new(mut cpu: Cpu, st: &mut State, params: &Parameters, comm: Arc<dyn Comm>) -> Result<Split, SetupError> {
         let size = comm.size();
-        if size <= 1 || self.dist.is_some() {
-            return Ok(());
-        }
-        let axis = Simulation::slab_axis(&self.params);
-        let pad = self.grid.per_reach[axis];
-        let columns = self.grid.dims[axis] - 2 * pad;
-        debug_assert_eq!(columns, Simulation::slab_columns(&self.params));
-        let stride = if axis == 0 { 1 } else { self.grid.dims[0] };
-        let dim = self.grid.dims[axis];
+        let axis = Simulation::slab_axis(params);
+        let grid = &cpu.grid;
+        let pad = grid.per_reach[axis];
+        let columns = grid.dims[axis] - 2 * pad;
+        debug_assert_eq!(columns, Simulation::slab_columns(params));
+        let stride = if axis == 0 { 1 } else { grid.dims[0] };
+        let dim = grid.dims[axis];
         let column = |c: u32| (c as usize / stride) % dim - pad;
         // Every rank holds the whole case: the costs are global already.
         let mut cost = vec![0u64; columns];
-        for (i, &c) in self.grid.cell.iter().enumerate() {
-            cost[column(c)] += if self.particles.kind[i].moves_freely() { MOVING_COST } else { 1 };
+        for (i, &c) in grid.cell.iter().enumerate() {
+            cost[column(c)] += if st.particles.kind[i].moves_freely() { MOVING_COST } else { 1 };
         }
         let cuts = cuts(&cost, size).ok_or(SetupError::TooManyRanks { ranks: size, columns })?;
         let mut dist = Dist {
@@ -370,7 +381,7 @@ impl Simulation {
         };
         let me = dist.rank();
         let (mut keep, mut halo) = (Vec::new(), Vec::new());
-        for (i, &c) in self.grid.cell.iter().enumerate() {
+        for (i, &c) in grid.cell.iter().enumerate() {
             let col = dist.column(c);
             let own = dist.owner(col) == me;
             if own || dist.halo_of(me, col) {
@@ -378,144 +389,68 @@ impl Simulation {
                 halo.push(!own);
             }
         }
-        select_particles(&mut self.particles, &keep);
-        let cells: Vec<u32> = keep.iter().map(|&i| self.grid.cell[i as usize]).collect();
+        select_particles(&mut st.particles, &keep);
+        let cells: Vec<u32> = keep.iter().map(|&i| cpu.grid.cell[i as usize]).collect();
         // A subset of particles in (cell, id) order is still in that order.
-        let restored = self.grid.restore(&cells);
+        let restored = cpu.grid.restore(&cells);
         debug_assert!(restored);
         dist.halo = halo;
-        self.dist = Some(dist);
-        self.index_halo();
-        self.mark_blocks_everywhere();
-        self.next_vel.resize(self.particles.len(), DVec3::ZERO);
-        self.grid.refresh_positions(&self.particles.pos);
-        Ok(())
-    }
-
-    /// The axis a split run cuts into slabs: the longer of x and y (x where they are equal,
-    /// and where y is periodic: a slab would then meet its own images across the seam).
-    pub fn slab_axis(params: &crate::Parameters) -> usize {
-        let size = params.domain_max - params.domain_min;
-        if !params.periodic_y && size.y > size.x {
-            1
-        } else {
-            0
-        }
-    }
-
-    /// How many columns of neighbour cells the grid of `params` has along its slab axis: the
-    /// most ranks a split run can have (each slab is at least one column).
-    pub fn slab_columns(params: &crate::Parameters) -> usize {
-        let reach = params.search_reach();
-        CellGrid::unpadded_cells(params.domain_min, params.domain_max, reach, params.cells_per_reach)[Simulation::slab_axis(params)]
-    }
-
-    /// Refuses `ranks` ranks for the grid of `params` (before anything is built or written).
-    pub fn check_ranks(params: &crate::Parameters, ranks: usize) -> Result<(), SetupError> {
-        let columns = Simulation::slab_columns(params);
-        if ranks > columns {
-            return Err(SetupError::TooManyRanks { ranks, columns });
-        }
-        Ok(())
-    }
-
-    /// Whether this simulation is split over ranks.
-    pub fn is_distributed(&self) -> bool {
-        self.dist.is_some()
-    }
-
-    /// This rank and the rank count (0 and 1 on one process).
-    pub fn rank(&self) -> (usize, usize) {
-        self.dist.as_ref().map_or((0, 1), |d| (d.rank(), d.comm.size()))
-    }
-
-    /// Exchange traffic and time of this rank.
-    pub fn comm_stats(&self) -> CommStats {
-        match &self.dist {
-            Some(d) => CommStats {
-                rank: d.rank(),
-                ranks: d.comm.size(),
-                slab_axis: d.axis,
-                owned: d.halo.iter().filter(|h| !**h).count(),
-                halo: d.halo.iter().filter(|h| **h).count(),
-                bytes_sent: d.bytes_sent,
-                seconds: d.comm_time.as_secs_f64(),
-            },
-            None => CommStats { rank: 0, ranks: 1, owned: self.particles.len(), ..CommStats::default() },
-        }
-    }
-
-    /// Whether local particle i is a halo copy.
-    #[inline]
-    pub(crate) fn is_halo(&self, i: usize) -> bool {
-        self.dist.as_ref().is_some_and(|d| d.halo[i])
-    }
-
-    /// The largest of `x` over the ranks.
-    pub(crate) fn global_max(&mut self, x: f64) -> f64 {
-        match &mut self.dist {
-            Some(d) => d.max(x),
-            None => x,
-        }
+        cpu.next_vel.resize(st.particles.len(), DVec3::ZERO);
+        let mut split = Split { cpu, dist };
+        split.index_halo();
+        split.mark_blocks_everywhere(st);
+        split.cpu.grid.refresh_positions(&st.particles.pos);
+        Ok(split)
     }
 
     /// Refreshes the halo copies' `fields` (none: they are fresh) while `pass` computes the
     /// particles that read no halo copy ([`INTERIOR`]), then runs `pass` on the others
     /// (`EDGE | HALO`) once the refresh is in. Each particle's result is the same as from one
     /// pass over all (the passes write only the particles they compute, from their
-    /// neighbours). One process: `pass` over all.
-    pub(crate) fn refresh_halo_during(&mut self, fields: u8, pass: impl Fn(&mut Simulation, Zones<'_>)) {
-        let Some(mut d) = self.dist.take() else {
-            pass(self, Zones::ALL);
-            return;
-        };
-        let zone = std::mem::take(&mut d.zone);
+    /// neighbours).
+    fn refresh_during(&mut self, st: &mut State, fields: u8, pass: impl Fn(&mut Cpu, &mut State, Zones<'_>)) {
+        let d = &mut self.dist;
         if fields == 0 {
-            self.dist = Some(d);
-            pass(self, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
-        } else {
-            let mut out = d.pack(&Parts::of(&mut self.particles, &self.status, fields));
-            let send: Vec<(usize, Vec<u8>)> = d.to.iter().map(|&s| (s, std::mem::take(&mut out[s]))).collect();
-            d.bytes_sent += send.iter().map(|(_, b)| b.len() as u64).sum::<u64>();
-            let bytes = Dist::record_bytes(fields);
-            let from: Vec<(usize, usize)> = d.from.iter().map(|&s| (s, d.recv[s].len() * bytes)).collect();
+            pass(&mut self.cpu, st, Zones { zone: &d.zone, run: INTERIOR | EDGE | HALO });
+            return;
+        }
+        let mut out = d.pack(&Parts::of(&mut st.particles, &self.cpu.status, fields));
+        let send: Vec<(usize, Vec<u8>)> = d.to.iter().map(|&s| (s, std::mem::take(&mut out[s]))).collect();
+        d.bytes_sent += send.iter().map(|(_, b)| b.len() as u64).sum::<u64>();
+        let bytes = Dist::record_bytes(fields);
+        let from: Vec<(usize, usize)> = d.from.iter().map(|&s| (s, d.recv[s].len() * bytes)).collect();
+        let t = Instant::now();
+        let mut busy = Duration::ZERO;
+        let cpu = &mut self.cpu;
+        let got = d.comm.exchange_while(send, &from, &mut || {
             let t = Instant::now();
-            let mut busy = Duration::ZERO;
-            // The interior's pass runs without the decomposition (it reads no halo copy).
-            let got = d.comm.exchange_while(send, &from, &mut || {
-                let t = Instant::now();
-                pass(self, Zones { zone: &zone, run: INTERIOR });
-                busy += t.elapsed();
-            });
-            d.comm_time += t.elapsed().saturating_sub(busy);
-            let mut by_rank = vec![Vec::new(); d.comm.size()];
-            for (&(s, _), b) in from.iter().zip(got) {
-                by_rank[s] = b;
-            }
-            d.unpack(&by_rank, &mut Parts::of(&mut self.particles, &self.status, fields));
-            if fields & POS != 0 {
-                for &s in &d.from {
-                    self.grid.refresh_positions_of(&self.particles.pos, &d.recv[s]);
-                }
-            }
-            self.dist = Some(d);
-            pass(self, Zones { zone: &zone, run: EDGE | HALO });
+            pass(cpu, st, Zones { zone: &d.zone, run: INTERIOR });
+            busy += t.elapsed();
+        });
+        d.comm_time += t.elapsed().saturating_sub(busy);
+        let mut by_rank = vec![Vec::new(); d.comm.size()];
+        for (&(s, _), b) in from.iter().zip(got) {
+            by_rank[s] = b;
         }
-        if let Some(d) = &mut self.dist {
-            d.zone = zone;
+        d.unpack(&by_rank, &mut Parts::of(&mut st.particles, &self.cpu.status, fields));
+        if fields & POS != 0 {
+            for &s in &d.from {
+                self.cpu.grid.refresh_positions_of(&st.particles.pos, &d.recv[s]);
+            }
         }
+        pass(&mut self.cpu, st, Zones { zone: &d.zone, run: EDGE | HALO });
     }
 
     /// Send and receive lists from the sorted particles, the cuts and the halo flags; the
     /// particles' zones.
     fn index_halo(&mut self) {
-        let Some(d) = &mut self.dist else { return };
+        let d = &mut self.dist;
         let size = d.comm.size();
         let me = d.rank();
         let (lo, hi, last) = (d.cuts[me], d.cuts[me + 1], d.cuts[size]);
         let (mut send, mut recv) = (vec![Vec::new(); size], vec![Vec::new(); size]);
-        let mut zone = Vec::with_capacity(self.grid.cell.len());
-        for (i, &c) in self.grid.cell.iter().enumerate() {
+        let mut zone = Vec::with_capacity(self.cpu.grid.cell.len());
+        for (i, &c) in self.cpu.grid.cell.iter().enumerate() {
             let col = d.column(c);
             // A particle scans the columns within `width` of its own: interior where they are
             // all this rank's (or beyond the tank's ends).
@@ -544,50 +479,49 @@ impl Simulation {
     }
 
     /// Marks the blocks with freely moving particles, over all ranks' particles.
-    fn mark_blocks_everywhere(&mut self) {
-        let kind = &self.particles.kind;
-        self.grid.mark_blocks(|i| kind[i].moves_freely());
-        if let Some(d) = &mut self.dist {
-            let t = Instant::now();
-            let mut flags = self.grid.block_flags().to_vec();
-            all_any(&*d.comm, &mut flags);
-            self.grid.set_block_flags(&flags);
-            d.comm_time += t.elapsed();
-        }
+    fn mark_blocks_everywhere(&mut self, st: &State) {
+        let kind = &st.particles.kind;
+        self.cpu.grid.mark_blocks(|i| kind[i].moves_freely());
+        let t = Instant::now();
+        let mut flags = self.cpu.grid.block_flags().to_vec();
+        all_any(&*self.dist.comm, &mut flags);
+        self.cpu.grid.set_block_flags(&flags);
+        self.dist.comm_time += t.elapsed();
     }
 
     /// The grid rebuild of a split simulation: drops the halo, bins the owned particles (those
     /// outside the domain are taken out), cuts the slabs again by cost, sends particles to
     /// their new owners, builds the halo, and sorts by cell and id.
-    pub(crate) fn sort_distributed(&mut self) {
-        let Some(mut d) = self.dist.take() else { return };
+    fn sort(&mut self, st: &mut State) {
+        let (d, cpu) = (&mut self.dist, &mut self.cpu);
         let size = d.comm.size();
         let me = d.rank();
-        let owned: Vec<u32> = (0..self.particles.len() as u32).filter(|&i| !d.halo[i as usize]).collect();
-        select_particles(&mut self.particles, &owned);
-        if self.grid.periodic_y().is_some() {
-            for p in &mut self.particles.pos {
-                if p.is_finite() {
-                    *p = self.grid.wrap(*p);
+        let p = &mut st.particles;
+        let owned: Vec<u32> = (0..p.len() as u32).filter(|&i| !d.halo[i as usize]).collect();
+        select_particles(p, &owned);
+        if cpu.grid.periodic_y().is_some() {
+            for x in &mut p.pos {
+                if x.is_finite() {
+                    *x = cpu.grid.wrap(*x);
                 }
             }
         }
-        let n = self.particles.len();
-        let mut cells: Vec<u32> = self.particles.pos.iter().map(|p| if p.is_finite() { self.grid.cell_of(*p) } else { OUTSIDE }).collect();
+        let n = p.len();
+        let mut cells: Vec<u32> = p.pos.iter().map(|x| if x.is_finite() { cpu.grid.cell_of(*x) } else { OUTSIDE }).collect();
         let inside: Vec<u32> = (0..n as u32).filter(|&i| cells[i as usize] != OUTSIDE).collect();
         for (i, &c) in cells.iter().enumerate() {
             if c == OUTSIDE {
-                self.removed[self.particles.kind[i] as usize] += 1;
+                st.removed[p.kind[i] as usize] += 1;
             }
         }
-        select_particles(&mut self.particles, &inside);
+        select_particles(p, &inside);
         select(&mut cells, &inside);
         // New cuts from the cost of every rank's particles.
         let (stride, dim, pad) = (d.stride, d.dim, d.pad);
         let column = |c: u32| (c as usize / stride) % dim - pad;
         let mut cost = vec![0u64; d.cuts[size]];
         for (i, &c) in cells.iter().enumerate() {
-            cost[column(c)] += if self.particles.kind[i].moves_freely() { MOVING_COST } else { 1 };
+            cost[column(c)] += if p.kind[i].moves_freely() { MOVING_COST } else { 1 };
         }
         let t = Instant::now();
         let cost = all_sum(&*d.comm, &cost);
@@ -603,16 +537,16 @@ impl Simulation {
             if o == me {
                 stay.push(i as u32);
             } else {
-                put_record(&mut out[o], &self.particles, i, c);
+                put_record(&mut out[o], p, i, c);
             }
         }
         let got = d.exchange(out.into_iter().map(|w| w.0).collect());
-        select_particles(&mut self.particles, &stay);
+        select_particles(p, &stay);
         select(&mut cells, &stay);
         for bytes in &got {
             let mut r = Reader::new(bytes);
             while !r.done() {
-                get_record(&mut r, &mut self.particles, &mut cells);
+                get_record(&mut r, p, &mut cells);
             }
         }
         // Halo copies for the ranks whose reach covers an owned column.
@@ -621,143 +555,148 @@ impl Simulation {
             let col = column(c);
             for s in d.near(col) {
                 if s != me && d.halo_of(s, col) {
-                    put_record(&mut out[s], &self.particles, i, c);
+                    put_record(&mut out[s], p, i, c);
                 }
             }
         }
-        let owned_count = self.particles.len();
+        let owned_count = p.len();
         let got = d.exchange(out.into_iter().map(|w| w.0).collect());
         for bytes in &got {
             let mut r = Reader::new(bytes);
             while !r.done() {
-                get_record(&mut r, &mut self.particles, &mut cells);
+                get_record(&mut r, p, &mut cells);
             }
         }
-        let mut halo: Vec<bool> = (0..self.particles.len()).map(|i| i >= owned_count).collect();
+        let mut halo: Vec<bool> = (0..p.len()).map(|i| i >= owned_count).collect();
         // Sort everything held by cell, then id.
-        self.grid.sort(&cells, &self.particles.id, &mut self.scratch.permutation);
-        let perm = &self.scratch.permutation;
-        let p = &mut self.particles;
-        super::permute(&mut p.pos, perm, &mut self.next_vel);
-        super::permute(&mut p.vel, perm, &mut self.next_vel);
-        super::permute(&mut p.kind, perm, &mut self.scratch.kind);
-        super::permute(&mut p.group, perm, &mut self.scratch.u16);
-        super::permute(&mut p.id, perm, &mut self.scratch.u32);
+        cpu.grid.sort(&cells, &p.id, &mut cpu.scratch.permutation);
+        let perm = &cpu.scratch.permutation;
+        permute(&mut p.pos, perm, &mut cpu.next_vel);
+        permute(&mut p.vel, perm, &mut cpu.next_vel);
+        permute(&mut p.kind, perm, &mut cpu.scratch.kind);
+        permute(&mut p.group, perm, &mut cpu.scratch.u16);
+        permute(&mut p.id, perm, &mut cpu.scratch.u32);
         let mut scratch_f = Vec::new();
-        super::permute(&mut p.pressure, perm, &mut scratch_f);
-        super::permute(&mut p.number_density, perm, &mut scratch_f);
+        permute(&mut p.pressure, perm, &mut scratch_f);
+        permute(&mut p.number_density, perm, &mut scratch_f);
         let mut scratch_b = Vec::new();
-        super::permute(&mut halo, perm, &mut scratch_b);
+        permute(&mut halo, perm, &mut scratch_b);
         d.halo = halo;
-        self.next_vel.resize(self.particles.len(), DVec3::ZERO);
-        self.dist = Some(d);
+        cpu.next_vel.resize(p.len(), DVec3::ZERO);
         self.index_halo();
-        self.mark_blocks_everywhere();
-        self.drift = 0.0;
+        self.mark_blocks_everywhere(st);
+        self.cpu.drift = 0.0;
+    }
+}
+
+impl Backend for Split {
+    fn rebuild_if_needed(&mut self, st: &mut State, setup: Setup<'_>) -> bool {
+        if !self.cpu.stale(setup.params) {
+            return false;
+        }
+        self.sort(st);
+        true
     }
 
-    /// The whole state on rank 0 (None on the others), in the order one process would hold it,
-    /// for output to observe: diagnostics, snapshots, instruments and checkpoints read it as they
-    /// read an unsplit simulation. Collective; an unsplit simulation returns None (observe it
-    /// directly).
-    pub fn gathered(&mut self) -> Option<Simulation> {
-        self.gathered_within(None)
+    fn viscosity(&mut self, st: &mut State, setup: Setup<'_>, fresh: bool) {
+        self.cpu.grid.refresh_positions(&st.particles.pos);
+        // After a rebuild the halo holds its owners' positions and velocities already: the
+        // rebuild sent whole records, and a gate's or paddle's velocity comes out the same on
+        // every rank from the same position.
+        self.refresh_during(st, if fresh { 0 } else { POS | VEL }, |cpu, st, zones| cpu.viscosity_pass(st, setup, zones));
     }
 
-    /// Like [`gathered`](Self::gathered), with only the particles inside one of `boxes` (each
-    /// `(lo, hi)`; None: all). The particles kept are in the one-process order, so what an
-    /// instrument sums over them comes out bitwise as from the whole state, where the boxes hold
-    /// everything it reads. Collective; every rank must pass the same boxes.
-    pub fn gathered_within(&mut self, boxes: Option<&[(DVec3, DVec3)]>) -> Option<Simulation> {
-        let mut d = self.dist.take()?;
-        let mut w = Writer(Vec::new());
-        let picked: Vec<usize> = match boxes {
-            None => (0..self.particles.len()).filter(|&i| !d.halo[i]).collect(),
-            Some(boxes) => {
-                // The particles binned in the cells over each box (widened by how far any has
-                // moved since), then those inside it; in particle order, each once.
-                let (pos, margin) = (&self.particles.pos, DVec3::splat(self.drift.min(1e30)));
-                let finite = |v: DVec3| v.clamp(DVec3::splat(-1e30), DVec3::splat(1e30));
-                let mut picked = Vec::new();
-                for (lo, hi) in boxes {
-                    self.grid.for_each_in_box(finite(*lo - margin), finite(*hi + margin), |i| {
-                        if !d.halo[i] && pos[i].cmpge(*lo).all() && pos[i].cmple(*hi).all() {
-                            picked.push(i);
-                        }
-                    });
-                }
-                picked.sort_unstable();
-                picked.dedup();
-                picked
-            }
-        };
-        for i in picked {
-            put_record(&mut w, &self.particles, i, self.grid.cell[i]);
-        }
-        let size = d.comm.size();
-        let mut out = vec![Vec::new(); size];
-        out[0] = w.0;
-        let got = d.exchange(out);
-        // The counts in one reduction: particles out by kind, then the unreached walls.
-        let r = self.removed;
-        let counts = all_sum(&*d.comm, &[r[0], r[1], r[2], r[3], self.unreached as u64]);
-        let (removed, unreached) = ([counts[0], counts[1], counts[2], counts[3]], counts[4] as usize);
-        let is_root = d.rank() == 0;
-        self.dist = Some(d);
-        if !is_root {
-            return None;
-        }
-        let mut p = Particles::default();
-        let mut cells = Vec::new();
-        for bytes in &got {
-            let mut r = Reader::new(bytes);
-            while !r.done() {
-                get_record(&mut r, &mut p, &mut cells);
-            }
-        }
-        let mut order: Vec<u32> = (0..p.len() as u32).collect();
-        order.sort_unstable_by_key(|&i| (cells[i as usize], p.id[i as usize]));
-        select_particles(&mut p, &order);
-        select(&mut cells, &order);
-        let mut grid = self.grid.clone();
-        grid.restore(&cells);
-        grid.refresh_positions(&p.pos);
-        Some(Simulation {
-            params: self.params,
-            reference: self.reference,
-            particles: p,
-            moving: self.moving.clone(),
-            damping: self.damping.clone(),
-            body_density: self.body_density.clone(),
-            bodies: self.bodies.clone(),
-            tank: self.tank,
-            step: self.step,
-            removed,
-            timers: self.timers,
-            extra_sorts: self.extra_sorts,
-            sorts: self.sorts,
-            grid,
-            next_vel: Vec::new(),
-            scratch: Scratch::default(),
-            drift: self.drift,
-            status: Vec::new(),
-            unreached,
-            slip: self.slip.clone(),
-            dist: None,
-        })
+    fn predictor(&mut self, st: &mut State, setup: Setup<'_>) {
+        let zone = std::mem::take(&mut self.dist.zone);
+        let moved = self.cpu.predictor_move(st, setup.params.dt, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
+        self.dist.zone = zone;
+        self.cpu.drift += self.dist.max(moved);
     }
 
-    /// The fastest particle over all ranks as (speed squared, its place in the one-process
-    /// order, id, kind), the first in that order among equals.
-    pub(crate) fn worst_particle(&mut self, local: Option<(f64, usize)>) -> Option<(f64, u32, Kind)> {
-        let p = &self.particles;
-        let Some(d) = &mut self.dist else {
-            return local.map(|(s, i)| (s, p.id[i], p.kind[i]));
-        };
+    fn collision(&mut self, st: &mut State, setup: Setup<'_>, fresh: bool) {
+        self.cpu.grid.refresh_positions(&st.particles.pos);
+        self.refresh_during(st, if fresh { 0 } else { POS | VEL }, |cpu, st, zones| cpu.collision_pass(st, setup, zones));
+        let zone = std::mem::take(&mut self.dist.zone);
+        let moved = self.cpu.apply_velocity_change(st, setup.params.dt, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
+        self.dist.zone = zone;
+        self.cpu.drift += self.dist.max(moved);
+    }
+
+    fn density_pressure(&mut self, st: &mut State, setup: Setup<'_>, fresh: bool) -> usize {
+        // The passes up to the pressure gradient read the halo's positions, not its velocities.
+        self.cpu.grid.refresh_positions(&st.particles.pos);
+        let mode = setup.params.wall_pressure;
+        self.cpu.reset_status(st.particles.len(), mode);
+        self.refresh_during(st, if fresh { 0 } else { POS }, |cpu, st, zones| cpu.density_pass(st, setup, zones));
+        // Marks made here on other ranks' walls go home; then the halo gets the owners' values.
+        if mode == WallPressure::Extrapolated {
+            self.dist.return_marks(&self.cpu.status);
+        }
+        self.dist.refresh(&mut st.particles, &self.cpu.status, PRESSURE | STATUS);
+        self.cpu.extrapolate(st, setup, &mut self.dist)
+    }
+
+    fn gradient(&mut self, st: &mut State, setup: Setup<'_>) {
+        let zone = std::mem::take(&mut self.dist.zone);
+        self.cpu.gradient_pass(st, setup, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
+        self.dist.zone = zone;
+    }
+
+    fn corrector(&mut self, st: &mut State, setup: Setup<'_>) {
+        let zone = std::mem::take(&mut self.dist.zone);
+        let moved = self.cpu.apply_velocity_change(st, setup.params.dt, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
+        self.dist.zone = zone;
+        self.cpu.drift += self.dist.max(moved);
+    }
+
+    fn moved(&mut self, local: f64) {
+        self.cpu.drift += self.dist.max(local);
+    }
+
+    fn halo(&self) -> Option<&[bool]> {
+        Some(&self.dist.halo)
+    }
+
+    fn body_terms(&mut self, terms: Vec<BodyTerm>) -> Vec<(u16, DVec3, DVec3)> {
+        self.dist.in_global_order(
+            terms,
+            |w, t| {
+                w.u16(t.0);
+                w.vec3(t.1);
+                w.vec3(t.2);
+            },
+            |r| (r.u16(), r.vec3(), r.vec3()),
+        )
+    }
+
+    /// Every rank gets every body's springs (each pair's key is unique, so the order after the
+    /// caller's sort is the one-process one).
+    fn springs(&mut self, springs: Vec<Vec<TangentialSpring>>) -> Vec<Vec<TangentialSpring>> {
+        let bodies = springs.len();
+        let terms = springs.iter().enumerate().flat_map(|(b, s)| s.iter().map(move |t| (t.particle, t.other, (b as u16, *t)))).collect();
+        let gathered = self.dist.in_global_order(
+            terms,
+            |w, (b, t)| {
+                w.u16(*b);
+                w.u32(t.particle);
+                w.u32(t.other);
+                w.vec3(t.stretch);
+            },
+            |r| (r.u16(), TangentialSpring { particle: r.u32(), other: r.u32(), stretch: r.vec3() }),
+        );
+        let mut out = vec![Vec::new(); bodies];
+        for (b, t) in gathered {
+            out[b as usize].push(t);
+        }
+        out
+    }
+
+    fn worst_particle(&mut self, st: &State, local: Option<(f64, usize)>) -> Option<(f64, u32, Kind)> {
+        let (p, d) = (&st.particles, &mut self.dist);
         let mut w = Writer(Vec::new());
         if let Some((s, i)) = local {
             w.f64(s);
-            w.u32(self.grid.cell[i]);
+            w.u32(self.cpu.grid.cell[i]);
             w.u32(p.id[i]);
             w.u8(p.kind[i] as u8);
         }
@@ -777,5 +716,112 @@ impl Simulation {
             };
         }
         best.map(|(s, _, id, k)| (s, id, [Kind::Fluid, Kind::Wall, Kind::Dummy, Kind::Rigid][k as usize & 3]))
+    }
+
+    fn gather(&mut self, st: &State, boxes: Option<&[(DVec3, DVec3)]>, unreached: usize) -> Gathered {
+        let (d, cpu, p) = (&mut self.dist, &self.cpu, &st.particles);
+        let mut w = Writer(Vec::new());
+        let picked: Vec<usize> = match boxes {
+            None => (0..p.len()).filter(|&i| !d.halo[i]).collect(),
+            Some(boxes) => {
+                // The particles binned in the cells over each box (widened by how far any has
+                // moved since), then those inside it; in particle order, each once.
+                let margin = DVec3::splat(cpu.drift.min(1e30));
+                let finite = |v: DVec3| v.clamp(DVec3::splat(-1e30), DVec3::splat(1e30));
+                let mut picked = Vec::new();
+                for (lo, hi) in boxes {
+                    cpu.grid.for_each_in_box(finite(*lo - margin), finite(*hi + margin), |i| {
+                        if !d.halo[i] && p.pos[i].cmpge(*lo).all() && p.pos[i].cmple(*hi).all() {
+                            picked.push(i);
+                        }
+                    });
+                }
+                picked.sort_unstable();
+                picked.dedup();
+                picked
+            }
+        };
+        for i in picked {
+            put_record(&mut w, p, i, cpu.grid.cell[i]);
+        }
+        let size = d.comm.size();
+        let mut out = vec![Vec::new(); size];
+        out[0] = w.0;
+        let got = d.exchange(out);
+        // The counts in one reduction: particles out by kind, then the unreached walls.
+        let r = st.removed;
+        let counts = all_sum(&*d.comm, &[r[0], r[1], r[2], r[3], unreached as u64]);
+        if d.rank() != 0 {
+            return Gathered::Elsewhere;
+        }
+        let mut whole = Particles::default();
+        let mut cells = Vec::new();
+        for bytes in &got {
+            let mut r = Reader::new(bytes);
+            while !r.done() {
+                get_record(&mut r, &mut whole, &mut cells);
+            }
+        }
+        let mut order: Vec<u32> = (0..whole.len() as u32).collect();
+        order.sort_unstable_by_key(|&i| (cells[i as usize], whole.id[i as usize]));
+        select_particles(&mut whole, &order);
+        select(&mut cells, &order);
+        let mut grid = cpu.grid.clone();
+        grid.restore(&cells);
+        grid.refresh_positions(&whole.pos);
+        let mut view = Cpu::new(grid, cpu.slip.clone());
+        view.drift = cpu.drift;
+        Gathered::Here {
+            particles: whole,
+            removed: [counts[0], counts[1], counts[2], counts[3]],
+            unreached: counts[4] as usize,
+            cpu: Box::new(view),
+        }
+    }
+
+    fn grid(&self) -> &CellGrid {
+        &self.cpu.grid
+    }
+
+    fn set_filter(&mut self, f: Filter) -> Filter {
+        self.cpu.grid.set_filter(f)
+    }
+
+    fn drift(&self) -> f64 {
+        self.cpu.drift
+    }
+
+    fn grid_state(&self) -> GridState {
+        GridState { cells: self.cpu.grid.cell.clone(), drift: self.cpu.drift }
+    }
+
+    fn slip(&self) -> Option<&crate::slip::Slip> {
+        self.cpu.slip.as_ref()
+    }
+
+    fn work_bytes(&self) -> f64 {
+        self.cpu.work_bytes()
+    }
+
+    fn rank(&self) -> (usize, usize) {
+        (self.dist.rank(), self.dist.comm.size())
+    }
+
+    fn comm_stats(&self, _: &State) -> CommStats {
+        let d = &self.dist;
+        CommStats {
+            rank: d.rank(),
+            ranks: d.comm.size(),
+            slab_axis: d.axis,
+            owned: d.halo.iter().filter(|h| !**h).count(),
+            halo: d.halo.iter().filter(|h| **h).count(),
+            interior: d.zone.iter().filter(|&&z| z == INTERIOR).count(),
+            bytes_sent: d.bytes_sent,
+            seconds: d.comm_time.as_secs_f64(),
+        }
+    }
+
+    fn split(self: Box<Self>, _: &mut State, _: &Parameters, _: Arc<dyn Comm>) -> Result<Box<dyn Backend>, SetupError> {
+        Ok(self)
     }
 }

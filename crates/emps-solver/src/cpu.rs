@@ -1,0 +1,423 @@
+//! The CPU backend: the neighbour grid, the work arrays and the operator passes (SIMD
+//! neighbour filters chosen at run time) over the particles of one process. A split run's
+//! [`Split`](crate::split::Split) runs the same passes over its slab and halo, a [`Zones`]
+//! subset at a time.
+
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Arc;
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use crate::backend::{Backend, BodyTerm, Gathered, Setup, State};
+use crate::collision::collide;
+use crate::domain::{Comm, Zones};
+use crate::neighbours::{CellGrid, Filter, OUTSIDE};
+use crate::number_density::number_density_and_pressure;
+use crate::params::{Parameters, WallPressure};
+use crate::particles::Kind;
+use crate::pressure_gradient::correct_velocity;
+use crate::rigid_body::TangentialSpring;
+use crate::simulation::{CommStats, GridState, SetupError};
+use crate::viscosity::{predict_velocity, CHUNK};
+use crate::wall_pressure::{extrapolate, OneRank, Ranks, NOT_NEEDED};
+
+/// Work arrays of a rebuild.
+#[derive(Default)]
+pub(crate) struct Scratch {
+    /// The cell of each particle, before the sort.
+    pub cells: Vec<u32>,
+    /// New index -> old index.
+    pub permutation: Vec<u32>,
+    pub kind: Vec<Kind>,
+    pub u16: Vec<u16>,
+    pub u32: Vec<u32>,
+}
+
+/// The CPU machinery of one process (or of one rank, inside a split backend).
+#[derive(Default)]
+pub struct Cpu {
+    pub(crate) grid: CellGrid,
+    /// The velocities a pass computes (swapped in or applied by the next stage).
+    pub(crate) next_vel: Vec<DVec3>,
+    pub(crate) scratch: Scratch,
+    /// Upper bound of how far any particle has moved since the grid was built.
+    pub(crate) drift: f64,
+    /// Per particle, whether its extrapolated wall pressure is needed or set (see
+    /// [`crate::wall_pressure`]).
+    pub(crate) status: Vec<AtomicU8>,
+    /// Wall normals for free-slip walls (fixed walls do not move, so a resumed run makes the
+    /// same ones).
+    pub(crate) slip: Option<crate::slip::Slip>,
+}
+
+impl Cpu {
+    /// The backend for `grid` (not yet built over the particles: see [`start`](Self::start)).
+    pub(crate) fn new(grid: CellGrid, slip: Option<crate::slip::Slip>) -> Cpu {
+        Cpu { grid, drift: f64::INFINITY, slip, ..Cpu::default() }
+    }
+
+    /// Builds the grid over `st`'s particles, or takes `saved` where it fits them (a resumed
+    /// run), then the first number densities and pressures.
+    pub(crate) fn start(&mut self, st: &mut State, setup: Setup<'_>, saved: Option<GridState>) -> usize {
+        match saved {
+            Some(g)
+                if g.cells.len() == st.particles.len()
+                    && g.drift.is_finite()
+                    && self.grid.restore(&g.cells)
+                    && self.grid.ids_ordered(&st.particles.id) =>
+            {
+                let kind = &st.particles.kind;
+                self.grid.mark_blocks(|i| kind[i].moves_freely());
+                self.next_vel.resize(st.particles.len(), DVec3::ZERO);
+                self.drift = g.drift;
+            }
+            _ => self.sort(st),
+        }
+        self.density_pressure(st, setup, true)
+    }
+
+    /// Sorts the particles by cell (dropping those outside the domain) and rebuilds the grid.
+    pub(crate) fn sort(&mut self, st: &mut State) {
+        let n = st.particles.len();
+        if self.grid.periodic_y().is_some() {
+            let grid = &self.grid;
+            st.particles.pos.par_iter_mut().for_each(|p| {
+                if p.is_finite() {
+                    *p = grid.wrap(*p);
+                }
+            });
+        }
+        let grid = &self.grid;
+        let pos = &st.particles.pos;
+        self.scratch.cells.resize(n, 0);
+        self.scratch.cells.par_chunks_mut(4096).enumerate().for_each(|(c, chunk)| {
+            for (k, cell) in chunk.iter_mut().enumerate() {
+                let p = pos[c * 4096 + k];
+                *cell = if p.is_finite() { grid.cell_of(p) } else { OUTSIDE };
+            }
+        });
+        for i in 0..n {
+            if self.scratch.cells[i] == OUTSIDE {
+                st.removed[st.particles.kind[i] as usize] += 1;
+            }
+        }
+        self.grid.sort(&self.scratch.cells, &st.particles.id, &mut self.scratch.permutation);
+        let perm = &self.scratch.permutation;
+        let p = &mut st.particles;
+        permute(&mut p.pos, perm, &mut self.next_vel);
+        permute(&mut p.vel, perm, &mut self.next_vel);
+        permute(&mut p.kind, perm, &mut self.scratch.kind);
+        permute(&mut p.group, perm, &mut self.scratch.u16);
+        permute(&mut p.id, perm, &mut self.scratch.u32);
+        let kept = perm.len();
+        p.pressure.resize(kept, 0.0);
+        p.number_density.resize(kept, 0.0);
+        self.next_vel.resize(kept, DVec3::ZERO);
+        let kind = &st.particles.kind;
+        self.grid.mark_blocks(|i| kind[i].moves_freely());
+        self.drift = 0.0;
+    }
+
+    /// Whether the grid must be rebuilt: some particle may have moved farther than the skin.
+    pub(crate) fn stale(&self, params: &Parameters) -> bool {
+        self.drift > params.skin * params.spacing
+    }
+
+    /// Viscosity and gravity, then the predictor velocity u* into `next_vel`, for `zones`.
+    pub(crate) fn viscosity_pass(&mut self, st: &State, setup: Setup<'_>, zones: Zones<'_>) {
+        let (params, reference) = (setup.params, setup.reference);
+        let lambda_coeff = 2.0 * 3.0 / (reference.lambda0 * reference.n0);
+        let p = &st.particles;
+        let mass = setup.mass(&p.kind, &p.group);
+        let fluid_mass = params.density * params.spacing.powi(3);
+        let scale = |i: usize| fluid_mass / mass(i);
+        predict_velocity(
+            &self.grid,
+            &p.pos,
+            &p.vel,
+            &p.kind,
+            &p.group,
+            &p.id,
+            self.slip.as_ref(),
+            params.re(),
+            lambda_coeff,
+            params.viscosity,
+            params.gravity,
+            params.dt,
+            &scale,
+            zones,
+            &mut self.next_vel,
+        );
+    }
+
+    /// The predictor: u = u*, r += u* dt. Returns the largest move of a particle that is not a
+    /// halo copy in `zones`.
+    pub(crate) fn predictor_move(&mut self, st: &mut State, dt: f64, zones: Zones<'_>) -> f64 {
+        std::mem::swap(&mut st.particles.vel, &mut self.next_vel);
+        let p = &mut st.particles;
+        p.pos
+            .par_chunks_mut(CHUNK)
+            .zip(p.vel.par_chunks(CHUNK))
+            .enumerate()
+            .map(|(c, (pos, vel))| {
+                let mut largest: f64 = 0.0;
+                for k in 0..pos.len() {
+                    let dr = vel[k] * dt;
+                    pos[k] += dr;
+                    if !zones.is_halo(c * CHUNK + k) {
+                        largest = largest.max(dr.length());
+                    }
+                }
+                largest
+            })
+            .reduce(|| 0.0, f64::max)
+    }
+
+    /// The collision's velocities into `next_vel`, for `zones`.
+    pub(crate) fn collision_pass(&mut self, st: &State, setup: Setup<'_>, zones: Zones<'_>) {
+        let p = &st.particles;
+        let mass = setup.mass(&p.kind, &p.group);
+        collide(
+            &self.grid,
+            &p.pos,
+            &p.vel,
+            &p.kind,
+            &mass,
+            setup.params.collision_distance * setup.params.spacing,
+            setup.params.restitution,
+            zones,
+            &mut self.next_vel,
+        );
+    }
+
+    /// Moves every particle by its velocity change (next - current) times dt, and swaps in the
+    /// new velocities. Returns the largest move of a particle that is not a halo copy.
+    pub(crate) fn apply_velocity_change(&mut self, st: &mut State, dt: f64, zones: Zones<'_>) -> f64 {
+        let p = &mut st.particles;
+        p.pos
+            .par_chunks_mut(CHUNK)
+            .zip(p.vel.par_chunks_mut(CHUNK))
+            .zip(self.next_vel.par_chunks(CHUNK))
+            .enumerate()
+            .map(|(c, ((pos, vel), next))| {
+                let mut largest: f64 = 0.0;
+                for k in 0..pos.len() {
+                    let dr = (next[k] - vel[k]) * dt;
+                    pos[k] += dr;
+                    vel[k] = next[k];
+                    // Halo copies move by what their partial neighbourhoods gave; their owners' moves count.
+                    if !zones.is_halo(c * CHUNK + k) {
+                        largest = largest.max(dr.length());
+                    }
+                }
+                largest
+            })
+            .reduce(|| 0.0, f64::max)
+    }
+
+    /// Clears the wall-pressure marks before the number density.
+    pub(crate) fn reset_status(&mut self, n: usize, mode: WallPressure) {
+        if mode == WallPressure::Extrapolated {
+            if self.status.len() != n {
+                self.status = (0..n).map(|_| AtomicU8::new(NOT_NEEDED)).collect();
+            } else {
+                self.status.par_iter().for_each(|s| s.store(NOT_NEEDED, Ordering::Relaxed));
+            }
+        }
+    }
+
+    /// Number densities and pressures of `zones`.
+    pub(crate) fn density_pass(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>) {
+        let (params, p) = (setup.params, &mut st.particles);
+        number_density_and_pressure(
+            &self.grid,
+            &p.pos,
+            &p.kind,
+            &p.group,
+            params.re(),
+            setup.reference.n0,
+            params.density,
+            params.sound_speed,
+            params.wall_pressure,
+            &self.status,
+            zones,
+            &mut p.number_density,
+            &mut p.pressure,
+        );
+    }
+
+    /// The walls', dummies' and bodies' extrapolated pressures (under `Extrapolated`); how many
+    /// were left unreached over the ranks.
+    pub(crate) fn extrapolate(&mut self, st: &mut State, setup: Setup<'_>, ranks: &mut (impl Ranks + Sync)) -> usize {
+        let params = setup.params;
+        if params.wall_pressure != WallPressure::Extrapolated {
+            return 0;
+        }
+        let p = &mut st.particles;
+        extrapolate(
+            &self.grid,
+            &p.pos,
+            &p.kind,
+            &self.status,
+            params.density,
+            params.gravity,
+            params.re(),
+            &mut p.number_density,
+            &mut p.pressure,
+            ranks,
+        )
+    }
+
+    /// The corrected velocities into `next_vel`, for `zones`.
+    pub(crate) fn gradient_pass(&mut self, st: &State, setup: Setup<'_>, zones: Zones<'_>) {
+        let params = setup.params;
+        let cell = params.spacing.powi(3);
+        let p = &st.particles;
+        let mass = setup.mass(&p.kind, &p.group);
+        let density = |i: usize| mass(i) / cell;
+        correct_velocity(
+            &self.grid,
+            &p.pos,
+            &p.vel,
+            &p.kind,
+            &p.group,
+            &p.id,
+            self.slip.as_ref(),
+            &p.pressure,
+            &density,
+            params.re(),
+            setup.reference.n0_grad,
+            params.gradient,
+            params.wall_pressure,
+            &self.status,
+            params.dt,
+            zones,
+            &mut self.next_vel,
+        );
+    }
+
+    /// Bytes of the work arrays.
+    pub(crate) fn work_bytes(&self) -> f64 {
+        let per = |cap: usize, size: usize| (cap * size) as f64;
+        per(self.next_vel.capacity(), 24)
+            + per(self.scratch.cells.capacity(), 4)
+            + per(self.scratch.permutation.capacity(), 4)
+            + per(self.scratch.kind.capacity(), 1)
+            + per(self.scratch.u16.capacity(), 2)
+            + per(self.scratch.u32.capacity(), 4)
+            + per(self.status.capacity(), 1)
+            + self.grid.heap_bytes() as f64
+    }
+}
+
+impl Backend for Cpu {
+    fn rebuild_if_needed(&mut self, st: &mut State, setup: Setup<'_>) -> bool {
+        if !self.stale(setup.params) {
+            return false;
+        }
+        self.sort(st);
+        true
+    }
+
+    fn viscosity(&mut self, st: &mut State, setup: Setup<'_>, _fresh: bool) {
+        self.grid.refresh_positions(&st.particles.pos);
+        self.viscosity_pass(st, setup, Zones::ALL);
+    }
+
+    fn predictor(&mut self, st: &mut State, setup: Setup<'_>) {
+        self.drift += self.predictor_move(st, setup.params.dt, Zones::ALL);
+    }
+
+    fn collision(&mut self, st: &mut State, setup: Setup<'_>, _fresh: bool) {
+        self.grid.refresh_positions(&st.particles.pos);
+        self.collision_pass(st, setup, Zones::ALL);
+        self.drift += self.apply_velocity_change(st, setup.params.dt, Zones::ALL);
+    }
+
+    fn density_pressure(&mut self, st: &mut State, setup: Setup<'_>, _fresh: bool) -> usize {
+        self.grid.refresh_positions(&st.particles.pos);
+        self.reset_status(st.particles.len(), setup.params.wall_pressure);
+        self.density_pass(st, setup, Zones::ALL);
+        self.extrapolate(st, setup, &mut OneRank)
+    }
+
+    fn gradient(&mut self, st: &mut State, setup: Setup<'_>) {
+        self.gradient_pass(st, setup, Zones::ALL);
+    }
+
+    fn corrector(&mut self, st: &mut State, setup: Setup<'_>) {
+        self.drift += self.apply_velocity_change(st, setup.params.dt, Zones::ALL);
+    }
+
+    fn moved(&mut self, local: f64) {
+        self.drift += local;
+    }
+
+    fn halo(&self) -> Option<&[bool]> {
+        None
+    }
+
+    fn body_terms(&mut self, terms: Vec<BodyTerm>) -> Vec<(u16, DVec3, DVec3)> {
+        terms.into_iter().map(|t| t.2).collect()
+    }
+
+    fn springs(&mut self, springs: Vec<Vec<TangentialSpring>>) -> Vec<Vec<TangentialSpring>> {
+        springs
+    }
+
+    fn worst_particle(&mut self, st: &State, local: Option<(f64, usize)>) -> Option<(f64, u32, Kind)> {
+        local.map(|(s, i)| (s, st.particles.id[i], st.particles.kind[i]))
+    }
+
+    fn gather(&mut self, _: &State, _: Option<&[(DVec3, DVec3)]>, _: usize) -> Gathered {
+        Gathered::Whole
+    }
+
+    fn grid(&self) -> &CellGrid {
+        &self.grid
+    }
+
+    fn set_filter(&mut self, f: Filter) -> Filter {
+        self.grid.set_filter(f)
+    }
+
+    fn drift(&self) -> f64 {
+        self.drift
+    }
+
+    fn grid_state(&self) -> GridState {
+        GridState { cells: self.grid.cell.clone(), drift: self.drift }
+    }
+
+    fn slip(&self) -> Option<&crate::slip::Slip> {
+        self.slip.as_ref()
+    }
+
+    fn work_bytes(&self) -> f64 {
+        Cpu::work_bytes(self)
+    }
+
+    fn rank(&self) -> (usize, usize) {
+        (0, 1)
+    }
+
+    fn comm_stats(&self, st: &State) -> CommStats {
+        let n = st.particles.len();
+        CommStats { rank: 0, ranks: 1, owned: n, interior: n, ..CommStats::default() }
+    }
+
+    fn split(self: Box<Self>, st: &mut State, params: &Parameters, comm: Arc<dyn Comm>) -> Result<Box<dyn Backend>, SetupError> {
+        if comm.size() <= 1 {
+            return Ok(self);
+        }
+        Ok(Box::new(crate::split::Split::new(*self, st, params, comm)?))
+    }
+}
+
+/// Reorders `v` by `perm` (new index -> old index) through `scratch`, dropping unlisted entries.
+pub(crate) fn permute<T: Copy + Send + Sync>(v: &mut Vec<T>, perm: &[u32], scratch: &mut Vec<T>) {
+    scratch.clear();
+    scratch.par_extend(perm.par_iter().map(|&o| v[o as usize]));
+    std::mem::swap(v, scratch);
+}
