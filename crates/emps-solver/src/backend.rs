@@ -72,6 +72,7 @@ impl<'a> Setup<'a> {
 pub type BodyTerm = (u32, u32, (u16, DVec3, DVec3));
 
 /// What rank 0 gets of [`Backend::gather`].
+#[allow(clippy::large_enum_variant)] // made once per gather, never stored
 pub enum Gathered {
     /// Not split: observe the simulation itself.
     Whole,
