@@ -524,7 +524,6 @@ impl Simulation {
         }
         let dt = self.params.dt;
         let g = self.params.gravity;
-        let cell = self.params.spacing.powi(3);
         let nb = self.state.bodies.len();
         let mut force = vec![DVec3::ZERO; nb];
         let mut torque = vec![DVec3::ZERO; nb];
@@ -539,8 +538,11 @@ impl Simulation {
             let body = &self.state.bodies[b];
             let k = (p.id[i] - body.first_id) as usize;
             let (r0, u0) = body.particle_state(k);
-            // Momentum change less the particle's weight: what the fluid (and stabiliser) did.
-            let f = body.density * cell * ((p.vel[i] - u0) / dt - g);
+            // Momentum change less the particle's weight: what the fluid (and stabiliser) did,
+            // each particle carrying its share of the body's mass. With the mass of the CAD
+            // solid, the particles then displace the solid's volume, not their voxels' (a
+            // pressure gradient G gives -G M / rho_s = -G V): the buoyancy of the CAD block.
+            let f = body.mass / body.offsets.len() as f64 * ((p.vel[i] - u0) / dt - g);
             terms.push((grid.cell[i], p.id[i], (b as u16, f, (r0 - body.position).cross(f))));
         }
         for (b, f, t) in self.backend.body_terms(terms) {

@@ -263,3 +263,35 @@ fn a_box_resting_on_the_floor_feels_its_buoyancy() {
     eprintln!("study's wall pressure: fluid force {fz:.4} N ({:.3})", fz / buoyancy);
     assert!(fz < 0.3 * buoyancy, "the study's model gave {fz}");
 }
+
+/// A body's particles carry its own mass (that of its CAD solid, which voxels only
+/// approximate), so they displace the solid's volume: the box of 64 particles given the mass
+/// and inertia of a solid 1.5 times its voxels' volume feels 1.5 times their buoyancy.
+#[test]
+fn a_body_displaces_the_volume_its_mass_gives_it() {
+    let l0: f64 = 0.01;
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.16, 0.16, 0.2) };
+    let (mut sim, _) = pool(interior, 0.15, vec![body("box", block([6, 6, 0], [4, 4, 4]), 2300.0)], WallPressure::Extrapolated);
+    let b = &mut sim.state.bodies[0];
+    b.mass *= 1.5;
+    for row in &mut b.inertia_body {
+        for v in row {
+            *v *= 1.5;
+        }
+    }
+    let (first, steps) = ((0.4 / sim.params.dt).round() as usize, (1.6 / sim.params.dt).round() as usize);
+    let (mut fz, mut n) = (0.0, 0);
+    for s in 0..steps {
+        sim.advance().unwrap();
+        if s >= first {
+            fz += sim.state.bodies[0].fluid_force.z;
+            n += 1;
+        }
+    }
+    let buoyancy = 1000.0 * 9.81 * 1.5 * 64.0 * l0.powi(3);
+    let ratio = fz / n as f64 / buoyancy;
+    eprintln!("fluid force over rho0 g V of the solid: {ratio:.3}");
+    // The same 10 % as the resting box above (the water rings). Counting each particle as
+    // rho_s l0^3, as before, read 0.735 here.
+    assert!((ratio - 1.0).abs() < 0.10, "fluid force {ratio} of the solid's buoyancy");
+}
