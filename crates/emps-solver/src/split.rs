@@ -403,6 +403,11 @@ impl Split {
         Ok(split)
     }
 
+    /// Runs `f` on the CPU backend over every local particle (halo copies marked as such).
+    fn over_all<R>(&mut self, f: impl FnOnce(&mut Cpu, Zones<'_>) -> R) -> R {
+        f(&mut self.cpu, Zones { zone: &self.dist.zone, run: INTERIOR | EDGE | HALO })
+    }
+
     /// Refreshes the halo copies' `fields` (none: they are fresh) while `pass` computes the
     /// particles that read no halo copy ([`INTERIOR`]), then runs `pass` on the others
     /// (`EDGE | HALO`) once the refresh is in. Each particle's result is the same as from one
@@ -607,18 +612,14 @@ impl Backend for Split {
     }
 
     fn predictor(&mut self, st: &mut State, setup: Setup<'_>) {
-        let zone = std::mem::take(&mut self.dist.zone);
-        let moved = self.cpu.predictor_move(st, setup.params.dt, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
-        self.dist.zone = zone;
+        let moved = self.over_all(|cpu, zones| cpu.predictor_move(st, setup.params.dt, zones));
         self.cpu.drift += self.dist.max(moved);
     }
 
     fn collision(&mut self, st: &mut State, setup: Setup<'_>, fresh: bool) {
         self.cpu.grid.refresh_positions(&st.particles.pos);
         self.refresh_during(st, if fresh { 0 } else { POS | VEL }, |cpu, st, zones| cpu.collision_pass(st, setup, zones));
-        let zone = std::mem::take(&mut self.dist.zone);
-        let moved = self.cpu.apply_velocity_change(st, setup.params.dt, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
-        self.dist.zone = zone;
+        let moved = self.over_all(|cpu, zones| cpu.apply_velocity_change(st, setup.params.dt, zones));
         self.cpu.drift += self.dist.max(moved);
     }
 
@@ -637,15 +638,11 @@ impl Backend for Split {
     }
 
     fn gradient(&mut self, st: &mut State, setup: Setup<'_>) {
-        let zone = std::mem::take(&mut self.dist.zone);
-        self.cpu.gradient_pass(st, setup, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
-        self.dist.zone = zone;
+        self.over_all(|cpu, zones| cpu.gradient_pass(st, setup, zones));
     }
 
     fn corrector(&mut self, st: &mut State, setup: Setup<'_>) {
-        let zone = std::mem::take(&mut self.dist.zone);
-        let moved = self.cpu.apply_velocity_change(st, setup.params.dt, Zones { zone: &zone, run: INTERIOR | EDGE | HALO });
-        self.dist.zone = zone;
+        let moved = self.over_all(|cpu, zones| cpu.apply_velocity_change(st, setup.params.dt, zones));
         self.cpu.drift += self.dist.max(moved);
     }
 
