@@ -8,17 +8,17 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{emps, ok, s};
+use common::{emps, ok, s, shipped_case};
 
 /// The study's case at 10 mm with the gate lifted at 0.02 s instead of 1 s, so the surge has
 /// pushed the block 5 cm by t = 0.25 s; a gauge, a pressure sensor and the block's load sampled too.
 fn study_case(dir: &Path, end_time: f64) -> PathBuf {
-    let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../cases/tetrapod_dam_break_10mm.toml")).unwrap();
-    let text = shipped
-        .replace("end_time = 10.0", &format!("end_time = {end_time}"))
-        .replace("checkpoint_interval = 0.5", "checkpoint_interval = 0.1")
-        .replace("start_time = 1.0", "start_time = 0.02")
-        + r#"
+    shipped_case(dir, "tetrapod_dam_break_10mm.toml", |shipped| {
+        shipped
+            .replace("end_time = 10.0", &format!("end_time = {end_time}"))
+            .replace("checkpoint_interval = 0.5", "checkpoint_interval = 0.1")
+            .replace("start_time = 1.0", "start_time = 0.02")
+            + r#"
 [[gauge]]
 name = "surge"
 position = [0.35, 0.05]
@@ -30,10 +30,8 @@ average = 0.005
 [[load]]
 name = "block"
 body = "tetrapod"
-"#;
-    let path = dir.join("study.toml");
-    std::fs::write(&path, text).unwrap();
-    path
+"#
+    })
 }
 
 /// Every file a run writes, but the summary (it holds wall-clock times and the rank count).
@@ -167,10 +165,7 @@ fn a_split_resume_from_another_cases_checkpoint_is_refused_on_every_rank() {
 #[test]
 fn every_instrument_reads_the_same_on_three_ranks() {
     let dir = tempfile::tempdir().unwrap();
-    let still = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../cases/still_water.toml")).unwrap();
-    let case = dir.path().join("still.toml");
-    std::fs::write(
-        &case,
+    let case = shipped_case(dir.path(), "still_water.toml", |still| {
         still
             + r#"
 [[gauge]]
@@ -202,9 +197,8 @@ face = "x_min"
 [[load]]
 name = "ymax"
 face = "y_max"
-"#,
-    )
-    .unwrap();
+"#
+    });
     let (one, three) = (dir.path().join("one"), dir.path().join("three"));
     ok(emps(&["run", s(&case), "-o", s(&one), "--quiet", "--end-time", "0.15"]));
     ok(emps(&["run", s(&case), "-o", s(&three), "--quiet", "--end-time", "0.15", "--ranks", "3"]));
@@ -217,9 +211,7 @@ face = "y_max"
 #[test]
 fn a_split_run_blows_up_as_one_process_does() {
     let dir = tempfile::tempdir().unwrap();
-    let dam = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../cases/dam_break.toml")).unwrap();
-    let case = dir.path().join("too_long_a_step.toml");
-    std::fs::write(&case, dam.replace("[simulation]", "[simulation]\ndt = 0.004")).unwrap();
+    let case = shipped_case(dir.path(), "dam_break.toml", |dam| dam.replace("[simulation]", "[simulation]\ndt = 0.004"));
     let (one, two) = (dir.path().join("one"), dir.path().join("two"));
     let a = emps(&["run", s(&case), "-o", s(&one), "--quiet", "--end-time", "0.3"]);
     let b = emps(&["run", s(&case), "-o", s(&two), "--quiet", "--end-time", "0.3", "--ranks", "2"]);

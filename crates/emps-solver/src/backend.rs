@@ -21,7 +21,7 @@ use std::sync::Arc;
 
 use glam::DVec3;
 
-use crate::domain::Comm;
+use crate::domain::{Comm, Zones};
 use crate::kernel::ReferenceValues;
 use crate::neighbours::{CellGrid, Filter};
 use crate::params::Parameters;
@@ -110,9 +110,9 @@ pub trait Backend: Send + Sync {
     /// Adds to the skin's drift the largest of `local` over the ranks (how far a coupling moved
     /// particles).
     fn moved(&mut self, local: f64);
-    /// Per local particle, whether it is a halo copy of another rank's particle (None: none
-    /// is).
-    fn halo(&self) -> Option<&[bool]>;
+    /// Every local particle, with the halo copies of other ranks' particles marked
+    /// ([`Zones::is_halo`]).
+    fn zones(&self) -> Zones<'_>;
     /// Per-particle terms of the sums over bodies, from every rank, in the one-process order (by
     /// cell, then id).
     fn body_terms(&mut self, terms: Vec<BodyTerm>) -> Vec<(u16, DVec3, DVec3)>;

@@ -354,8 +354,8 @@ impl Backend for Cpu {
         self.drift += local;
     }
 
-    fn halo(&self) -> Option<&[bool]> {
-        None
+    fn zones(&self) -> Zones<'_> {
+        Zones::ALL
     }
 
     fn body_terms(&mut self, terms: Vec<BodyTerm>) -> Vec<(u16, DVec3, DVec3)> {

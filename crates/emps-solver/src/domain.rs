@@ -168,15 +168,15 @@ impl Comm for LocalComm {
 /// [`INTERIOR`] particles scan no halo cell, so they are computed while the refresh travels;
 /// [`EDGE`] particles (owned, within a search reach of another rank's slab) and the [`HALO`]
 /// copies after it arrives.
-pub(crate) const INTERIOR: u8 = 1;
-pub(crate) const EDGE: u8 = 2;
-pub(crate) const HALO: u8 = 4;
+pub const INTERIOR: u8 = 1;
+pub const EDGE: u8 = 2;
+pub const HALO: u8 = 4;
 
 /// Which local particles a pass computes: those whose zone is in `run` (every one on a single
 /// process, where `zone` is empty). The others are left untouched, so a pass run once over
 /// [`INTERIOR`] and once over `EDGE | HALO` writes what one run over all writes.
 #[derive(Clone, Copy)]
-pub(crate) struct Zones<'a> {
+pub struct Zones<'a> {
     pub zone: &'a [u8],
     pub run: u8,
 }

@@ -433,6 +433,35 @@ impl CellGrid {
 
     /// Rebuilds `start` from the cells of particles already in cell order (a grid saved with
     /// [`cell`](Self::cell)). Returns false, changing nothing, when `cells` is not such a list.
+    /// The same grid over `cells` (each particle's cell, non-decreasing), its positions to be
+    /// refreshed: a view of other particles on this grid, without copying this grid's
+    /// per-particle arrays. None where `cells` do not fit (see [`restore`](Self::restore)).
+    pub fn over(&self, cells: &[u32]) -> Option<CellGrid> {
+        let mut g = CellGrid {
+            origin: self.origin,
+            cell_size: self.cell_size,
+            dims: self.dims,
+            start: Vec::new(),
+            cell: Vec::new(),
+            per_reach: self.per_reach,
+            block_busy: self.block_busy.clone(),
+            block_dims: self.block_dims,
+            block: self.block,
+            xs: Vec::new(),
+            ys: Vec::new(),
+            zs: Vec::new(),
+            filter_slack: 0.0,
+            skin: self.skin,
+            rows: self.rows.clone(),
+            close_rows: self.close_rows.clone(),
+            row_dy: self.row_dy.clone(),
+            close_row_dy: self.close_row_dy.clone(),
+            filter: self.filter,
+            periodic_y: self.periodic_y,
+        };
+        g.restore(cells).then_some(g)
+    }
+
     pub fn restore(&mut self, cells: &[u32]) -> bool {
         let nc = self.cell_count();
         if cells.windows(2).any(|w| w[0] > w[1]) || cells.last().is_some_and(|&c| c as usize >= nc) {

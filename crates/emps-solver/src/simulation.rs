@@ -463,11 +463,11 @@ impl Simulation {
             .collect();
         let mut springs: Vec<Vec<TangentialSpring>> = vec![Vec::new(); bodies.len()];
         let mut terms = Vec::new();
-        let (grid, halo) = (self.backend.grid(), self.backend.halo());
+        let (grid, halo) = (self.backend.grid(), self.backend.zones());
         // Fixed order: particle index order after the sort (by cell, then id), neighbours in
         // grid order.
         for i in 0..p.len() {
-            if p.kind[i] != Kind::Rigid || halo.is_some_and(|h| h[i]) {
+            if p.kind[i] != Kind::Rigid || halo.is_halo(i) {
                 continue;
             }
             let b = p.group[i] as usize - 1;
@@ -529,9 +529,9 @@ impl Simulation {
         let mut torque = vec![DVec3::ZERO; nb];
         let mut terms = Vec::new();
         let p = &self.state.particles;
-        let (grid, halo) = (self.backend.grid(), self.backend.halo());
+        let (grid, halo) = (self.backend.grid(), self.backend.zones());
         for i in 0..p.len() {
-            if p.kind[i] != Kind::Rigid || halo.is_some_and(|h| h[i]) {
+            if p.kind[i] != Kind::Rigid || halo.is_halo(i) {
                 continue;
             }
             let b = p.group[i] as usize - 1;
@@ -558,13 +558,13 @@ impl Simulation {
             body.integrate(force[b] + contacts[b].0, torque[b] + contacts[b].1, g, dt);
         }
         let mut moved: f64 = 0.0;
-        let halo = self.backend.halo();
+        let halo = self.backend.zones();
         let (p, bodies) = (&mut self.state.particles, &self.state.bodies);
         for i in 0..p.len() {
             if p.kind[i] == Kind::Rigid {
                 let body = &bodies[p.group[i] as usize - 1];
                 let (r, u) = body.particle_state((p.id[i] - body.first_id) as usize);
-                if !halo.is_some_and(|h| h[i]) {
+                if !halo.is_halo(i) {
                     moved = moved.max((r - p.pos[i]).length());
                 }
                 p.pos[i] = r;
@@ -580,13 +580,13 @@ impl Simulation {
     fn check_blow_up(&mut self) -> Result<(), StepError> {
         let p = &self.state.particles;
         let limit = self.params.blow_up_factor * self.params.max_speed;
-        let halo = self.backend.halo();
+        let halo = self.backend.zones();
         let (worst, speed2) = p
             .vel
             .par_iter()
             .zip(p.pos.par_iter())
             .enumerate()
-            .filter(|(i, _)| !halo.is_some_and(|h| h[*i]))
+            .filter(|(i, _)| !halo.is_halo(*i))
             .map(|(i, (v, x))| if v.is_finite() && x.is_finite() { (i, v.length_squared()) } else { (i, f64::INFINITY) })
             .reduce(|| (usize::MAX, -1.0), |a, b| if b.1 > a.1 || (b.1 == a.1 && b.0 < a.0) { b } else { a });
         let local = (worst != usize::MAX).then_some((speed2, worst));

@@ -48,9 +48,8 @@ impl<'a> Parts<'a> {
 /// What one rank holds of the decomposition.
 pub(crate) struct Dist {
     pub comm: Arc<dyn Comm>,
-    /// Per local particle: a halo copy of another rank's particle (in the particles' order).
-    pub halo: Vec<bool>,
-    /// Per local particle: [`INTERIOR`], [`EDGE`] or [`HALO`] (see [`Zones`]).
+    /// Per local particle, in the particles' order: [`HALO`] for a copy of another rank's
+    /// particle, else [`INTERIOR`] or [`EDGE`] (see [`Zones`]).
     pub zone: Vec<u8>,
     /// Per rank: local indices of owned particles whose fields go to it, in local order.
     send: Vec<Vec<u32>>,
@@ -281,7 +280,7 @@ impl Dist {
 
 impl crate::wall_pressure::Ranks for Dist {
     fn owned(&self, i: usize) -> bool {
-        !self.halo[i]
+        self.zone[i] != HALO
     }
 
     fn sync(&mut self, pressure: &mut [f64], status: &[AtomicU8]) {
@@ -364,7 +363,6 @@ impl Split {
         let cuts = cuts(&cost, size).ok_or(SetupError::TooManyRanks { ranks: size, columns })?;
         let mut dist = Dist {
             comm,
-            halo: Vec::new(),
             zone: Vec::new(),
             send: Vec::new(),
             recv: Vec::new(),
@@ -380,13 +378,13 @@ impl Split {
             comm_time: Duration::ZERO,
         };
         let me = dist.rank();
-        let (mut keep, mut halo) = (Vec::new(), Vec::new());
+        let (mut keep, mut zone) = (Vec::new(), Vec::new());
         for (i, &c) in grid.cell.iter().enumerate() {
             let col = dist.column(c);
             let own = dist.owner(col) == me;
             if own || dist.halo_of(me, col) {
                 keep.push(i as u32);
-                halo.push(!own);
+                zone.push(if own { INTERIOR } else { HALO });
             }
         }
         select_particles(&mut st.particles, &keep);
@@ -394,7 +392,7 @@ impl Split {
         // A subset of particles in (cell, id) order is still in that order.
         let restored = cpu.grid.restore(&cells);
         debug_assert!(restored);
-        dist.halo = halo;
+        dist.zone = zone;
         cpu.next_vel.resize(st.particles.len(), DVec3::ZERO);
         let mut split = Split { cpu, dist };
         split.index_halo();
@@ -446,27 +444,23 @@ impl Split {
         pass(&mut self.cpu, st, Zones { zone: &d.zone, run: EDGE | HALO });
     }
 
-    /// Send and receive lists from the sorted particles, the cuts and the halo flags; the
-    /// particles' zones.
+    /// Send and receive lists from the sorted particles, the cuts and the halo marks; the owned
+    /// particles' zones (interior or edge).
     fn index_halo(&mut self) {
         let d = &mut self.dist;
         let size = d.comm.size();
         let me = d.rank();
         let (lo, hi, last) = (d.cuts[me], d.cuts[me + 1], d.cuts[size]);
         let (mut send, mut recv) = (vec![Vec::new(); size], vec![Vec::new(); size]);
-        let mut zone = Vec::with_capacity(self.cpu.grid.cell.len());
         for (i, &c) in self.cpu.grid.cell.iter().enumerate() {
             let col = d.column(c);
+            let halo = d.zone[i] == HALO;
             // A particle scans the columns within `width` of its own: interior where they are
             // all this rank's (or beyond the tank's ends).
-            zone.push(if d.halo[i] {
-                HALO
-            } else if (lo > 0 && col < lo + d.width) || (hi < last && col + d.width >= hi) {
-                EDGE
-            } else {
-                INTERIOR
-            });
-            if d.halo[i] {
+            if !halo {
+                d.zone[i] = if (lo > 0 && col < lo + d.width) || (hi < last && col + d.width >= hi) { EDGE } else { INTERIOR };
+            }
+            if halo {
                 recv[d.owner(col)].push(i as u32);
             } else {
                 for s in d.near(col) {
@@ -480,7 +474,6 @@ impl Split {
         d.from = (0..size).filter(|&s| !recv[s].is_empty()).collect();
         d.send = send;
         d.recv = recv;
-        d.zone = zone;
     }
 
     /// Marks the blocks with freely moving particles, over all ranks' particles.
@@ -502,7 +495,7 @@ impl Split {
         let size = d.comm.size();
         let me = d.rank();
         let p = &mut st.particles;
-        let owned: Vec<u32> = (0..p.len() as u32).filter(|&i| !d.halo[i as usize]).collect();
+        let owned: Vec<u32> = (0..p.len() as u32).filter(|&i| d.zone[i as usize] != HALO).collect();
         select_particles(p, &owned);
         if cpu.grid.periodic_y().is_some() {
             for x in &mut p.pos {
@@ -572,7 +565,7 @@ impl Split {
                 get_record(&mut r, p, &mut cells);
             }
         }
-        let mut halo: Vec<bool> = (0..p.len()).map(|i| i >= owned_count).collect();
+        let mut zone: Vec<u8> = (0..p.len()).map(|i| if i >= owned_count { HALO } else { INTERIOR }).collect();
         // Sort everything held by cell, then id.
         cpu.grid.sort(&cells, &p.id, &mut cpu.scratch.permutation);
         let perm = &cpu.scratch.permutation;
@@ -585,8 +578,8 @@ impl Split {
         permute(&mut p.pressure, perm, &mut scratch_f);
         permute(&mut p.number_density, perm, &mut scratch_f);
         let mut scratch_b = Vec::new();
-        permute(&mut halo, perm, &mut scratch_b);
-        d.halo = halo;
+        permute(&mut zone, perm, &mut scratch_b);
+        d.zone = zone;
         cpu.next_vel.resize(p.len(), DVec3::ZERO);
         self.index_halo();
         self.mark_blocks_everywhere(st);
@@ -650,8 +643,8 @@ impl Backend for Split {
         self.cpu.drift += self.dist.max(local);
     }
 
-    fn halo(&self) -> Option<&[bool]> {
-        Some(&self.dist.halo)
+    fn zones(&self) -> Zones<'_> {
+        Zones { zone: &self.dist.zone, run: INTERIOR | EDGE | HALO }
     }
 
     fn body_terms(&mut self, terms: Vec<BodyTerm>) -> Vec<(u16, DVec3, DVec3)> {
@@ -719,7 +712,7 @@ impl Backend for Split {
         let (d, cpu, p) = (&mut self.dist, &self.cpu, &st.particles);
         let mut w = Writer(Vec::new());
         let picked: Vec<usize> = match boxes {
-            None => (0..p.len()).filter(|&i| !d.halo[i]).collect(),
+            None => (0..p.len()).filter(|&i| d.zone[i] != HALO).collect(),
             Some(boxes) => {
                 // The particles binned in the cells over each box (widened by how far any has
                 // moved since), then those inside it; in particle order, each once.
@@ -728,7 +721,7 @@ impl Backend for Split {
                 let mut picked = Vec::new();
                 for (lo, hi) in boxes {
                     cpu.grid.for_each_in_box(finite(*lo - margin), finite(*hi + margin), |i| {
-                        if !d.halo[i] && p.pos[i].cmpge(*lo).all() && p.pos[i].cmple(*hi).all() {
+                        if d.zone[i] != HALO && p.pos[i].cmpge(*lo).all() && p.pos[i].cmple(*hi).all() {
                             picked.push(i);
                         }
                     });
@@ -763,8 +756,8 @@ impl Backend for Split {
         order.sort_unstable_by_key(|&i| (cells[i as usize], whole.id[i as usize]));
         select_particles(&mut whole, &order);
         select(&mut cells, &order);
-        let mut grid = cpu.grid.clone();
-        grid.restore(&cells);
+        // In (cell, id) order, so the cells fit.
+        let mut grid = cpu.grid.over(&cells).unwrap_or_default();
         grid.refresh_positions(&whole.pos);
         let mut view = Cpu::new(grid, cpu.slip.clone());
         view.drift = cpu.drift;
@@ -810,8 +803,8 @@ impl Backend for Split {
             rank: d.rank(),
             ranks: d.comm.size(),
             slab_axis: d.axis,
-            owned: d.halo.iter().filter(|h| !**h).count(),
-            halo: d.halo.iter().filter(|h| **h).count(),
+            owned: d.zone.iter().filter(|&&z| z != HALO).count(),
+            halo: d.zone.iter().filter(|&&z| z == HALO).count(),
             interior: d.zone.iter().filter(|&&z| z == INTERIOR).count(),
             bytes_sent: d.bytes_sent,
             seconds: d.comm_time.as_secs_f64(),

@@ -2,7 +2,7 @@
 
 #![allow(dead_code)]
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 pub fn emps(args: &[&str]) -> Output {
@@ -16,4 +16,12 @@ pub fn ok(out: Output) -> Output {
 
 pub fn s(p: &Path) -> &str {
     p.to_str().unwrap()
+}
+
+/// The shipped case `cases/<name>` changed by `edit`, written into `dir` under the same name.
+pub fn shipped_case(dir: &Path, name: &str, edit: impl FnOnce(String) -> String) -> PathBuf {
+    let shipped = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../cases").join(name)).unwrap();
+    let path = dir.join(name);
+    std::fs::write(&path, edit(shipped)).unwrap();
+    path
 }
