@@ -67,6 +67,11 @@ pub struct CaseFile {
     #[serde(default)]
     pub body: Vec<BodySection>,
     #[serde(default)]
+    pub armour: Vec<ArmourSection>,
+    /// When the armour's settling phase in air ends.
+    #[serde(default)]
+    pub settle: SettleSection,
+    #[serde(default)]
     pub gauge: Vec<GaugeSection>,
     #[serde(default)]
     pub pressure_sensor: Vec<SensorSection>,
@@ -207,6 +212,81 @@ pub struct BodySection {
     pub velocity: [f64; 3],
     #[serde(default)]
     pub angular_velocity: [f64; 3],
+}
+
+/// `[[armour]]`: `count` copies of one block with random orientations, dropped in air from the
+/// region `min` to `max` until they rest, before the water and the waves start.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmourSection {
+    /// Names the blocks `name_001`, `name_002`, ... (default the shape or the file's stem).
+    pub name: Option<String>,
+    pub file: Option<String>,
+    pub shape: Option<String>,
+    #[serde(default)]
+    pub unit: Option<String>,
+    #[serde(default = "default_one")]
+    pub scale: f64,
+    pub density: f64,
+    #[serde(default = "default_mass_from")]
+    pub mass_from: MassFrom,
+    #[serde(default = "default_friction")]
+    pub friction: f64,
+    pub count: usize,
+    /// The drop region (m): the blocks are placed on a grid in it, lowest row first.
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+    /// Seed of the orientations (the same seed, the same layer).
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+}
+
+fn default_seed() -> u64 {
+    1
+}
+
+/// `[settle]`: the settling phase ends when every block's fastest point is slower than `speed`
+/// for `quiet_time`, or after `max_time`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SettleSection {
+    #[serde(default = "default_settle_speed")]
+    pub speed: f64,
+    #[serde(default = "default_settle_quiet")]
+    pub quiet_time: f64,
+    #[serde(default = "default_settle_max")]
+    pub max_time: f64,
+}
+
+impl Default for SettleSection {
+    fn default() -> SettleSection {
+        SettleSection { speed: default_settle_speed(), quiet_time: default_settle_quiet(), max_time: default_settle_max() }
+    }
+}
+
+fn default_settle_speed() -> f64 {
+    emps_solver::armour::SettleOptions::default().speed
+}
+fn default_settle_quiet() -> f64 {
+    emps_solver::armour::SettleOptions::default().quiet_time
+}
+fn default_settle_max() -> f64 {
+    emps_solver::armour::SettleOptions::default().max_time
+}
+
+/// One armour layer as laid: its blocks are bodies `first .. first + count` of the run.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ArmourInfo {
+    pub name: String,
+    pub first: usize,
+    pub count: usize,
+    /// The block's nominal size D_n = V^(1/3) (m): a block moved by more than D_n / 2 counts as
+    /// displaced.
+    pub nominal_size: f64,
+    /// Width of the layer across the flume (the drop region's y extent, m), for N_od.
+    pub width: f64,
+    pub particles_per_block: usize,
+    pub seed: u64,
 }
 
 /// What the case's bodies were made of, for the summary.
@@ -447,6 +527,11 @@ pub struct Case {
     pub damping: Vec<Damping>,
     /// What each paddle makes (for the summary and `emps check`).
     pub paddle_info: Vec<serde_json::Value>,
+    /// The armour layers' blocks at their drop poses (bodies after the `[[body]]` ones), and
+    /// the layers.
+    pub armour: Vec<RigidBody>,
+    pub armour_info: Vec<ArmourInfo>,
+    pub settle: emps_solver::armour::SettleOptions,
 }
 
 /// The section path and line an error at `offset` of `text` is in (for TOML parse errors).
@@ -553,7 +638,7 @@ impl Case {
         }
 
         // Fluid blocks.
-        if parsed.fluid.is_empty() && parsed.body.is_empty() {
+        if parsed.fluid.is_empty() && parsed.body.is_empty() && parsed.armour.is_empty() {
             return Err(err(None, "fluid", "the case has no [[fluid]] block".into()));
         }
         let mut fluids = Vec::new();
@@ -741,6 +826,100 @@ impl Case {
             });
         }
 
+        // Armour layers: one block voxelised in its own frame (centre of mass at a lattice
+        // point), copied with random orientations into the drop region.
+        let mut armour = Vec::new();
+        let mut armour_info = Vec::new();
+        for (i, a) in parsed.armour.iter().enumerate() {
+            let name = a.name.clone().unwrap_or_else(|| {
+                a.shape
+                    .clone()
+                    .or(a.file.as_ref().and_then(|f| Path::new(f).file_stem().map(|s| s.to_string_lossy().into_owned())))
+                    .unwrap_or_else(|| format!("armour{i}"))
+            });
+            let aerr = |key: &str, message: String| err(at("armour", i, key), &format!("armour[{i}].{key}"), message);
+            if !(a.density.is_finite() && a.density > 0.0) {
+                return Err(aerr("density", format!("density must be a positive number in kg/m^3, got {}", a.density)));
+            }
+            if !(a.friction.is_finite() && a.friction >= 0.0) {
+                return Err(aerr("friction", format!("friction must be zero or more, got {}", a.friction)));
+            }
+            if a.count == 0 {
+                return Err(aerr("count", "must be at least 1".into()));
+            }
+            let region = Box3 { min: DVec3::from_array(a.min), max: DVec3::from_array(a.max) };
+            if !(region.min.is_finite() && region.max.is_finite()) || region.min.cmpge(region.max).any() {
+                return Err(aerr("max", format!("{:?} must be above min {:?} on every axis", a.max, a.min)));
+            }
+            let air = Box3 { min: tmin, max: DVec3::new(tmax.x, tmax.y, f64::INFINITY) };
+            if !air.contains_box(&region, 1e-9) {
+                let key = if air.contains(region.min) { "max" } else { "min" };
+                return Err(aerr(
+                    key,
+                    format!("the drop region {:?} to {:?} is not inside the tank {:?} to {:?}", a.min, a.max, t.min, t.max),
+                ));
+            }
+            let path = a.file.as_ref().map(|f| dir.join(f));
+            let (mut mesh, report) =
+                crate::voxelize::prepare_mesh(path.as_deref(), a.shape.as_deref(), a.unit.as_deref(), a.scale, [0.0; 3], [0.0; 3])
+                    .map_err(|e| aerr(if a.file.is_some() { "file" } else { "shape" }, format!("{e:#}")))?;
+            let com = emps_geometry::mesh_mass_properties(&mesh).centre_of_mass;
+            mesh.transform(|p| p - com, false);
+            let m = emps_geometry::mesh_mass_properties(&mesh);
+            let cells = crate::voxelize::cells_on_lattice(&mesh, report.watertight, l0, DVec3::splat(-0.5 * l0))
+                .map_err(|e| aerr("file", format!("{e:#}")))?;
+            if cells.is_empty() {
+                return Err(aerr("scale", format!("the block has no particle at spacing {l0} m")));
+            }
+            let positions: Vec<DVec3> = cells.iter().map(|c| l0 * DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64)).collect();
+            let cad = (m.volume * a.density, m.centre_of_mass, m.inertia_matrix() * a.density);
+            let mass_properties = (a.mass_from == MassFrom::Cad).then_some(cad);
+            let block = RigidBody::new(&name, &positions, 0, l0, a.density, mass_properties, a.friction);
+            let blocks = emps_solver::armour::lay(&block, &name, a.count, &region, a.seed, l0).map_err(|e| aerr("count", e.to_string()))?;
+            // For display: a lighter surface than the CAD, as for the bodies' (see run.rs).
+            let light = mesh.clustered((0.5 * l0).max(mesh.bounds().diagonal() / 80.0));
+            for b in &blocks {
+                let mut posed = light.clone();
+                posed.transform(|p| b.position + b.orientation * p, false);
+                body_info.push(BodyInfo {
+                    name: b.name.clone(),
+                    cad_volume: m.volume,
+                    particles: positions.len(),
+                    particle_volume: positions.len() as f64 * l0.powi(3),
+                    mass: b.mass,
+                    mass_from: format!("{:?}", a.mass_from).to_lowercase(),
+                    mesh: posed,
+                });
+            }
+            armour_info.push(ArmourInfo {
+                name: name.clone(),
+                first: bodies.len() + armour.len(),
+                count: a.count,
+                nominal_size: emps_solver::armour::nominal_size(&block),
+                width: region.max.y - region.min.y,
+                particles_per_block: positions.len(),
+                seed: a.seed,
+            });
+            armour.extend(blocks);
+        }
+        let settle = emps_solver::armour::SettleOptions {
+            speed: parsed.settle.speed,
+            quiet_time: parsed.settle.quiet_time,
+            max_time: parsed.settle.max_time,
+        };
+        for (key, v) in [("speed", settle.speed), ("quiet_time", settle.quiet_time), ("max_time", settle.max_time)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(err(at("settle", 0, key), &format!("settle.{key}"), format!("must be a positive number, got {v}")));
+            }
+        }
+        if bodies.len() + armour.len() + gates.len() > 65534 {
+            return Err(err(
+                at("armour", 0, "count"),
+                "armour[0].count",
+                format!("{} bodies and moving walls are more than 65534", bodies.len() + armour.len() + gates.len()),
+            ));
+        }
+
         let g = DVec3::from_array(s.gravity);
         let water_top = fluids.iter().map(|b| b.max.z).fold(tmin.z + l0, f64::max);
         let u_max = s.max_speed.unwrap_or_else(|| (2.0 * g.length() * (water_top - tmin.z)).sqrt());
@@ -752,6 +931,9 @@ impl Case {
             (domain_min.y, domain_max.y) = (tmin.y, tmax.y);
             if !parsed.body.is_empty() {
                 return Err(err(at("body", 0, "name"), "body[0]", "rigid bodies in a periodic tank are not supported yet".into()));
+            }
+            if !parsed.armour.is_empty() {
+                return Err(err(at("armour", 0, "count"), "armour[0]", "rigid bodies in a periodic tank are not supported yet".into()));
             }
             for (i, p) in parsed.paddle.iter().enumerate() {
                 if matches!(p.direction.as_deref(), Some("+y" | "-y")) {
@@ -826,19 +1008,65 @@ impl Case {
             checkpoint_interval,
             damping,
             paddle_info,
+            armour,
+            armour_info,
+            settle,
         })
     }
 
     /// Builds the particles.
     pub fn build(&self) -> anyhow::Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport)> {
-        let (mut particles, gates, bodies, mut report) =
-            build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?;
+        let (mut particles, gates, bodies, mut report) = if self.armour.is_empty() {
+            build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?
+        } else {
+            self.settled_scene()?
+        };
         if self.parsed.simulation.initial_state == InitialState::Hydrostatic {
             report.hydrostatic = Some(hydrostatic(&mut particles, self.spec.origin, &self.params).map_err(|e| {
                 let line = locate(&self.text, "simulation", 0, Some("initial_state")).map(|l| format!(":{l}")).unwrap_or_default();
                 anyhow::anyhow!("{}{line}: simulation.initial_state: {e}", self.file.display())
             })?);
         }
+        Ok((particles, gates, bodies, report))
+    }
+}
+
+impl Case {
+    /// The scene with the armour settled: the walls, obstacles and bodies without the water, the
+    /// armour blocks dropped in from their slots, stepped until the bodies rest (every body
+    /// moves in this phase; the gates and paddles stand still); then
+    /// the scene with its water and the bodies where they came to rest, without the water's
+    /// lattice points closer than l0 to a body particle (counted with the overlap).
+    fn settled_scene(&self) -> anyhow::Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport)> {
+        use emps_solver::armour::{place_bodies, settle, Clearance};
+        let file = self.file.display();
+        let l0 = self.params.spacing;
+        let (mut particles, gates, mut bodies, _) = emps_solver::build_dry_scene(&self.spec).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        let first = bodies.len();
+        bodies.extend(self.armour.iter().cloned());
+        place_bodies(&mut particles, &mut bodies, first, l0, Clearance::Refuse).map_err(|e| {
+            let line = locate(&self.text, "armour", 0, Some("min")).map(|l| format!(":{l}")).unwrap_or_default();
+            anyhow::anyhow!("{file}{line}: armour: {e}")
+        })?;
+        let drop_poses = bodies.iter().map(|b| (b.position, b.orientation)).collect();
+        // Gates and paddles stand still while the blocks settle.
+        let still = gates.iter().map(|_| Motion::Gate(Gate { velocity: DVec3::ZERO, start_time: 0.0, travel: 0.0 })).collect();
+        let mut dry = emps_solver::Simulation::new(self.params, particles, still, bodies).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        dry.tank = self.spec.tank.map(|t| t.interior);
+        let settled =
+            settle(&mut dry, &self.settle).map_err(|e| anyhow::anyhow!("{file}: the armour's settling phase in air failed: {e}"))?;
+        let mut bodies = std::mem::take(&mut dry.state.bodies);
+        drop(dry);
+        let wet = SceneSpec { bodies: Vec::new(), ..self.spec.clone() };
+        let (mut particles, gates, _, mut report) =
+            if wet.fluids.is_empty() { emps_solver::build_dry_scene(&wet) } else { build_scene(&wet) }
+                .map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        let removed =
+            place_bodies(&mut particles, &mut bodies, 0, l0, Clearance::RemoveFluid).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        report.fluid_overlap_removed += removed;
+        report.counts = particles.counts();
+        report.settle = Some(settled);
+        report.drop_poses = drop_poses;
         Ok((particles, gates, bodies, report))
     }
 }

@@ -67,7 +67,9 @@ fn clear_outputs(dir: &Path) -> Result<()> {
             std::fs::remove_dir_all(&p).with_context(|| format!("{}: cannot remove it", p.display()))?;
         }
     }
-    for f in ["log.csv", "bodies.csv", "summary.json", "particles.pvd", "checkpoint.bin", "checkpoint_last_good.bin", "case.toml"] {
+    for f in
+        ["log.csv", "bodies.csv", "armour.csv", "summary.json", "particles.pvd", "checkpoint.bin", "checkpoint_last_good.bin", "case.toml"]
+    {
         let p = dir.join(f);
         if p.is_file() {
             std::fs::remove_file(&p).with_context(|| format!("{}: cannot remove it", p.display()))?;
@@ -221,6 +223,9 @@ struct Outputs {
     /// Each body's CAD surface with its pose at t = 0, drawn at each snapshot's pose (set after
     /// construction; not part of the checkpoint, it comes from the case).
     meshes: Vec<BodyMesh>,
+    /// armour.csv (with armour layers): per layer at each output, the blocks moved from where
+    /// they settled.
+    armour: Option<(SeriesFile, Vec<crate::case::ArmourInfo>, Vec<(glam::DVec3, glam::DQuat)>)>,
     /// Per snapshot (its step), per body: the index of the surface file it shows and the pose
     /// that file was written at. A body that has moved by less than [`SAME_SURFACE`] l0 since its
     /// last file was written shows that file again (a block at rest costs nothing more).
@@ -255,6 +260,32 @@ impl BodyMesh {
 impl Outputs {
     fn log_header() -> Vec<String> {
         "time,step,dt,kinetic_energy,potential_energy,max_speed,max_pressure,fluid_out,particles_out".split(',').map(String::from).collect()
+    }
+
+    fn armour_header() -> Vec<String> {
+        "time,layer,blocks,moved,n_od,max_displacement,mean_displacement,max_rotation_degrees".split(',').map(String::from).collect()
+    }
+
+    /// armour.csv, new or (resuming from the checkpoint of `step`) cut back like log.csv, where
+    /// the case has armour layers; `initial` holds every body's pose at t = 0.
+    fn armour_series(
+        dir: &Path,
+        layers: &[crate::case::ArmourInfo],
+        initial: &[(glam::DVec3, glam::DQuat)],
+        resume: Option<(u64, u64, f64)>,
+    ) -> Result<Option<(SeriesFile, Vec<crate::case::ArmourInfo>, Vec<(glam::DVec3, glam::DQuat)>)>> {
+        if layers.is_empty() {
+            return Ok(None);
+        }
+        let path = dir.join("armour.csv");
+        let file = match resume {
+            None => SeriesFile::create(&path, &Self::armour_header())?,
+            Some((step, every, dt)) => SeriesFile::resume(&path, &Self::armour_header(), |t| {
+                let s = (t / dt).round() as u64;
+                s <= step && s.is_multiple_of(every)
+            })?,
+        };
+        Ok(Some((file, layers.to_vec(), initial.to_vec())))
     }
 
     fn bodies_header() -> Vec<String> {
@@ -304,6 +335,24 @@ impl Outputs {
                 w.write_record(&record).context("bodies.csv")?;
             }
             let rows = String::from_utf8(w.into_inner().context("bodies.csv")?).context("bodies.csv")?;
+            file.rows_text(&rows)?;
+            file.flush()?;
+        }
+        if let Some((file, layers, initial)) = &mut self.armour {
+            let mut rows = String::new();
+            for (k, layer) in layers.iter().enumerate() {
+                let m = armour_movement(sim, layer, initial);
+                rows += &format!(
+                    "{},{k},{},{},{},{},{},{}\n",
+                    sim.time(),
+                    layer.count,
+                    m.moved.len(),
+                    m.n_od,
+                    m.max_displacement,
+                    m.mean_displacement,
+                    m.max_rotation.to_degrees()
+                );
+            }
             file.rows_text(&rows)?;
             file.flush()?;
         }
@@ -394,8 +443,47 @@ impl Outputs {
             body_files = pvd.iter().map(|e| (e.0, Vec::new())).collect();
         }
         let next_snapshot = pvd.len() as u64;
-        Ok(Outputs { dir: dir.to_path_buf(), log, pvd, next_snapshot, bodies, walls_in_snapshots, format, meshes: Vec::new(), body_files })
+        Ok(Outputs {
+            dir: dir.to_path_buf(),
+            log,
+            pvd,
+            next_snapshot,
+            bodies,
+            walls_in_snapshots,
+            format,
+            meshes: Vec::new(),
+            armour: None,
+            body_files,
+        })
     }
+}
+
+/// How far an armour layer's blocks have moved from where they settled (their poses at t = 0).
+struct LayerMovement {
+    /// The blocks (body indices) moved by more than half the nominal size.
+    moved: Vec<usize>,
+    /// The damage number N_od: displaced blocks per nominal size across the layer's width.
+    n_od: f64,
+    max_displacement: f64,
+    mean_displacement: f64,
+    /// Largest rotation (rad).
+    max_rotation: f64,
+}
+
+fn armour_movement(sim: &Simulation, layer: &crate::case::ArmourInfo, initial: &[(glam::DVec3, glam::DQuat)]) -> LayerMovement {
+    let mut m = LayerMovement { moved: Vec::new(), n_od: 0.0, max_displacement: 0.0, mean_displacement: 0.0, max_rotation: 0.0 };
+    for b in layer.first..layer.first + layer.count {
+        let (Some(body), Some(&(x0, q0))) = (sim.state.bodies.get(b), initial.get(b)) else { continue };
+        let (d, angle) = emps_solver::armour::movement(body, x0, q0);
+        if d > 0.5 * layer.nominal_size {
+            m.moved.push(b);
+        }
+        m.max_displacement = m.max_displacement.max(d);
+        m.mean_displacement += d / layer.count as f64;
+        m.max_rotation = m.max_rotation.max(angle);
+    }
+    m.n_od = m.moved.len() as f64 * layer.nominal_size / layer.width;
+    m
 }
 
 /// The state at the last output, written on a blow-up (with the instruments' state of that
@@ -580,6 +668,9 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
     // sensors on bodies and gates are placed from there), before any step.
     let built = case.build()?;
     let instruments = case.instruments(&built.0, &built.3, &built.2)?;
+    // The poses the bodies' surfaces were made at (before a settling phase).
+    let mesh_poses = built.3.drop_poses.clone();
+    let settled = built.3.settle;
     let mut observer_state = serde_json::Value::Null;
     let (mut sim, mut outputs, initial_counts, overlap, initial_bodies, initial_state) = if let Some(rdir) = &a.resume {
         let path = rdir.join("checkpoint.bin");
@@ -640,6 +731,7 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
             walls_in_snapshots: case.parsed.output.wall_pressure,
             format: SnapshotFormat::of(&case, sim.reference.n0),
             meshes: Vec::new(),
+            armour: None,
             body_files: Vec::new(),
         };
         let initial_bodies = sim.state.bodies.iter().map(|b| (b.position, b.orientation)).collect();
@@ -651,12 +743,17 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         };
         (sim, outputs, report.counts, report.fluid_overlap_removed, initial_bodies, initial_state)
     };
+    let every = ((case.output_interval / sim.params.dt).round() as u64).max(1);
+    let resume = a.resume.as_ref().map(|_| (sim.state.step, every, sim.params.dt));
+    outputs.armour = Outputs::armour_series(&dir, &case.armour_info, &initial_bodies, resume)?;
     if case.parsed.output.snapshots {
         outputs.meshes = case
             .body_info
             .iter()
             .zip(&initial_bodies)
-            .map(|(info, &(x0, q0))| {
+            .enumerate()
+            .map(|(b, (info, &pose))| {
+                let (x0, q0) = mesh_poses.get(b).copied().unwrap_or(pose);
                 // For display, lighter than the CAD (the built-in tetrapod has 177 636 triangles):
                 // vertices clustered on cells of max(l0 / 2, diagonal / 80), finer than the
                 // particles that carry the body.
@@ -800,6 +897,25 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
             })
         }).collect::<Vec<_>>(),
     });
+    if !case.armour_info.is_empty() {
+        summary["settle"] = json!(settled);
+        summary["armour"] = json!(case
+            .armour_info
+            .iter()
+            .map(|layer| {
+                let m = armour_movement(sim, layer, &initial_bodies);
+                json!({
+                    "layer": layer,
+                    "moved": m.moved.len(),
+                    "moved_blocks": m.moved.iter().map(|&b| sim.state.bodies[b].name.clone()).collect::<Vec<_>>(),
+                    "n_od": m.n_od,
+                    "max_displacement": m.max_displacement,
+                    "mean_displacement": m.mean_displacement,
+                    "max_rotation_degrees": m.max_rotation.to_degrees(),
+                })
+            })
+            .collect::<Vec<_>>());
+    }
     summary["ranks"] = json!(comm_stats.ranks);
     if split {
         summary["rank0_exchange"] = json!(comm_stats);

@@ -19,6 +19,7 @@
 //! Results are bitwise independent of the number of threads: every per-particle sum runs over its
 //! neighbours in a fixed order, and reductions use fixed chunks.
 
+pub mod armour;
 pub mod backend;
 pub mod collision;
 pub mod cpu;
@@ -51,6 +52,6 @@ pub use neighbours::Filter;
 pub use params::{GradientForm, ParameterError, Parameters, WallPressure};
 pub use particles::{Kind, Particles};
 pub use rigid_body::{ContactModel, RigidBody, TangentialSpring};
-pub use scene::{build_scene, BodySpec, Box3, GateSpec, SceneError, SceneReport, SceneSpec, SolidSpec, TankSpec};
+pub use scene::{build_dry_scene, build_scene, BodySpec, Box3, GateSpec, SceneError, SceneReport, SceneSpec, SolidSpec, TankSpec};
 pub use simulation::{CommStats, Diagnostics, GridState, SetupError, Simulation, StageTimers, StepError};
 pub use slip::WallSlip;

@@ -97,6 +97,13 @@ pub struct SceneReport {
     /// What the hydrostatic initial state did, where the water starts in it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub hydrostatic: Option<crate::initial::HydrostaticReport>,
+    /// How the bodies' settling phase in air ended, where the case has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub settle: Option<crate::armour::SettleReport>,
+    /// Each body's pose before the settling phase (centre of mass, orientation), where the case
+    /// has one; the bodies start the run where they settled.
+    #[serde(skip)]
+    pub drop_poses: Vec<(DVec3, glam::DQuat)>,
 }
 
 #[non_exhaustive]
@@ -130,6 +137,17 @@ fn count_in_box(b: &Box3, l0: f64) -> f64 {
 /// Builds the particles and gates of `spec`. Order of precedence: tank walls, then solids, then
 /// gates, then fluid (fluid never overwrites anything; the overlap is counted).
 pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport), SceneError> {
+    build(spec, true)
+}
+
+/// Like [`build_scene`] without the fluid blocks, and without fluid: the walls, obstacles, gates
+/// and bodies alone (for a settling phase in air).
+pub fn build_dry_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport), SceneError> {
+    let dry = SceneSpec { fluids: Vec::new(), ..spec.clone() };
+    build(&dry, false)
+}
+
+fn build(spec: &SceneSpec, need_fluid: bool) -> Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport), SceneError> {
     let l0 = spec.spacing;
     let o = spec.origin;
     let mut budget = 0.0;
@@ -260,7 +278,7 @@ pub fn build_scene(spec: &SceneSpec) -> Result<(Particles, Vec<Motion>, Vec<Rigi
         particles.push(p, kind, group);
     }
     report.counts = particles.counts();
-    if report.counts[Kind::Fluid as usize] == 0 && spec.bodies.is_empty() {
+    if need_fluid && report.counts[Kind::Fluid as usize] == 0 && spec.bodies.is_empty() {
         return Err(SceneError::NoFluid);
     }
     let mut bodies = Vec::new();

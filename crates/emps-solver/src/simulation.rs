@@ -557,6 +557,11 @@ impl Simulation {
             body.contact_torque = contacts[b].1;
             body.integrate(force[b] + contacts[b].0, torque[b] + contacts[b].1, g, dt);
         }
+        self.place_body_particles();
+    }
+
+    /// Puts each body's particles where its pose says, with its rigid velocity.
+    fn place_body_particles(&mut self) {
         let mut moved: f64 = 0.0;
         let halo = self.backend.zones();
         let (p, bodies) = (&mut self.state.particles, &self.state.bodies);

@@ -190,7 +190,7 @@ pub fn jonswap(
     let fp = 1.0 / tp;
     let (f0, f1) = (0.5 * fp, 2.5 * fp);
     let df = (f1 - f0) / n as f64;
-    let mut rng = SplitMix64(seed);
+    let mut rng = crate::armour::SplitMix64(seed);
     let mut raw = Vec::with_capacity(n);
     let (mut omega, mut phase) = (Vec::with_capacity(n), Vec::with_capacity(n));
     for i in 0..n {
@@ -206,25 +206,6 @@ pub fn jonswap(
     let waves: Vec<f64> = raw.iter().map(|a| a * scale).collect();
     let amplitude = waves.iter().zip(&omega).map(|(a, w)| a / height_to_stroke(maker, wavenumber(*w, depth, g), depth)).collect();
     Ok((Sines { amplitude, omega, phase, ramp }, waves))
-}
-
-/// SplitMix64 (Steele, Lea and Flood 2014): a small generator whose output is fixed by its
-/// definition, for phases that are the same on every machine and in every version.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1) with 53 bits.
-    fn unit(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
-    }
 }
 
 /// Goring's (1978) piston motion for a solitary wave of height H in depth d: the paddle follows
