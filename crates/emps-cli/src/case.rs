@@ -859,6 +859,8 @@ impl Case {
                     format!("the drop region {:?} to {:?} is not inside the tank {:?} to {:?}", a.min, a.max, t.min, t.max),
                 ));
             }
+            // The domain reaches up over the drop region.
+            top = top.max(region.max.z);
             let path = a.file.as_ref().map(|f| dir.join(f));
             let (mut mesh, report) =
                 crate::voxelize::prepare_mesh(path.as_deref(), a.shape.as_deref(), a.unit.as_deref(), a.scale, [0.0; 3], [0.0; 3])
@@ -1016,10 +1018,16 @@ impl Case {
 
     /// Builds the particles.
     pub fn build(&self) -> anyhow::Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport)> {
+        self.build_with(None)
+    }
+
+    /// Builds the particles, with the bodies where an earlier build of this case let them
+    /// settle (`known`, from [`Settled::of`]), where it is of the same drop: no settling again.
+    pub fn build_with(&self, known: Option<&Settled>) -> anyhow::Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport)> {
         let (mut particles, gates, bodies, mut report) = if self.armour.is_empty() {
             build_scene(&self.spec).map_err(|e| anyhow::anyhow!("{}: {e}", self.file.display()))?
         } else {
-            self.settled_scene()?
+            self.settled_scene(known)?
         };
         if self.parsed.simulation.initial_state == InitialState::Hydrostatic {
             report.hydrostatic = Some(hydrostatic(&mut particles, self.spec.origin, &self.params).map_err(|e| {
@@ -1037,7 +1045,7 @@ impl Case {
     /// moves in this phase; the gates and paddles stand still); then
     /// the scene with its water and the bodies where they came to rest, without the water's
     /// lattice points closer than l0 to a body particle (counted with the overlap).
-    fn settled_scene(&self) -> anyhow::Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport)> {
+    fn settled_scene(&self, known: Option<&Settled>) -> anyhow::Result<(Particles, Vec<Motion>, Vec<RigidBody>, SceneReport)> {
         use emps_solver::armour::{place_bodies, settle, Clearance};
         let file = self.file.display();
         let l0 = self.params.spacing;
@@ -1048,15 +1056,25 @@ impl Case {
             let line = locate(&self.text, "armour", 0, Some("min")).map(|l| format!(":{l}")).unwrap_or_default();
             anyhow::anyhow!("{file}{line}: armour: {e}")
         })?;
-        let drop_poses = bodies.iter().map(|b| (b.position, b.orientation)).collect();
-        // Gates and paddles stand still while the blocks settle.
-        let still = gates.iter().map(|_| Motion::Gate(Gate { velocity: DVec3::ZERO, start_time: 0.0, travel: 0.0 })).collect();
-        let mut dry = emps_solver::Simulation::new(self.params, particles, still, bodies).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
-        dry.tank = self.spec.tank.map(|t| t.interior);
-        let settled =
-            settle(&mut dry, &self.settle).map_err(|e| anyhow::anyhow!("{file}: the armour's settling phase in air failed: {e}"))?;
-        let mut bodies = std::mem::take(&mut dry.state.bodies);
-        drop(dry);
+        let drop_poses: Vec<(DVec3, glam::DQuat)> = bodies.iter().map(|b| (b.position, b.orientation)).collect();
+        let (mut bodies, settled) = match known.filter(|k| k.drop == drop_poses && k.rest.len() == drop_poses.len()) {
+            Some(k) => {
+                for (b, &(x, q)) in bodies.iter_mut().zip(&k.rest) {
+                    (b.position, b.orientation) = (x, q);
+                }
+                (bodies, k.report)
+            }
+            None => {
+                // Gates and paddles stand still while the blocks settle.
+                let still = gates.iter().map(|_| Motion::Gate(Gate { velocity: DVec3::ZERO, start_time: 0.0, travel: 0.0 })).collect();
+                let mut dry =
+                    emps_solver::Simulation::new(self.params, particles, still, bodies).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+                dry.tank = self.spec.tank.map(|t| t.interior);
+                let settled = settle(&mut dry, &self.settle)
+                    .map_err(|e| anyhow::anyhow!("{file}: the armour's settling phase in air failed: {e}"))?;
+                (std::mem::take(&mut dry.state.bodies), settled)
+            }
+        };
         let wet = SceneSpec { bodies: Vec::new(), ..self.spec.clone() };
         let (mut particles, gates, _, mut report) =
             if wet.fluids.is_empty() { emps_solver::build_dry_scene(&wet) } else { build_scene(&wet) }
@@ -1068,6 +1086,27 @@ impl Case {
         report.settle = Some(settled);
         report.drop_poses = drop_poses;
         Ok((particles, gates, bodies, report))
+    }
+}
+
+/// Where a case's bodies settled, kept in the output folder (`settled.json`) so that a resumed
+/// run builds its scene without settling again.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Settled {
+    /// Every body's pose before the settling phase and after it.
+    pub drop: Vec<(DVec3, glam::DQuat)>,
+    pub rest: Vec<(DVec3, glam::DQuat)>,
+    pub report: emps_solver::armour::SettleReport,
+}
+
+impl Settled {
+    /// From a build's report and bodies (None without a settling phase).
+    pub fn of(report: &SceneReport, bodies: &[RigidBody]) -> Option<Settled> {
+        Some(Settled {
+            drop: report.drop_poses.clone(),
+            rest: bodies.iter().map(|b| (b.position, b.orientation)).collect(),
+            report: report.settle?,
+        })
     }
 }
 

@@ -16,7 +16,7 @@ use std::sync::Arc;
 use emps_solver::{Comm, Particles, RigidBody, Simulation};
 use serde_json::json;
 
-use crate::case::Case;
+use crate::case::{Case, Settled};
 
 #[derive(Args)]
 pub struct RunArgs {
@@ -458,6 +458,23 @@ impl Outputs {
     }
 }
 
+/// Where the bodies of the run being resumed settled (its `settled.json`), if it has them.
+fn known_settled(a: &RunArgs) -> Option<Settled> {
+    let text = std::fs::read_to_string(a.resume.as_ref()?.join("settled.json")).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+/// How a settling phase ended, in words.
+fn settle_line(r: &emps_solver::armour::SettleReport) -> String {
+    format!(
+        "armour: {} in air after {:.3} s ({} steps); the fastest point of any block at {:.2e} m/s",
+        if r.settled { "settled" } else { "NOT settled (settle.max_time reached)" },
+        r.time,
+        r.steps,
+        r.max_speed
+    )
+}
+
 /// How far an armour layer's blocks have moved from where they settled (their poses at t = 0).
 struct LayerMovement {
     /// The blocks (body indices) moved by more than half the nominal size.
@@ -547,6 +564,9 @@ pub fn check(a: CheckArgs) -> Result<()> {
             h.water_bodies, h.max_pressure, h.max_shift
         ),
         None => println!("  initial state: on the lattice at zero pressure"),
+    }
+    if let Some(r) = &report.settle {
+        println!("  {}", settle_line(r));
     }
     println!(
         "  walls: {}",
@@ -666,11 +686,22 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
 
     // The instruments are checked against the scene as built at t = 0 (also when resuming:
     // sensors on bodies and gates are placed from there), before any step.
-    let built = case.build()?;
+    let built = case.build_with(known_settled(a).as_ref())?;
+    if let (Some(settled), None) = (Settled::of(&built.3, &built.2), &a.resume) {
+        write_atomic(&dir.join("settled.json"), |w| {
+            use std::io::Write;
+            writeln!(w, "{}", serde_json::to_string(&settled).unwrap_or_default())
+        })?;
+    }
     let instruments = case.instruments(&built.0, &built.3, &built.2)?;
     // The poses the bodies' surfaces were made at (before a settling phase).
     let mesh_poses = built.3.drop_poses.clone();
     let settled = built.3.settle;
+    match &settled {
+        Some(r) if !r.settled => eprintln!("warning: {}", settle_line(r)),
+        Some(r) if !a.quiet => eprintln!("{}", settle_line(r)),
+        _ => {}
+    }
     let mut observer_state = serde_json::Value::Null;
     let (mut sim, mut outputs, initial_counts, overlap, initial_bodies, initial_state) = if let Some(rdir) = &a.resume {
         let path = rdir.join("checkpoint.bin");
@@ -997,7 +1028,7 @@ impl Schedule {
 fn worker(a: &RunArgs, comm: Arc<dyn Comm>) -> Result<()> {
     let case = Case::load(&a.case, a.end_time)?;
     Simulation::check_ranks(&case.params, comm.size()).with_context(|| a.case.display().to_string())?;
-    let built = case.build()?;
+    let built = case.build_with(known_settled(a).as_ref())?;
     let instruments = case.instruments(&built.0, &built.3, &built.2)?.list;
     let mut sim = if let Some(rdir) = &a.resume {
         let (h, particles, grid) = read_checkpoint(&rdir.join("checkpoint.bin")).with_context(|| "cannot resume".to_string())?;

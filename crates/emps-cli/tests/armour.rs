@@ -76,6 +76,10 @@ fn an_armour_run_is_the_same_resumed_and_on_one_or_two_threads() {
     ok(emps(&["run", s(&case), "-o", s(&whole), "--quiet", "--threads", "2"]));
     ok(emps(&["run", s(&case), "-o", s(&one), "--quiet", "--threads", "1"]));
     ok(emps(&["run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.02"]));
+    // The resumed run takes the blocks' rest from the folder's settled.json instead of settling
+    // them again.
+    let settled: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(part.join("settled.json")).unwrap()).unwrap();
+    assert_eq!(settled["rest"].as_array().unwrap().len(), 2);
     ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
     for f in ["armour.csv", "bodies.csv", "log.csv", "checkpoint.bin"] {
         let w = std::fs::read(whole.join(f)).unwrap();

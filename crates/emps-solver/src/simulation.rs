@@ -461,45 +461,56 @@ impl Simulation {
             .iter()
             .map(|b| ContactModel::sized(b.mass, dt, (b.offsets.len() as f64).powf(2.0 / 3.0).ceil() as usize, b.friction, l0))
             .collect();
-        let mut springs: Vec<Vec<TangentialSpring>> = vec![Vec::new(); bodies.len()];
-        let mut terms = Vec::new();
         let (grid, halo) = (self.backend.grid(), self.backend.zones());
-        // Fixed order: particle index order after the sort (by cell, then id), neighbours in
-        // grid order.
-        for i in 0..p.len() {
-            if p.kind[i] != Kind::Rigid || halo.is_halo(i) {
-                continue;
-            }
-            let b = p.group[i] as usize - 1;
-            let (model, body) = (&models[b], &bodies[b]);
-            let mut f = DVec3::ZERO;
-            let in_tank_walls = |x: DVec3| self.tank.is_some_and(|t| !t.contains(x));
-            let mut touch = |other: u32, force_and_stretch: Option<(DVec3, DVec3)>| {
-                if let Some((force, stretch)) = force_and_stretch {
-                    f += force;
-                    springs[b].push(TangentialSpring { particle: p.id[i], other, stretch });
-                }
-            };
-            grid.for_each_neighbour(i, &p.pos, l0 * l0, |j, d, _| {
-                let other_body = p.kind[j] == Kind::Rigid && p.group[j] != p.group[i];
-                let wall = matches!(p.kind[j], Kind::Wall | Kind::Dummy) && !(p.group[j] == 0 && in_tank_walls(p.pos[j]));
-                if wall || other_body {
-                    let stretch = body.stretch((p.id[i], p.id[j]));
-                    touch(p.id[j], contact_force(model, d, p.vel[j] - p.vel[i], stretch, dt));
-                }
-            });
-            if let Some(t) = &self.tank {
-                let planes = [(t.min, DVec3::Z), (t.min, DVec3::X), (t.max, -DVec3::X), (t.min, DVec3::Y), (t.max, -DVec3::Y)];
-                for (k, (point, normal)) in planes.into_iter().enumerate() {
-                    // A particle touches a face when its centre is closer than l0 / 2 to it.
-                    let gap = (p.pos[i] - point).dot(normal);
-                    if gap < 0.5 * l0 {
-                        let key = PLANE - k as u32;
-                        let stretch = body.stretch((p.id[i], key));
-                        touch(key, Some(spring_dashpot(model, 0.5 * l0 - gap, normal, p.vel[i], stretch, dt)));
+        let tank = self.tank;
+        // Each rigid particle's contacts in parallel, collected in particle index order (after
+        // the sort: by cell, then id), its neighbours in grid order: the same sums and springs
+        // whatever the thread count.
+        let per_particle: Vec<(usize, DVec3, Vec<TangentialSpring>)> = (0..p.len())
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .filter(|&i| p.kind[i] == Kind::Rigid && !halo.is_halo(i))
+            .map(|i| {
+                let b = p.group[i] as usize - 1;
+                let (model, body) = (&models[b], &bodies[b]);
+                let mut f = DVec3::ZERO;
+                let mut springs = Vec::new();
+                let in_tank_walls = |x: DVec3| tank.is_some_and(|t| !t.contains(x));
+                let mut touch = |other: u32, force_and_stretch: Option<(DVec3, DVec3)>| {
+                    if let Some((force, stretch)) = force_and_stretch {
+                        f += force;
+                        springs.push(TangentialSpring { particle: p.id[i], other, stretch });
+                    }
+                };
+                grid.for_each_neighbour(i, &p.pos, l0 * l0, |j, d, _| {
+                    let other_body = p.kind[j] == Kind::Rigid && p.group[j] != p.group[i];
+                    let wall = matches!(p.kind[j], Kind::Wall | Kind::Dummy) && !(p.group[j] == 0 && in_tank_walls(p.pos[j]));
+                    if wall || other_body {
+                        let stretch = body.stretch((p.id[i], p.id[j]));
+                        touch(p.id[j], contact_force(model, d, p.vel[j] - p.vel[i], stretch, dt));
+                    }
+                });
+                if let Some(t) = &tank {
+                    let planes = [(t.min, DVec3::Z), (t.min, DVec3::X), (t.max, -DVec3::X), (t.min, DVec3::Y), (t.max, -DVec3::Y)];
+                    for (k, (point, normal)) in planes.into_iter().enumerate() {
+                        // A particle touches a face when its centre is closer than l0 / 2 to it.
+                        let gap = (p.pos[i] - point).dot(normal);
+                        if gap < 0.5 * l0 {
+                            let key = PLANE - k as u32;
+                            let stretch = body.stretch((p.id[i], key));
+                            touch(key, Some(spring_dashpot(model, 0.5 * l0 - gap, normal, p.vel[i], stretch, dt)));
+                        }
                     }
                 }
-            }
+                (i, f, springs)
+            })
+            .filter(|(_, f, springs)| *f != DVec3::ZERO || !springs.is_empty())
+            .collect();
+        let mut springs: Vec<Vec<TangentialSpring>> = vec![Vec::new(); bodies.len()];
+        let mut terms = Vec::new();
+        for (i, f, s) in per_particle {
+            let b = p.group[i] as usize - 1;
+            springs[b].extend(s);
             if f != DVec3::ZERO {
                 terms.push((grid.cell[i], p.id[i], (b as u16, f, (p.pos[i] - bodies[b].position).cross(f))));
             }
@@ -527,24 +538,28 @@ impl Simulation {
         let nb = self.state.bodies.len();
         let mut force = vec![DVec3::ZERO; nb];
         let mut torque = vec![DVec3::ZERO; nb];
-        let mut terms = Vec::new();
         let p = &self.state.particles;
         let (grid, halo) = (self.backend.grid(), self.backend.zones());
-        for i in 0..p.len() {
-            if p.kind[i] != Kind::Rigid || halo.is_halo(i) {
-                continue;
-            }
-            let b = p.group[i] as usize - 1;
-            let body = &self.state.bodies[b];
-            let k = (p.id[i] - body.first_id) as usize;
-            let (r0, u0) = body.particle_state(k);
-            // Momentum change less the particle's weight: what the fluid (and stabiliser) did,
-            // each particle carrying its share of the body's mass. With the mass of the CAD
-            // solid, the particles then displace the solid's volume, not their voxels' (a
-            // pressure gradient G gives -G M / rho_s = -G V): the buoyancy of the CAD block.
-            let f = body.mass / body.offsets.len() as f64 * ((p.vel[i] - u0) / dt - g);
-            terms.push((grid.cell[i], p.id[i], (b as u16, f, (r0 - body.position).cross(f))));
-        }
+        let bodies = &self.state.bodies;
+        // In parallel, collected in particle index order.
+        let terms: Vec<_> = (0..p.len())
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .filter(|&i| p.kind[i] == Kind::Rigid && !halo.is_halo(i))
+            .map(|i| {
+                let b = p.group[i] as usize - 1;
+                let body = &bodies[b];
+                let k = (p.id[i] - body.first_id) as usize;
+                let (r0, u0) = body.particle_state(k);
+                // Momentum change less the particle's weight: what the fluid (and stabiliser)
+                // did, each particle carrying its share of the body's mass. With the mass of the
+                // CAD solid, the particles then displace the solid's volume, not their voxels'
+                // (a pressure gradient G gives -G M / rho_s = -G V): the buoyancy of the CAD
+                // block.
+                let f = body.mass / body.offsets.len() as f64 * ((p.vel[i] - u0) / dt - g);
+                (grid.cell[i], p.id[i], (b as u16, f, (r0 - body.position).cross(f)))
+            })
+            .collect();
         for (b, f, t) in self.backend.body_terms(terms) {
             force[b as usize] += f;
             torque[b as usize] += t;
@@ -562,20 +577,32 @@ impl Simulation {
 
     /// Puts each body's particles where its pose says, with its rigid velocity.
     fn place_body_particles(&mut self) {
-        let mut moved: f64 = 0.0;
         let halo = self.backend.zones();
         let (p, bodies) = (&mut self.state.particles, &self.state.bodies);
-        for i in 0..p.len() {
-            if p.kind[i] == Kind::Rigid {
-                let body = &bodies[p.group[i] as usize - 1];
-                let (r, u) = body.particle_state((p.id[i] - body.first_id) as usize);
-                if !halo.is_halo(i) {
-                    moved = moved.max((r - p.pos[i]).length());
+        let (kind, group, id) = (&p.kind, &p.group, &p.id);
+        // The largest move is a maximum: the same whatever the order it is taken in.
+        let moved = p
+            .pos
+            .par_chunks_mut(CHUNK)
+            .zip(p.vel.par_chunks_mut(CHUNK))
+            .enumerate()
+            .map(|(c, (pos, vel))| {
+                let mut moved: f64 = 0.0;
+                for (k, (x, v)) in pos.iter_mut().zip(vel.iter_mut()).enumerate() {
+                    let i = c * CHUNK + k;
+                    if kind[i] == Kind::Rigid {
+                        let body = &bodies[group[i] as usize - 1];
+                        let (r, u) = body.particle_state((id[i] - body.first_id) as usize);
+                        if !halo.is_halo(i) {
+                            moved = moved.max((r - *x).length());
+                        }
+                        *x = r;
+                        *v = u;
+                    }
                 }
-                p.pos[i] = r;
-                p.vel[i] = u;
-            }
-        }
+                moved
+            })
+            .reduce(|| 0.0, f64::max);
         self.backend.moved(moved);
     }
 
