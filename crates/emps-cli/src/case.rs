@@ -1057,12 +1057,14 @@ impl Case {
             anyhow::anyhow!("{file}{line}: armour: {e}")
         })?;
         let drop_poses: Vec<(DVec3, glam::DQuat)> = bodies.iter().map(|b| (b.position, b.orientation)).collect();
-        let (mut bodies, settled) = match known.filter(|k| k.drop == drop_poses && k.rest.len() == drop_poses.len()) {
+        let known = known.filter(|k| k.drop == drop_poses && k.rest.len() == drop_poses.len() && k.springs.len() == drop_poses.len());
+        let old_first: Vec<u32> = bodies.iter().map(|b| b.first_id).collect();
+        let (mut bodies, settled) = match known {
             Some(k) => {
                 for (b, &(x, q)) in bodies.iter_mut().zip(&k.rest) {
                     (b.position, b.orientation) = (x, q);
                 }
-                (bodies, k.report)
+                (bodies, (k.report, Particles::default()))
             }
             None => {
                 // Gates and paddles stand still while the blocks settle.
@@ -1072,7 +1074,8 @@ impl Case {
                 dry.tank = self.spec.tank.map(|t| t.interior);
                 let settled = settle(&mut dry, &self.settle)
                     .map_err(|e| anyhow::anyhow!("{file}: the armour's settling phase in air failed: {e}"))?;
-                (std::mem::take(&mut dry.state.bodies), settled)
+                let dry_now = std::mem::take(&mut dry.state.particles);
+                (std::mem::take(&mut dry.state.bodies), (settled, dry_now))
             }
         };
         let wet = SceneSpec { bodies: Vec::new(), ..self.spec.clone() };
@@ -1081,6 +1084,16 @@ impl Case {
                 .map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
         let removed =
             place_bodies(&mut particles, &mut bodies, 0, l0, Clearance::RemoveFluid).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        // The friction that held the blocks at the end of the settling phase goes on holding them.
+        let (settled, dry_now) = settled;
+        match known {
+            Some(k) => {
+                for (b, s) in bodies.iter_mut().zip(&k.springs) {
+                    b.springs = s.clone();
+                }
+            }
+            None => emps_solver::armour::carry_springs(&mut bodies, &old_first, &dry_now, &particles),
+        }
         report.fluid_overlap_removed += removed;
         report.counts = particles.counts();
         report.settle = Some(settled);
@@ -1096,6 +1109,8 @@ pub struct Settled {
     /// Every body's pose before the settling phase and after it.
     pub drop: Vec<(DVec3, glam::DQuat)>,
     pub rest: Vec<(DVec3, glam::DQuat)>,
+    /// Their contact springs as carried into the scene with water.
+    pub springs: Vec<Vec<emps_solver::TangentialSpring>>,
     pub report: emps_solver::armour::SettleReport,
 }
 
@@ -1105,6 +1120,7 @@ impl Settled {
         Some(Settled {
             drop: report.drop_poses.clone(),
             rest: bodies.iter().map(|b| (b.position, b.orientation)).collect(),
+            springs: bodies.iter().map(|b| b.springs.clone()).collect(),
             report: report.settle?,
         })
     }

@@ -1,7 +1,8 @@
 //! `emps plot DIR [DIR...] -o FILE.png|FILE.svg`: the rigid bodies' motion in one or more runs,
 //! in one picture: the centre of mass's displacement along x, y (sideways) and z, the rotation
 //! angle, and the fluid and contact forces' magnitudes against time, with one legend and a
-//! dashed line where each run's gates start to move.
+//! dashed line where each run's gates start to move; with `--armour`, the armour layers' damage
+//! over time from armour.csv.
 
 use std::path::{Path, PathBuf};
 
@@ -22,6 +23,39 @@ pub struct PlotArgs {
     /// Legend labels, one per run, comma-separated (default: the folder names).
     #[arg(long)]
     pub labels: Option<String>,
+    /// Draw the armour layers' damage from armour.csv instead (blocks displaced, N_od, the
+    /// largest and mean displacement, the largest rotation against time; a line per layer).
+    #[arg(long)]
+    pub armour: bool,
+}
+
+/// armour.csv's rows by layer: per point t, moved, n_od, max displacement, mean displacement,
+/// max rotation.
+fn read_armour(dir: &Path) -> Result<Vec<Vec<Point>>> {
+    let path = dir.join("armour.csv");
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .from_path(&path)
+        .with_context(|| format!("{}: cannot read (was the run's case without [[armour]]?)", path.display()))?;
+    let mut layers: Vec<Vec<Point>> = Vec::new();
+    for (n, record) in reader.records().enumerate() {
+        let line = n + 2;
+        let c = record.with_context(|| format!("{}:{line}: not a CSV row", path.display()))?;
+        let num = |k: usize| -> Result<f64> {
+            c.get(k)
+                .and_then(|v| v.parse::<f64>().ok())
+                .with_context(|| format!("{}:{line}: column {} is not a number", path.display(), k + 1))
+        };
+        let layer = num(1)? as usize;
+        if layers.len() <= layer {
+            layers.resize(layer + 1, Vec::new());
+        }
+        layers[layer].push([num(0)?, num(3)?, num(4)?, num(5)?, num(6)?, num(7)?, 0.0]);
+    }
+    if layers.iter().all(|l| l.is_empty()) {
+        bail!("{}: no rows", path.display());
+    }
+    Ok(layers)
 }
 
 /// One row of a bodies.csv: time, body name, position, quaternion, fluid force, contact force.
@@ -90,10 +124,20 @@ const PANELS: [&str; 6] = [
     "contact force (N)",
 ];
 
+const ARMOUR_PANELS: [&str; 6] = [
+    "blocks displaced by more than D_n / 2",
+    "damage number N_od",
+    "largest displacement (m)",
+    "mean displacement (m)",
+    "largest rotation (degrees)",
+    "",
+];
+
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     series: &[(String, Vec<Point>)],
     gates: &[f64],
+    titles: &[&str; 6],
 ) -> Result<(), Box<dyn std::error::Error>>
 where
     DB::ErrorType: 'static,
@@ -103,15 +147,20 @@ where
     let colours = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189), RGBColor(255, 127, 14)];
     let panels = root.split_evenly((3, 2));
     for (k, panel) in panels.iter().enumerate() {
+        if titles[k].is_empty() {
+            continue;
+        }
         let f = |p: &Point| p[k + 1];
         let (lo, hi) = series.iter().flat_map(|s| s.1.iter().map(f)).fold((0.0f64, 0.0f64), |a, v| (a.0.min(v), a.1.max(v)));
+        // A count of blocks: at least one block's height.
+        let hi = if titles[k].starts_with("blocks") { hi.max(1.0) } else { hi };
         let pad = 0.05 * (hi - lo).max(1e-3);
         let (lo, hi) = (lo - pad, hi + pad);
         let mut chart = ChartBuilder::on(panel)
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(70)
-            .caption(PANELS[k], ("sans-serif", 20))
+            .caption(titles[k], ("sans-serif", 20))
             .build_cartesian_2d(0.0..t_max, lo..hi)?;
         chart.configure_mesh().x_desc("time (s)").label_style(("sans-serif", 14)).draw()?;
         for &g in gates {
@@ -158,6 +207,15 @@ pub fn run(a: PlotArgs) -> Result<()> {
     let mut series: Vec<(String, Vec<Point>)> = Vec::new();
     let mut gates: Vec<f64> = Vec::new();
     for (run, label) in a.runs.iter().zip(&labels) {
+        if a.armour {
+            gates.extend(gate_times(run));
+            let layers = read_armour(run)?;
+            let many = layers.len() > 1;
+            for (k, pts) in layers.into_iter().enumerate() {
+                series.push((if many { format!("{label} layer {k}") } else { label.clone() }, pts));
+            }
+            continue;
+        }
         let rows = read_bodies(run)?;
         gates.extend(gate_times(run));
         let mut names: Vec<String> = rows.iter().map(|r| r.name.clone()).collect();
@@ -183,10 +241,11 @@ pub fn run(a: PlotArgs) -> Result<()> {
     plotters::style::register_font("sans-serif", FontStyle::Normal, epaint_default_fonts::UBUNTU_LIGHT)
         .map_err(|_| anyhow::anyhow!("cannot load the built-in font"))?;
     let size = (1400, 1100);
+    let titles = if a.armour { &ARMOUR_PANELS } else { &PANELS };
     let result = if ext.as_deref() == Some("svg") {
-        draw(SVGBackend::new(&a.output, size).into_drawing_area(), &series, &gates)
+        draw(SVGBackend::new(&a.output, size).into_drawing_area(), &series, &gates, titles)
     } else {
-        draw(BitMapBackend::new(&a.output, size).into_drawing_area(), &series, &gates)
+        draw(BitMapBackend::new(&a.output, size).into_drawing_area(), &series, &gates, titles)
     };
     result.map_err(|e| anyhow::anyhow!("{}: cannot draw: {e}", a.output.display()))?;
     Ok(())

@@ -66,6 +66,13 @@ fn an_armour_layer_settles_in_air_then_rests_in_the_water() {
         let lowest = surface.points.iter().map(|p| p[2]).fold(f64::MAX, f64::min);
         assert!(lowest.abs() < 0.006, "body {b}: lowest surface point at z = {lowest}");
     }
+    // The damage over time, drawn; a run without armour has none to draw.
+    let png = dir.path().join("damage.png");
+    ok(emps(&["plot", s(&out), "--armour", "-o", s(&png)]));
+    assert!(std::fs::metadata(&png).unwrap().len() > 10_000);
+    std::fs::remove_file(out.join("armour.csv")).unwrap();
+    let r = emps(&["plot", s(&out), "--armour", "-o", s(&png)]);
+    assert!(!r.status.success() && String::from_utf8_lossy(&r.stderr).contains("armour.csv"));
 }
 
 #[test]

@@ -250,8 +250,8 @@ pub fn fastest_point(body: &RigidBody, reach: f64) -> f64 {
 }
 
 /// Steps a simulation of the scene without its water until the bodies rest (see
-/// [`SettleOptions`]), then stops them: velocities zero, contact springs cleared (the particle
-/// ids change when the water is put in). The steps are the run's own, so the blocks rest on the
+/// [`SettleOptions`]), then stops them: velocities zero, contact springs kept (see
+/// [`carry_springs`] for taking them into the scene with water). The steps are the run's own, so the blocks rest on the
 /// same contacts and wall-particle pressures as they will in the water (a phase with contacts
 /// and gravity alone left them 8 to 10 mm and 10 to 15 degrees from where the full step then
 /// took them, measured on four tetrapods at l0 = 10 mm; docs/armour.md).
@@ -277,11 +277,45 @@ pub fn settle(sim: &mut Simulation, options: &SettleOptions) -> Result<SettleRep
     for b in &mut sim.state.bodies {
         b.velocity = DVec3::ZERO;
         b.angular_velocity = DVec3::ZERO;
-        b.springs.clear();
         b.contact_force = DVec3::ZERO;
         b.contact_torque = DVec3::ZERO;
     }
     Ok(report)
+}
+
+/// Carries the bodies' contact springs from the particles they settled among (`from`, where
+/// body b's ids started at `old_first[b]`) to the particles they go on with (`to`, with the
+/// bodies' first ids now): a body particle by its index in its body, a wall or dummy particle by
+/// its position (the same lattice point in both sets, bit for bit), a tank face as it is. A
+/// spring whose other particle is not in `to` is dropped. So the friction that held a block at
+/// the end of the settling phase still holds it when the water comes.
+pub fn carry_springs(bodies: &mut [RigidBody], old_first: &[u32], from: &Particles, to: &Particles) {
+    let index: HashMap<u32, usize> = from.id.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+    let bits = |x: DVec3| [x.x.to_bits(), x.y.to_bits(), x.z.to_bits()];
+    let fixed: HashMap<[u64; 3], u32> =
+        (0..to.len()).filter(|&i| matches!(to.kind[i], Kind::Wall | Kind::Dummy)).map(|i| (bits(to.pos[i]), to.id[i])).collect();
+    let new_first: Vec<u32> = bodies.iter().map(|b| b.first_id).collect();
+    for (b, body) in bodies.iter_mut().enumerate() {
+        let springs = std::mem::take(&mut body.springs);
+        for mut s in springs {
+            s.particle = s.particle - old_first[b] + new_first[b];
+            if s.other <= crate::rigid_body::PLANE - 8 {
+                let Some(&i) = index.get(&s.other) else { continue };
+                let other = match from.kind[i] {
+                    Kind::Rigid => {
+                        let g = from.group[i] as usize - 1;
+                        Some(s.other - old_first[g] + new_first[g])
+                    }
+                    Kind::Wall | Kind::Dummy => fixed.get(&bits(from.pos[i])).copied(),
+                    Kind::Fluid => None,
+                };
+                let Some(other) = other else { continue };
+                s.other = other;
+            }
+            body.springs.push(s);
+        }
+        body.springs.sort_unstable_by_key(crate::rigid_body::TangentialSpring::key);
+    }
 }
 
 /// How far a block has moved from a pose: the displacement of its centre of mass (m) and the
