@@ -3,7 +3,7 @@
 //! thread counts bitwise, bad input refused with the line and field.
 
 mod common;
-use common::{emps, ok, s};
+use common::{emps, ok, s, shipped_case};
 use std::path::{Path, PathBuf};
 
 /// Two built-in tetrapods dropped into a 0.4 x 0.16 x 0.3 m tank with 0.1 m of water.
@@ -133,4 +133,25 @@ fn bad_armour_is_refused_with_the_line_and_field() {
     let out = emps(&["check", s(&settle)]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("settle.max_time") && err.contains("positive"), "{err}");
+}
+
+/// The shipped case, short: 8 of its 100 blocks, a settling phase cut at 0.3 s, 0.02 s of waves.
+#[test]
+fn the_shipped_armour_case_runs_short() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = shipped_case(dir.path(), "tetrapod_armour_waves.toml", |t| {
+        t.replace("end_time = 10.0", "end_time = 0.02")
+            .replace("count = 100 ", "count = 8 ")
+            .replace("max = [2.1, 0.3, 2.3]", "max = [2.1, 0.3, 0.7]")
+            .replace("max_time = 6.0", "max_time = 0.3")
+    });
+    assert!(std::fs::read_to_string(&case).unwrap().contains("count = 8 "));
+    let out = dir.path().join("out");
+    let r = ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    // Cut short, the blocks are still falling: the run says so and goes on.
+    assert!(String::from_utf8_lossy(&r.stderr).contains("NOT settled"), "{}", String::from_utf8_lossy(&r.stderr));
+    let sm = summary(&out);
+    assert_eq!(sm["armour"][0]["layer"]["count"], 8);
+    assert_eq!(sm["bodies"].as_array().unwrap().len(), 8);
+    assert!(std::fs::read_to_string(out.join("instruments/g_toe.csv")).unwrap().lines().count() > 2);
 }

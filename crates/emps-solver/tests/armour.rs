@@ -58,7 +58,8 @@ fn dropped_blocks_come_to_rest_on_the_floor_and_go_into_the_water() {
         assert!(on_floor >= 8, "{}: {on_floor} particles on the floor (on an edge?)", b.name);
         assert!(hi < 4.0 * L0, "{}: highest particle at {hi}", b.name);
         assert_eq!(b.velocity, DVec3::ZERO);
-        assert!(b.springs.is_empty());
+        // Its friction springs are kept (it rests on contacts).
+        assert!(!b.springs.is_empty(), "{}", b.name);
     }
     // Into the water: no fluid particle closer than l0 to a block, the rest of the lattice kept.
     let (mut particles, _, _, _) = build_scene(&spec).unwrap();
@@ -69,6 +70,29 @@ fn dropped_blocks_come_to_rest_on_the_floor_and_go_into_the_water() {
     // Each brick covers 32 cells of water; its particles are off the lattice, so it clears a
     // few more points than that, never fewer.
     assert!(removed >= 4 * 32 && removed < 4 * 32 * 2, "{removed}");
+    // The springs follow into the water: the same contacts, keyed by the new ids, each other
+    // particle at the same place as before (a tank face as it was).
+    let old_first: Vec<u32> = bodies.iter().map(|b| b.first_id).collect();
+    armour::carry_springs(&mut placed, &old_first, &sim.state.particles, &particles);
+    let at = |p: &Particles, id: u32| p.id.iter().position(|&i| i == id).map(|i| (p.pos[i], p.kind[i]));
+    for (old, new) in bodies.iter().zip(&placed) {
+        assert_eq!(old.springs.len(), new.springs.len(), "{}", old.name);
+        for (a, b) in old.springs.iter().zip(&new.springs) {
+            assert_eq!(a.stretch, b.stretch);
+            assert_eq!(at(&sim.state.particles, a.particle).unwrap().1, Kind::Rigid);
+            assert_eq!(b.particle - new.first_id, a.particle - old.first_id);
+            if a.other >= u32::MAX - 4 {
+                assert_eq!(a.other, b.other);
+            } else {
+                let (x, k) = at(&sim.state.particles, a.other).unwrap();
+                let (y, l) = at(&particles, b.other).unwrap();
+                assert_eq!(k, l);
+                if k != Kind::Rigid {
+                    assert_eq!(x, y);
+                }
+            }
+        }
+    }
     // A step in the water runs (the bodies are valid in the new particle set).
     let mut wet = Simulation::new(sim.params, particles, vec![], placed).unwrap();
     wet.tank = sim.tank;
