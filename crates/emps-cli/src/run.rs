@@ -225,12 +225,15 @@ struct Outputs {
     meshes: Vec<BodyMesh>,
     /// armour.csv (with armour layers): per layer at each output, the blocks moved from where
     /// they settled.
-    armour: Option<(SeriesFile, Vec<crate::case::ArmourInfo>, Vec<(glam::DVec3, glam::DQuat)>)>,
+    armour: Option<ArmourFile>,
     /// Per snapshot (its step), per body: the index of the surface file it shows and the pose
     /// that file was written at. A body that has moved by less than [`SAME_SURFACE`] l0 since its
     /// last file was written shows that file again (a block at rest costs nothing more).
     body_files: Vec<BodyFiles>,
 }
+
+/// armour.csv with the layers it reports on and every body's pose at t = 0.
+type ArmourFile = (SeriesFile, Vec<crate::case::ArmourInfo>, Vec<(glam::DVec3, glam::DQuat)>);
 
 /// A snapshot's step and, per body, the surface file it shows with the pose it was written at
 /// (x, y, z, qw, qx, qy, qz).
@@ -273,7 +276,7 @@ impl Outputs {
         layers: &[crate::case::ArmourInfo],
         initial: &[(glam::DVec3, glam::DQuat)],
         resume: Option<(u64, u64, f64)>,
-    ) -> Result<Option<(SeriesFile, Vec<crate::case::ArmourInfo>, Vec<(glam::DVec3, glam::DQuat)>)>> {
+    ) -> Result<Option<ArmourFile>> {
         if layers.is_empty() {
             return Ok(None);
         }

@@ -155,3 +155,47 @@ fn the_shipped_armour_case_runs_short() {
     assert_eq!(sm["bodies"].as_array().unwrap().len(), 8);
     assert!(std::fs::read_to_string(out.join("instruments/g_toe.csv")).unwrap().lines().count() > 2);
 }
+
+/// Opt-in (`cargo test --release -p emps-cli --test armour -- --ignored --nocapture`, about 8
+/// minutes on 2 cores): four tetrapods dropped onto a 1:1.5 slope and the floor, settled, then
+/// 10 s in 0.15 m of still water (docs/armour.md). No block displaced; no creeping (the largest
+/// displacement changes by less than l0 / 10 from t = 1 s to the end); prints how fast the
+/// fastest point of any block moves.
+#[test]
+#[ignore = "long run (minutes); see the doc comment"]
+fn a_still_armour_layer_stays_at_rest_for_ten_seconds() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = dir.path().join("armour.toml");
+    std::fs::write(
+        &case,
+        "[simulation]\nspacing = 0.01\nend_time = 10.0\n\n[output]\ninterval = 0.05\nsnapshots = false\n\n\
+         [tank]\nmin = [0.0, 0.0, 0.0]\nmax = [0.6, 0.3, 0.4]\n\n[[fluid]]\nmin = [0.0, 0.0, 0.0]\nmax = [0.6, 0.3, 0.15]\n\n\
+         [[slope]]\ntoe = 0.2\ngradient = 0.6667\ncrest = 0.25\n\n\
+         [[armour]]\nshape = \"tetrapod\"\ndensity = 2300.0\ncount = 4\nmin = [0.3, 0.0, 0.28]\nmax = [0.6, 0.3, 0.45]\nseed = 5\n",
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
+    let csv = std::fs::read_to_string(out.join("armour.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = csv.lines().skip(1).map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    assert!(rows.iter().all(|r| r[3] == 0.0), "a block was displaced");
+    let at = |t: f64| rows.iter().min_by(|a, b| (a[0] - t).abs().total_cmp(&(b[0] - t).abs())).unwrap()[5];
+    let creep = (at(10.0) - at(1.0)).abs();
+    assert!(creep < 0.001, "the largest displacement changed by {creep} m from 1 s to 10 s");
+    let bodies = std::fs::read_to_string(out.join("bodies.csv")).unwrap();
+    let mut fastest: std::collections::BTreeMap<u64, f64> = Default::default();
+    for l in bodies.lines().skip(1) {
+        let v: Vec<&str> = l.split(',').collect();
+        let n = |k: usize| v[k].parse::<f64>().unwrap();
+        let speed = (n(10).powi(2) + n(11).powi(2) + n(12).powi(2)).sqrt() + 0.064 * (n(13).powi(2) + n(14).powi(2) + n(15).powi(2)).sqrt();
+        let e = fastest.entry((n(0) * 1000.0).round() as u64).or_default();
+        *e = e.max(speed);
+    }
+    let late: Vec<f64> = fastest.iter().filter(|(t, _)| **t >= 5000).map(|(_, v)| *v).collect();
+    println!(
+        "creep {creep:.2e} m; fastest point from 5 s: mean {:.2e} m/s, largest {:.2e} m/s, {:.0} % of the outputs below 1e-3 m/s",
+        late.iter().sum::<f64>() / late.len() as f64,
+        late.iter().cloned().fold(0.0, f64::max),
+        100.0 * late.iter().filter(|v| **v < 1e-3).count() as f64 / late.len() as f64
+    );
+}

@@ -69,7 +69,7 @@ fn dropped_blocks_come_to_rest_on_the_floor_and_go_into_the_water() {
     assert_eq!(particles.counts()[Kind::Fluid as usize], fluid_before - removed);
     // Each brick covers 32 cells of water; its particles are off the lattice, so it clears a
     // few more points than that, never fewer.
-    assert!(removed >= 4 * 32 && removed < 4 * 32 * 2, "{removed}");
+    assert!((4 * 32..4 * 32 * 2).contains(&removed), "{removed}");
     // The springs follow into the water: the same contacts, keyed by the new ids, each other
     // particle at the same place as before (a tank face as it was).
     let old_first: Vec<u32> = bodies.iter().map(|b| b.first_id).collect();
