@@ -75,6 +75,9 @@ pub fn lay(block: &RigidBody, name: &str, count: usize, region: &Box3, seed: u64
     let along = |len: f64| if len >= 2.0 * reach { ((len - 2.0 * reach) / pitch).floor() as usize + 1 } else { 0 };
     let (nx, ny, nz) = (along(size.x), along(size.y), along(size.z));
     let slots = nx * ny * nz;
+    if count == 0 {
+        return Ok(Vec::new());
+    }
     if slots < count {
         return Err(ArmourError::TooFewSlots { slots, count, pitch, reach });
     }
@@ -396,6 +399,7 @@ mod tests {
         // The lowest row first.
         let lowest = blocks[0].position.z;
         assert!(blocks.iter().all(|b| b.position.z >= lowest));
+        assert!(lay(&block, "cube", 0, &Box3 { min: DVec3::ZERO, max: DVec3::splat(0.01) }, 3, l0).unwrap().is_empty());
         let err = lay(&block, "cube", 1000, &region, 3, l0).unwrap_err();
         assert!(matches!(err, ArmourError::TooFewSlots { count: 1000, .. }), "{err}");
     }
