@@ -241,6 +241,18 @@ pub struct ArmourSection {
     pub seed: u64,
 }
 
+/// A solid's density and friction, as `[[body]]` and `[[armour]]` give them: the field and the
+/// message where one is wrong.
+fn check_material(density: f64, friction: f64) -> Result<(), (&'static str, String)> {
+    if !(density.is_finite() && density > 0.0) {
+        return Err(("density", format!("density must be a positive number in kg/m^3, got {density}")));
+    }
+    if !(friction.is_finite() && friction >= 0.0) {
+        return Err(("friction", format!("friction must be zero or more, got {friction}")));
+    }
+    Ok(())
+}
+
 fn default_seed() -> u64 {
     1
 }
@@ -774,12 +786,7 @@ impl Case {
         for (i, b) in parsed.body.iter().enumerate() {
             let name = b.name.clone().unwrap_or_else(|| b.shape.clone().or(b.file.clone()).unwrap_or_else(|| format!("body {i}")));
             let berr = |key: &str, message: String| err(at("body", i, key), &format!("body[{i}] ('{name}')"), message);
-            if !(b.density.is_finite() && b.density > 0.0) {
-                return Err(berr("density", format!("density must be a positive number in kg/m^3, got {}", b.density)));
-            }
-            if !(b.friction.is_finite() && b.friction >= 0.0) {
-                return Err(berr("friction", format!("friction must be zero or more, got {}", b.friction)));
-            }
+            check_material(b.density, b.friction).map_err(|(key, m)| berr(key, m))?;
             let path = b.file.as_ref().map(|f| dir.join(f));
             let (mut mesh, report) =
                 crate::voxelize::prepare_mesh(path.as_deref(), b.shape.as_deref(), b.unit.as_deref(), b.scale, b.rotate, b.translate)
@@ -838,12 +845,7 @@ impl Case {
                     .unwrap_or_else(|| format!("armour{i}"))
             });
             let aerr = |key: &str, message: String| err(at("armour", i, key), &format!("armour[{i}].{key}"), message);
-            if !(a.density.is_finite() && a.density > 0.0) {
-                return Err(aerr("density", format!("density must be a positive number in kg/m^3, got {}", a.density)));
-            }
-            if !(a.friction.is_finite() && a.friction >= 0.0) {
-                return Err(aerr("friction", format!("friction must be zero or more, got {}", a.friction)));
-            }
+            check_material(a.density, a.friction).map_err(|(key, m)| aerr(key, m))?;
             if a.count == 0 {
                 return Err(aerr("count", "must be at least 1".into()));
             }
