@@ -5,6 +5,8 @@ use std::collections::HashMap;
 
 use glam::DVec3;
 
+use rayon::prelude::*;
+
 use crate::bvh::Bvh;
 use crate::stl::Triangle;
 
@@ -188,9 +190,10 @@ pub fn repair(soup: &[Triangle], options: RepairOptions) -> (Mesh, MeshReport) {
         }
         triangles.push(ids);
     }
-    let triangles = remove_duplicates(triangles, &mut report);
+    let triangles = remove_duplicates(triangles, vertices.len(), &mut report);
     let mut mesh = Mesh { vertices, triangles };
     report.zero_area_triangles = (0..mesh.triangles.len())
+        .into_par_iter()
         .filter(|&t| {
             let [a, b, c] = mesh.corners(t);
             (b - a).cross(c - a).length_squared() == 0.0
@@ -203,108 +206,201 @@ pub fn repair(soup: &[Triangle], options: RepairOptions) -> (Mesh, MeshReport) {
 }
 
 /// Grid-hash welding: each corner joins the lowest-numbered earlier vertex within `distance`,
-/// else starts a new one. Sequential, so the result does not depend on threads.
+/// else starts a new one (the definition; `weld_brute_force` in the tests).
 ///
 /// Corners with the same bits always end on the same vertex (the first of them either joins a
 /// vertex, which stays the lowest within reach of the later ones since new vertices only get
 /// higher numbers, or becomes one, at distance 0 of the later ones), so the exact duplicates
-/// (in an STL every corner appears about six times) are merged first by their bits, and only the
-/// distinct points, in the order they first appear, go through the grid: the same vertices as
-/// welding every corner, at a sixth of the cost.
+/// (in an STL every corner appears about six times) are merged first by their bits
+/// ([`merge_exact`]), and only the distinct points, in the order they first appear, go through
+/// the grid ([`weld_points`]). Both run in parallel; the result does not depend on the threads.
 fn weld(soup: &[Triangle], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
-    use rustc_hash::FxHashMap;
-    let mut points: Vec<DVec3> = Vec::with_capacity(soup.len() / 2 + 3);
-    let mut ids: Vec<u32> = Vec::with_capacity(soup.len() * 3);
-    let mut exact: FxHashMap<[u64; 3], u32> = FxHashMap::default();
-    exact.reserve(soup.len() / 2 + 3);
-    for p in soup.iter().flatten() {
-        let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
-        let id = *exact.entry(key).or_insert_with(|| {
-            points.push(*p);
-            (points.len() - 1) as u32
-        });
-        ids.push(id);
-    }
-    drop(exact);
+    let (points, mut ids) = merge_exact(soup.as_flattened());
     if distance <= 0.0 {
         return (points, ids);
     }
-    // Cells of edge 2 d: a ball of radius d around a point reaches its own cell and, along each
-    // axis, the neighbour on the side of the cell's half it lies in (both near the middle).
-    let inv = 0.5 / distance;
-    let d2 = distance * distance;
-    let mut head: FxHashMap<[i64; 3], u32> = FxHashMap::default();
-    let mut next: Vec<u32> = Vec::with_capacity(points.len());
-    let mut vertices: Vec<DVec3> = Vec::with_capacity(points.len());
-    let mut map: Vec<u32> = Vec::with_capacity(points.len());
-    const NONE: u32 = u32::MAX;
-    for p in &points {
-        let s = *p * inv;
-        let c = [s.x.floor() as i64, s.y.floor() as i64, s.z.floor() as i64];
-        let side = |v: f64, c: i64| -> (i64, i64) {
-            let f = v - c as f64;
-            if f < 0.5 - 1e-9 {
-                (-1, 0)
-            } else if f > 0.5 + 1e-9 {
-                (0, 1)
-            } else {
-                (-1, 1)
-            }
-        };
-        let (sx, sy, sz) = (side(s.x, c[0]), side(s.y, c[1]), side(s.z, c[2]));
-        let mut found = NONE;
-        for dz in sz.0..=sz.1 {
-            for dy in sy.0..=sy.1 {
-                for dx in sx.0..=sx.1 {
-                    let mut v = head.get(&[c[0] + dx, c[1] + dy, c[2] + dz]).copied().unwrap_or(NONE);
-                    while v != NONE {
-                        if v < found && vertices[v as usize].distance_squared(*p) <= d2 {
-                            found = v;
-                        }
-                        v = next[v as usize];
-                    }
-                }
-            }
-        }
-        if found == NONE {
-            found = vertices.len() as u32;
-            vertices.push(*p);
-            let h = head.entry(c).or_insert(NONE);
-            next.push(*h);
-            *h = found;
-        }
-        map.push(found);
-    }
+    let (vertices, map) = weld_points(&points, distance);
     for id in &mut ids {
         *id = map[*id as usize];
     }
     (vertices, ids)
 }
 
-/// Removes repeated triangles: same corners in the same cyclic order keep one copy; a pair with
-/// opposite orientation (an internal double wall) cancels and both go.
-fn remove_duplicates(triangles: Vec<[u32; 3]>, report: &mut MeshReport) -> Vec<[u32; 3]> {
-    // Key: sorted corners; value: (orientation parity, index).
-    let mut order: Vec<(u32, [u32; 3], bool)> = triangles
-        .iter()
+/// The distinct corners (by their bits) in the order they first appear, and each corner's index
+/// among them.
+///
+/// The corners are split between rayon's threads by a mix of their bits; each shard scans all
+/// corners in order and keeps, per point, the first corner that has it, so every corner learns
+/// the same first whatever the number of shards. A pass in corner order then numbers the firsts.
+fn merge_exact(corners: &[DVec3]) -> (Vec<DVec3>, Vec<u32>) {
+    use std::sync::atomic::{AtomicU32, Ordering::Relaxed};
+
+    use rustc_hash::FxHashMap;
+    let n = corners.len();
+    assert!(n < u32::MAX as usize, "more corners than u32 indices");
+    let bits = |p: &DVec3| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
+    let mix = |b: [u64; 3]| {
+        let h = (b[0].wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b[1]).wrapping_mul(0xc2b2_ae3d_27d4_eb4f).rotate_left(31);
+        (h ^ b[2]).wrapping_mul(0x1656_67b1_9e37_79f9)
+    };
+    let shards = rayon::current_num_threads().clamp(1, 64) as u64;
+    let first: Vec<AtomicU32> = (0..n).into_par_iter().map(|_| AtomicU32::new(0)).collect();
+    (0..shards).into_par_iter().for_each(|shard| {
+        // About six corners share a point in a closed mesh.
+        let mut map: FxHashMap<[u64; 3], u32> = FxHashMap::default();
+        map.reserve(n / 5 / shards as usize + 16);
+        for (i, p) in corners.iter().enumerate() {
+            let key = bits(p);
+            // The shard from the mix's top 32 bits, by a multiply rather than a division.
+            if ((mix(key) >> 32) * shards) >> 32 != shard {
+                continue;
+            }
+            let f = *map.entry(key).or_insert(i as u32);
+            first[i].store(f, Relaxed);
+        }
+    });
+    let mut points = Vec::with_capacity(n / 5 + 3);
+    let mut ids = vec![0u32; n];
+    for i in 0..n {
+        let f = first[i].load(Relaxed) as usize;
+        ids[i] = if f == i {
+            points.push(corners[i]);
+            (points.len() - 1) as u32
+        } else {
+            ids[f]
+        };
+    }
+    (points, ids)
+}
+
+/// Welds distinct points: each joins the lowest-numbered earlier vertex within `distance`, else
+/// becomes a vertex. Returns the vertices and each point's vertex.
+///
+/// Cells of edge 16 d (more where the points span over 2^21 of those along an axis) from the
+/// points' lowest corner, packed into one u64 key. Each point is entered in every cell that its
+/// ball of radius d reaches (its own, and a neighbour along an axis where it lies within d of the
+/// face, with a margin: about 1.5 cells a point), so every point within d of a point p shares p's
+/// own cell. The entries are sorted by cell (in parallel); a pass in point order then decides
+/// which points become vertices, looking only where a point's own cell holds others.
+fn weld_points(points: &[DVec3], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
+    const NONE: u32 = u32::MAX;
+    const BITS: u32 = 21;
+    let bounds = Aabb::of_points(points);
+    let span = (bounds.max - bounds.min).max_element();
+    // Cells 0 ..= 2^21 - 3 along each axis, so that a neighbour's index + 1 fits in 21 bits.
+    let edge = (16.0 * distance).max(span / ((1u64 << BITS) - 4) as f64);
+    let inv = 1.0 / edge;
+    // The ball reaches a neighbour when within d / edge of the face; 1/128 more for rounding (an
+    // extra entry costs a distance test, a missing one a wrong weld).
+    let near = distance / edge + 1.0 / 128.0;
+    let d2 = distance * distance;
+    let top = ((1i64 << BITS) - 3) as f64;
+    // Entries (cell, 2 p + 1 in p's own cell, 2 p in a neighbour), built in chunks of points.
+    const CHUNK: usize = 16384;
+    let chunks: Vec<Vec<(u64, u32)>> = points
+        .par_chunks(CHUNK)
         .enumerate()
-        .map(|(i, t)| {
-            let mut s = *t;
-            s.sort_unstable();
-            // Even permutation of the sorted triple means the same orientation as sorted.
-            let rot = |a: [u32; 3]| [[a[0], a[1], a[2]], [a[1], a[2], a[0]], [a[2], a[0], a[1]]];
-            let same = rot(*t).contains(&s);
-            (i as u32, s, same)
+        .map(|(c, chunk)| {
+            let mut out = Vec::with_capacity(chunk.len() * 2);
+            for (k, p) in chunk.iter().enumerate() {
+                let i = (c * CHUNK + k) as u32;
+                let s = (*p - bounds.min) * inv;
+                let cell = |v: f64| v.floor().clamp(0.0, top) as i64;
+                let c = [cell(s.x), cell(s.y), cell(s.z)];
+                let reach = |v: f64, c: i64| -> [i64; 2] {
+                    let f = v - c as f64;
+                    [if f < near { -1 } else { 0 }, if f > 1.0 - near { 1 } else { 0 }]
+                };
+                let (rx, ry, rz) = (reach(s.x, c[0]), reach(s.y, c[1]), reach(s.z, c[2]));
+                for dz in rz[0]..=rz[1] {
+                    for dy in ry[0]..=ry[1] {
+                        for dx in rx[0]..=rx[1] {
+                            let key = (c[0] + dx + 1) as u64 | ((c[1] + dy + 1) as u64) << BITS | ((c[2] + dz + 1) as u64) << (2 * BITS);
+                            out.push((key, (2 * i) | (dx == 0 && dy == 0 && dz == 0) as u32));
+                        }
+                    }
+                }
+            }
+            out
         })
         .collect();
-    // Distinct keys (the index breaks ties): the same order from the parallel sort.
-    use rayon::slice::ParallelSliceMut;
-    order.par_sort_unstable_by(|a, b| a.1.cmp(&b.1).then(a.0.cmp(&b.0)));
+    let mut entries = chunks.concat();
+    drop(chunks);
+    entries.par_sort_unstable();
+    // For each point whose own cell holds other points: (point, the cell's entries).
+    let mut cuts = vec![0usize];
+    while *cuts.last().unwrap() < entries.len() {
+        let mut c = (cuts.last().unwrap() + CHUNK).min(entries.len());
+        while c < entries.len() && entries[c].0 == entries[c - 1].0 {
+            c += 1;
+        }
+        cuts.push(c);
+    }
+    let mut shared: Vec<(u32, usize, usize)> = cuts
+        .par_windows(2)
+        .flat_map_iter(|w| {
+            let e = &entries[w[0]..w[1]];
+            let mut found = Vec::new();
+            let mut i = 0;
+            while i < e.len() {
+                let mut j = i + 1;
+                while j < e.len() && e[j].0 == e[i].0 {
+                    j += 1;
+                }
+                if j - i > 1 {
+                    found.extend(e[i..j].iter().filter(|x| x.1 & 1 == 1).map(|x| (x.1 >> 1, w[0] + i, w[0] + j)));
+                }
+                i = j;
+            }
+            found
+        })
+        .collect();
+    shared.sort_unstable();
+    let mut vertices: Vec<DVec3> = Vec::with_capacity(points.len());
+    let mut map: Vec<u32> = Vec::with_capacity(points.len());
+    let mut is_vertex = vec![false; points.len()];
+    let mut k = 0;
+    for (p, point) in points.iter().enumerate() {
+        // The lowest earlier point within d that is a vertex has the lowest vertex number.
+        let mut found = NONE;
+        if k < shared.len() && shared[k].0 as usize == p {
+            for e in &entries[shared[k].1..shared[k].2] {
+                let q = e.1 >> 1;
+                if q < found && (q as usize) < p && is_vertex[q as usize] && points[q as usize].distance_squared(*point) <= d2 {
+                    found = q;
+                }
+            }
+            k += 1;
+        }
+        map.push(if found == NONE {
+            is_vertex[p] = true;
+            vertices.push(*point);
+            (vertices.len() - 1) as u32
+        } else {
+            map[found as usize]
+        });
+    }
+    (vertices, map)
+}
+
+/// Removes repeated triangles: same corners in the same cyclic order keep one copy; a pair with
+/// opposite orientation (an internal double wall) cancels and both go.
+fn remove_duplicates(triangles: Vec<[u32; 3]>, nv: usize, report: &mut MeshReport) -> Vec<[u32; 3]> {
+    // Key: sorted corners, then the index (so all entries differ and there is one sorted order),
+    // then whether the triangle has the sorted triple's orientation (an even permutation).
+    let entry = |i: usize| {
+        let t = triangles[i];
+        let mut s = t;
+        s.sort_unstable();
+        let rot = |a: [u32; 3]| [[a[0], a[1], a[2]], [a[1], a[2], a[0]], [a[2], a[0], a[1]]];
+        (s, i as u32, rot(t).contains(&s))
+    };
+    let order = bucket_sort(triangles.len(), nv, |i| triangles[i].iter().min().copied().unwrap() as usize, entry);
     let mut keep = vec![true; triangles.len()];
     let mut i = 0;
     while i < order.len() {
         let mut j = i + 1;
-        while j < order.len() && order[j].1 == order[i].1 {
+        while j < order.len() && order[j].0 == order[i].0 {
             j += 1;
         }
         if j - i > 1 {
@@ -318,7 +414,7 @@ fn remove_duplicates(triangles: Vec<[u32; 3]>, report: &mut MeshReport) -> Vec<[
                 if wanted {
                     kept = true;
                 } else {
-                    keep[e.0 as usize] = false;
+                    keep[e.1 as usize] = false;
                     report.duplicate_triangles += 1;
                 }
             }
@@ -328,87 +424,184 @@ fn remove_duplicates(triangles: Vec<[u32; 3]>, report: &mut MeshReport) -> Vec<[
     triangles.into_iter().zip(keep).filter_map(|(t, k)| k.then_some(t)).collect()
 }
 
-/// Edge table: for each undirected edge, the triangles that use it and in which direction.
+/// Items `0..len` made into entries and sorted, where `bucket(i) < buckets` is a key that the
+/// entries' order puts first. A counting sort on the bucket, in parallel: each of rayon's threads
+/// takes a range of buckets, scans all items for those of its range (so each bucket keeps the
+/// items' order) and sorts its buckets. All entries must differ, so that there is one sorted
+/// order whatever the threads.
+fn bucket_sort<T: Ord + Send + Sync + Copy + Default>(
+    len: usize,
+    buckets: usize,
+    bucket: impl Fn(usize) -> usize + Sync,
+    entry: impl Fn(usize) -> T + Sync,
+) -> Vec<T> {
+    let parts = rayon::current_num_threads().clamp(1, 64);
+    let ranges: Vec<std::ops::Range<usize>> = (0..parts).map(|k| k * buckets / parts..(k + 1) * buckets / parts).collect();
+    // Each part's bucket starts, relative to the part.
+    let starts: Vec<Vec<u32>> = ranges
+        .par_iter()
+        .map(|r| {
+            let mut start = vec![0u32; r.len() + 1];
+            for i in 0..len {
+                let b = bucket(i);
+                if r.contains(&b) {
+                    start[b - r.start + 1] += 1;
+                }
+            }
+            for b in 0..r.len() {
+                start[b + 1] += start[b];
+            }
+            start
+        })
+        .collect();
+    let mut out = vec![T::default(); len];
+    let mut slices: Vec<&mut [T]> = Vec::with_capacity(parts);
+    let mut rest: &mut [T] = &mut out;
+    for start in &starts {
+        let (part, tail) = std::mem::take(&mut rest).split_at_mut(*start.last().unwrap() as usize);
+        slices.push(part);
+        rest = tail;
+    }
+    slices.into_par_iter().zip(ranges.par_iter().zip(starts.par_iter())).for_each(|(part, (r, start))| {
+        let mut fill = start.clone();
+        for i in 0..len {
+            let b = bucket(i);
+            if r.contains(&b) {
+                part[fill[b - r.start] as usize] = entry(i);
+                fill[b - r.start] += 1;
+            }
+        }
+        for b in 0..r.len() {
+            part[start[b] as usize..start[b + 1] as usize].sort_unstable();
+        }
+    });
+    out
+}
+
+/// The triangles that share each edge: per undirected edge (low vertex, high vertex), the slots
+/// `3 t + k` of the triangles whose edge k (corner k to corner k + 1) it is, in that order, each
+/// as `2 slot + 1` where the triangle walks the edge from low to high, else `2 slot`.
 struct Edges {
-    /// (low vertex, high vertex, triangle, forward = the triangle walks low -> high)
-    entries: Vec<(u32, u32, u32, bool)>,
+    entries: Vec<(u32, u32, u32)>,
 }
 
 impl Edges {
     fn new(mesh: &Mesh) -> Edges {
-        // Sorted by (low, high, triangle, forward): a counting sort on the low vertex, then each
-        // vertex's few entries sorted (every entry is distinct, so this is the one sorted order).
-        let nv = mesh.vertices.len();
-        let mut start = vec![0u32; nv + 1];
-        for tri in &mesh.triangles {
-            for k in 0..3 {
-                let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                start[a.min(b) as usize + 1] += 1;
-            }
-        }
-        for v in 0..nv {
-            start[v + 1] += start[v];
-        }
-        let mut fill = start.clone();
-        let mut entries = vec![(0u32, 0u32, 0u32, false); mesh.triangles.len() * 3];
-        for (t, tri) in mesh.triangles.iter().enumerate() {
-            for k in 0..3 {
-                let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                let lo = a.min(b) as usize;
-                entries[fill[lo] as usize] = (a.min(b), a.max(b), t as u32, a < b);
-                fill[lo] += 1;
-            }
-        }
-        for v in 0..nv {
-            entries[start[v] as usize..start[v + 1] as usize].sort_unstable();
-        }
+        let tris = &mesh.triangles;
+        let ends = |slot: usize| {
+            let tri = tris[slot / 3];
+            let (a, b) = (tri[slot % 3], tri[(slot + 1) % 3]);
+            (a.min(b), a.max(b))
+        };
+        assert!(tris.len() < (1 << 31) / 3, "more triangles than 31-bit edge slots");
+        let entries = bucket_sort(
+            tris.len() * 3,
+            mesh.vertices.len(),
+            |slot| ends(slot).0 as usize,
+            |slot| {
+                let tri = tris[slot / 3];
+                let (a, b) = (tri[slot % 3], tri[(slot + 1) % 3]);
+                (a.min(b), a.max(b), (2 * slot) as u32 | (a < b) as u32)
+            },
+        );
         Edges { entries }
     }
 
-    /// Calls `f` with each group of entries sharing one undirected edge.
-    fn groups(&self, mut f: impl FnMut(&[(u32, u32, u32, bool)])) {
+    /// Calls `f` with each group of entries sharing one undirected edge, in parallel over chunks
+    /// of the table (each chunk starts at a group's first entry); returns what `f` gave, summed.
+    fn groups(&self, f: impl Fn(&[(u32, u32, u32)]) -> [usize; 2] + Sync) -> [usize; 2] {
         let e = &self.entries;
-        let mut i = 0;
-        while i < e.len() {
-            let mut j = i + 1;
-            while j < e.len() && e[j].0 == e[i].0 && e[j].1 == e[i].1 {
-                j += 1;
+        const CHUNK: usize = 16384;
+        let mut cuts = vec![0usize];
+        while *cuts.last().unwrap() < e.len() {
+            let mut c = (cuts.last().unwrap() + CHUNK).min(e.len());
+            while c < e.len() && (e[c].0, e[c].1) == (e[c - 1].0, e[c - 1].1) {
+                c += 1;
             }
-            f(&e[i..j]);
-            i = j;
+            cuts.push(c);
         }
+        cuts.par_windows(2)
+            .map(|w| {
+                let e = &e[w[0]..w[1]];
+                let mut sum = [0usize; 2];
+                let mut i = 0;
+                while i < e.len() {
+                    let mut j = i + 1;
+                    while j < e.len() && e[j].0 == e[i].0 && e[j].1 == e[i].1 {
+                        j += 1;
+                    }
+                    let r = f(&e[i..j]);
+                    sum = [sum[0] + r[0], sum[1] + r[1]];
+                    i = j;
+                }
+                sum
+            })
+            .reduce(|| [0, 0], |a, b| [a[0] + b[0], a[1] + b[1]])
     }
 }
 
 fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
     let n = mesh.triangles.len();
     let edges = Edges::new(mesh);
-    // Adjacency through manifold edges: (neighbour, same direction along the edge); a triangle
-    // has at most three, one per edge.
-    let mut adjacency: Vec<[(u32, bool); 3]> = vec![[(u32::MAX, false); 3]; n];
-    let mut degree: Vec<u8> = vec![0; n];
-    let mut link = |a: usize, b: u32, same: bool| {
-        adjacency[a][degree[a] as usize] = (b, same);
-        degree[a] += 1;
-    };
-    let mut open_tris = vec![false; n];
-    edges.groups(|g| match g.len() {
+    // Adjacency through manifold edges, one per slot (triangle t's edge k at 3 t + k): the
+    // neighbour, with the top bit set when both walk the edge in the same direction.
+    use std::sync::atomic::{AtomicBool, AtomicU32, Ordering::Relaxed};
+    const NONE: u32 = u32::MAX;
+    assert!(n < (1 << 31) - 1, "more triangles than 31-bit indices");
+    let link: Vec<AtomicU32> = (0..3 * n).into_par_iter().map(|_| AtomicU32::new(NONE)).collect();
+    let open_tris: Vec<AtomicBool> = (0..n).into_par_iter().map(|_| AtomicBool::new(false)).collect();
+    let tris = &mesh.triangles;
+    let [open_edges, non_manifold_edges] = edges.groups(|g| match g.len() {
         1 => {
-            report.open_edges += 1;
-            open_tris[g[0].2 as usize] = true;
+            open_tris[g[0].2 as usize / 6].store(true, Relaxed);
+            [1, 0]
         }
         2 => {
-            let same = g[0].3 == g[1].3;
-            link(g[0].2 as usize, g[1].2, same);
-            link(g[1].2 as usize, g[0].2, same);
+            let same = (g[0].2 & 1 == g[1].2 & 1) as u32;
+            let (s0, s1) = (g[0].2 >> 1, g[1].2 >> 1);
+            link[s0 as usize].store((s1 / 3) | (same << 31), Relaxed);
+            link[s1 as usize].store((s0 / 3) | (same << 31), Relaxed);
+            [0, 0]
         }
         _ => {
-            report.non_manifold_edges += 1;
             for e in g {
-                open_tris[e.2 as usize] = true;
+                open_tris[e.2 as usize / 6].store(true, Relaxed);
             }
+            [0, 1]
         }
     });
+    report.open_edges += open_edges;
+    report.non_manifold_edges += non_manifold_edges;
+    let open_tris: Vec<bool> = open_tris.into_iter().map(AtomicBool::into_inner).collect();
+    // Each triangle's neighbours (neighbour, same direction) in the order of their edges (low
+    // vertex, high vertex), and how many.
+    let adjacency: Vec<([(u32, bool); 3], u8)> = (0..n)
+        .into_par_iter()
+        .map(|t| {
+            let tri = tris[t];
+            let mut found = [((0u32, 0u32), 0u32, false); 3];
+            let mut count = 0;
+            for k in 0..3 {
+                let l = link[3 * t + k].load(Relaxed);
+                if l != NONE {
+                    let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                    found[count] = ((a.min(b), a.max(b)), l & !(1 << 31), l >> 31 == 1);
+                    count += 1;
+                }
+            }
+            // Three at most: a sorting network.
+            let mut swap_if = |i: usize, j: usize| {
+                if j < count && found[j].0 < found[i].0 {
+                    found.swap(i, j);
+                }
+            };
+            swap_if(0, 1);
+            swap_if(1, 2);
+            swap_if(0, 1);
+            (found.map(|f| (f.1, f.2)), count as u8)
+        })
+        .collect();
+    drop(link);
 
     // Bodies by breadth-first search; `flip[t]` makes t agree with the body's seed.
     let mut body = vec![u32::MAX; n];
@@ -426,7 +619,8 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
         body[seed] = id;
         queue.push_back(seed as u32);
         while let Some(t) = queue.pop_front() {
-            for &(u, same) in &adjacency[t as usize][..degree[t as usize] as usize] {
+            let (adjacent, count) = &adjacency[t as usize];
+            for &(u, same) in &adjacent[..*count as usize] {
                 // Two triangles agree when they walk their shared edge in opposite directions.
                 let want = flip[t as usize] ^ same;
                 if body[u as usize] == u32::MAX {
@@ -473,20 +667,12 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
     }
 
     // Closed bodies nested inside an odd number of other closed bodies are cavities.
-    let boxes: Vec<Aabb> = bodies
-        .iter()
-        .map(|m| {
-            let mut b = Aabb::of_points(std::iter::once(&mesh.vertices[mesh.triangles[m[0] as usize][0] as usize]));
-            for &t in m {
-                for v in mesh.triangles[t as usize] {
-                    b.grow(mesh.vertices[v as usize]);
-                }
-            }
-            b
-        })
-        .collect();
     let closed_ids: Vec<usize> = (0..bodies.len()).filter(|&b| closed[b]).collect();
     if closed_ids.len() > 1 {
+        let boxes: Vec<Aabb> = bodies
+            .par_iter()
+            .map(|m| Aabb::of_points(m.iter().flat_map(|&t| mesh.triangles[t as usize]).map(|v| &mesh.vertices[v as usize])))
+            .collect();
         let mut sub_meshes: HashMap<usize, (Mesh, Bvh)> = HashMap::new();
         let mut depth = vec![0usize; bodies.len()];
         for &a in &closed_ids {
@@ -566,37 +752,50 @@ mod tests {
     }
 
     #[test]
-    fn welding_matches_the_brute_force_definition() {
-        // Corners repeated exactly, nudged within and beyond the distance, near cell borders.
+    fn welding_matches_the_brute_force_definition_on_any_thread_count() {
+        // Corners repeated exactly, nudged within and beyond the distance, on multiples of d (the
+        // cells' faces and the lines d inside them, since one corner sits at the origin, the
+        // grid's), and clusters of many corners within d of each other (a UV sphere's pole).
         let d = 1e-3;
         let mut seed = 12345u64;
         let mut rnd = move || {
             seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (seed >> 11) as f64 / (1u64 << 53) as f64
         };
-        let base: Vec<DVec3> = (0..60).map(|_| DVec3::new(rnd(), rnd(), rnd()) * 0.02).collect();
+        let base: Vec<DVec3> = (0..60).map(|_| DVec3::splat(0.01) + DVec3::new(rnd(), rnd(), rnd()) * 0.04).collect();
+        let pools: Vec<rayon::ThreadPool> =
+            [1, 2, 3].iter().map(|&t| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap()).collect();
         for trial in 0..20 {
-            let mut soup = Vec::new();
-            for _ in 0..200 {
+            let mut soup = vec![[DVec3::ZERO, DVec3::X * 0.001, DVec3::Y * 0.001]];
+            for _ in 0..300 {
                 let mut corner = || {
                     let b = base[(rnd() * base.len() as f64) as usize];
-                    match (rnd() * 4.0) as u32 {
+                    match (rnd() * 5.0) as u32 {
                         0 => b,
                         1 => b + DVec3::new(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5) * 1.1 * d,
-                        2 => (b / (2.0 * d)).round() * 2.0 * d + DVec3::splat(d * (rnd() - 0.5) * 1e-6),
+                        2 => (b / d).round() * d + DVec3::new(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5) * d * 1e-6,
+                        3 => b + DVec3::new(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5) * 0.3 * d,
                         _ => b + DVec3::new(rnd(), rnd(), rnd()) * 3.0 * d,
                     }
                 };
                 soup.push([corner(), corner(), corner()]);
             }
-            let (fast, fast_ids) = weld(&soup, d);
             let (slow, slow_ids) = weld_brute_force(&soup, d);
-            assert_eq!(fast, slow, "trial {trial}");
-            assert_eq!(fast_ids, slow_ids, "trial {trial}");
+            for pool in &pools {
+                let (fast, fast_ids) = pool.install(|| weld(&soup, d));
+                assert_eq!(fast, slow, "trial {trial}, {} threads", pool.current_num_threads());
+                assert_eq!(fast_ids, slow_ids, "trial {trial}, {} threads", pool.current_num_threads());
+            }
+            // Exact welding: identical bits only (0.0 and -0.0 differ).
+            let (slow, slow_ids) = weld_brute_force(&soup, 0.0);
+            for pool in &pools {
+                assert_eq!(pool.install(|| weld(&soup, 0.0)), (slow.clone(), slow_ids.clone()), "trial {trial}");
+            }
         }
-        // Exact welding (distance 0): identical bits only.
         let soup = vec![[DVec3::ZERO, DVec3::X, DVec3::Y], [DVec3::X, DVec3::ZERO, DVec3::new(1e-300, 0.0, 0.0)]];
         assert_eq!(weld(&soup, 0.0).1, vec![0, 1, 2, 1, 0, 3]);
+        let soup = vec![[DVec3::ZERO, DVec3::X, DVec3::Y], [DVec3::X, DVec3::new(-0.0, 0.0, 0.0), DVec3::Y]];
+        assert_eq!(weld(&soup, 0.0).1, vec![0, 1, 2, 1, 3, 2]);
     }
 
     #[test]
