@@ -128,12 +128,16 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let _ = std::fs::remove_dir_all(&folder);
     let rate = (n as f64 * a.steps as f64) / wall;
     let counts = sim.state.particles.counts();
+    // The stages' work scales with the fluid particles (walls and dummies only answer them), so
+    // this is the figure to compare between cases of other wall-to-fluid ratios.
+    let fluid_rate = (counts[Kind::Fluid as usize] as f64 * a.steps as f64) / wall;
     let stages: Vec<(String, f64)> =
         sim.timers.stages().iter().map(|(k, d)| (k.to_string(), d.as_secs_f64() * 1e3 / a.steps as f64)).collect();
     if a.json {
         let j = serde_json::json!({
             "particles": n, "fluid": counts[Kind::Fluid as usize], "wall": counts[Kind::Wall as usize], "dummy": counts[Kind::Dummy as usize],
-            "steps": a.steps, "seconds": wall, "particle_steps_per_second": rate, "threads": rayon::current_num_threads(),
+            "steps": a.steps, "seconds": wall, "particle_steps_per_second": rate, "fluid_particle_steps_per_second": fluid_rate,
+            "threads": rayon::current_num_threads(),
             "bytes_per_particle": sim.bytes_per_particle(), "ms_per_step": stages.iter().map(|(k, v)| (k.clone(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>(),
             "grid_rebuilds_at_step_start": sim.sorts,
             "grid_rebuilds_within_steps": sim.extra_sorts,
@@ -155,9 +159,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
             sim.filter().name()
         );
         println!(
-            "{} steps in {wall:.3} s: {:.3} million particle-steps/s, {:.1} bytes per particle",
+            "{} steps in {wall:.3} s: {:.3} million particle-steps/s ({:.3} million fluid particle-steps/s), {:.1} bytes per particle",
             a.steps,
             rate / 1e6,
+            fluid_rate / 1e6,
             sim.bytes_per_particle()
         );
         let per: Vec<String> = stages.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();

@@ -43,9 +43,23 @@ fn a_run_writes_snapshots_log_checkpoint_and_summary() {
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["status"], "finished");
     assert_eq!(summary["particles_initial"]["fluid"], 192);
-    for key in ["steps", "simulated_time", "wall_seconds", "particle_steps_per_second", "dt", "sound_speed", "acoustic_courant"] {
+    for key in [
+        "steps",
+        "simulated_time",
+        "wall_seconds",
+        "particle_steps_per_second",
+        "fluid_particle_steps_per_second",
+        "dt",
+        "sound_speed",
+        "acoustic_courant",
+    ] {
         assert!(summary[key].as_f64().is_some(), "{key}");
     }
+    // The fluid rate counts the fluid particles alone (nothing leaves this tank).
+    let (rate, fluid_rate) =
+        (summary["particle_steps_per_second"].as_f64().unwrap(), summary["fluid_particle_steps_per_second"].as_f64().unwrap());
+    let share = 192.0 / summary["particles_initial"]["total"].as_f64().unwrap();
+    assert!((fluid_rate / rate - share).abs() < 1e-9 * share, "{fluid_rate} {rate} {share}");
     assert!((summary["simulated_time"].as_f64().unwrap() - 0.06).abs() < summary["dt"].as_f64().unwrap());
     let log = std::fs::read_to_string(out.join("log.csv")).unwrap();
     assert!(log.starts_with("time,step,dt,kinetic_energy,potential_energy,max_speed,max_pressure,fluid_out,particles_out"));
