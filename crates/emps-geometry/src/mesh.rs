@@ -328,29 +328,14 @@ fn weld_points(points: &[DVec3], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
     drop(chunks);
     entries.par_sort_unstable();
     // For each point whose own cell holds other points: (point, the cell's entries).
-    let mut cuts = vec![0usize];
-    while *cuts.last().unwrap() < entries.len() {
-        let mut c = (cuts.last().unwrap() + CHUNK).min(entries.len());
-        while c < entries.len() && entries[c].0 == entries[c - 1].0 {
-            c += 1;
-        }
-        cuts.push(c);
-    }
-    let mut shared: Vec<(u32, usize, usize)> = cuts
+    let same_cell = |a: &(u64, u32), b: &(u64, u32)| a.0 == b.0;
+    let mut shared: Vec<(u32, usize, usize)> = chunk_cuts(&entries, CHUNK, same_cell)
         .par_windows(2)
         .flat_map_iter(|w| {
             let e = &entries[w[0]..w[1]];
             let mut found = Vec::new();
-            let mut i = 0;
-            while i < e.len() {
-                let mut j = i + 1;
-                while j < e.len() && e[j].0 == e[i].0 {
-                    j += 1;
-                }
-                if j - i > 1 {
-                    found.extend(e[i..j].iter().filter(|x| x.1 & 1 == 1).map(|x| (x.1 >> 1, w[0] + i, w[0] + j)));
-                }
-                i = j;
+            for r in runs(e, same_cell).filter(|r| r.len() > 1) {
+                found.extend(e[r.clone()].iter().filter(|x| x.1 & 1 == 1).map(|x| (x.1 >> 1, w[0] + r.start, w[0] + r.end)));
             }
             found
         })
@@ -397,12 +382,7 @@ fn remove_duplicates(triangles: Vec<[u32; 3]>, nv: usize, report: &mut MeshRepor
     };
     let order = bucket_sort(triangles.len(), nv, |i| triangles[i].iter().min().copied().unwrap() as usize, entry);
     let mut keep = vec![true; triangles.len()];
-    let mut i = 0;
-    while i < order.len() {
-        let mut j = i + 1;
-        while j < order.len() && order[j].0 == order[i].0 {
-            j += 1;
-        }
+    for std::ops::Range { start: i, end: j } in runs(&order, |a, b| a.0 == b.0) {
         if j - i > 1 {
             let pos = order[i..j].iter().filter(|e| e.2).count() as i64;
             let neg = (j - i) as i64 - pos;
@@ -419,9 +399,38 @@ fn remove_duplicates(triangles: Vec<[u32; 3]>, nv: usize, report: &mut MeshRepor
                 }
             }
         }
-        i = j;
     }
     triangles.into_iter().zip(keep).filter_map(|(t, k)| k.then_some(t)).collect()
+}
+
+/// The ranges of the runs of consecutive items that `same` puts together.
+fn runs<'a, T>(items: &'a [T], same: impl Fn(&T, &T) -> bool + 'a) -> impl Iterator<Item = std::ops::Range<usize>> + 'a {
+    let mut i = 0;
+    std::iter::from_fn(move || {
+        if i >= items.len() {
+            return None;
+        }
+        let mut j = i + 1;
+        while j < items.len() && same(&items[j], &items[i]) {
+            j += 1;
+        }
+        let run = i..j;
+        i = j;
+        Some(run)
+    })
+}
+
+/// Cuts `0, .., items.len()` about every `chunk` items, never inside a run of [`runs`].
+fn chunk_cuts<T>(items: &[T], chunk: usize, same: impl Fn(&T, &T) -> bool) -> Vec<usize> {
+    let mut cuts = vec![0usize];
+    while *cuts.last().unwrap() < items.len() {
+        let mut c = (cuts.last().unwrap() + chunk).min(items.len());
+        while c < items.len() && same(&items[c], &items[c - 1]) {
+            c += 1;
+        }
+        cuts.push(c);
+    }
+    cuts
 }
 
 /// Items `0..len` made into entries and sorted, where `bucket(i) < buckets` is a key that the
@@ -511,30 +520,12 @@ impl Edges {
     /// of the table (each chunk starts at a group's first entry); returns what `f` gave, summed.
     fn groups(&self, f: impl Fn(&[(u32, u32, u32)]) -> [usize; 2] + Sync) -> [usize; 2] {
         let e = &self.entries;
-        const CHUNK: usize = 16384;
-        let mut cuts = vec![0usize];
-        while *cuts.last().unwrap() < e.len() {
-            let mut c = (cuts.last().unwrap() + CHUNK).min(e.len());
-            while c < e.len() && (e[c].0, e[c].1) == (e[c - 1].0, e[c - 1].1) {
-                c += 1;
-            }
-            cuts.push(c);
-        }
-        cuts.par_windows(2)
+        let same_edge = |a: &(u32, u32, u32), b: &(u32, u32, u32)| (a.0, a.1) == (b.0, b.1);
+        chunk_cuts(e, 16384, same_edge)
+            .par_windows(2)
             .map(|w| {
                 let e = &e[w[0]..w[1]];
-                let mut sum = [0usize; 2];
-                let mut i = 0;
-                while i < e.len() {
-                    let mut j = i + 1;
-                    while j < e.len() && e[j].0 == e[i].0 && e[j].1 == e[i].1 {
-                        j += 1;
-                    }
-                    let r = f(&e[i..j]);
-                    sum = [sum[0] + r[0], sum[1] + r[1]];
-                    i = j;
-                }
-                sum
+                runs(e, same_edge).map(|r| f(&e[r])).fold([0, 0], |a, b| [a[0] + b[0], a[1] + b[1]])
             })
             .reduce(|| [0, 0], |a, b| [a[0] + b[0], a[1] + b[1]])
     }

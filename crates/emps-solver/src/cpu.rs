@@ -288,6 +288,7 @@ impl Cpu {
             &density,
             params.re(),
             setup.reference.n0_grad,
+            params.density * params.sound_speed * params.sound_speed,
             params.gradient,
             params.wall_pressure,
             &self.status,

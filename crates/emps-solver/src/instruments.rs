@@ -36,6 +36,7 @@ use glam::DVec3;
 use crate::kernel::weight_gradient;
 use crate::params::GradientForm;
 use crate::particles::Kind;
+use crate::pressure_gradient::weighted_pressure;
 use crate::simulation::Simulation;
 
 /// The free surface over one point of the floor.
@@ -192,6 +193,7 @@ pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) 
     });
     fluid.sort_unstable();
     let n0_grad = sim.reference.n0_grad;
+    let stiffness = sim.params.density * sim.params.sound_speed * sim.params.sound_speed;
     let parts: Vec<Load> = fluid
         .par_chunks(64)
         .map(|chunk| {
@@ -208,7 +210,11 @@ pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) 
                     let w = weight_gradient(r2.sqrt(), re);
                     weight_sum += w;
                     if !p.kind[j].moves_freely() && member(j) {
-                        let fj = (pf + p.pressure[j]) * w / r2 * d;
+                        let fj = (weighted_pressure(pf, stiffness, sim.params.gradient)
+                            + weighted_pressure(p.pressure[j], stiffness, sim.params.gradient))
+                            * w
+                            / r2
+                            * d;
                         let fj = match sim.slip() {
                             Some(s) => s.project(p.id[j], fj),
                             None => fj,
@@ -218,7 +224,7 @@ pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) 
                     }
                 });
                 let norm = match sim.params.gradient {
-                    GradientForm::Study => n0_grad,
+                    GradientForm::Study | GradientForm::Consistent => n0_grad,
                     GradientForm::Corrected => weight_sum.max(n0_grad),
                 };
                 let c = l0.powi(3) * 3.0 / norm;

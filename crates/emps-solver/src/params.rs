@@ -13,6 +13,13 @@ pub enum GradientForm {
     /// with more neighbours than the ideal lattice (a disordered set) is not over-pushed. The
     /// default: still water then matches rho0 g h (see the tests).
     Corrected,
+    /// `d / n0_grad * sum (a_j P_j + a_i P_i) r_ij / r^2 w_grad` with `a = (n0 / n)^2` and `n / n0 =
+    /// 1 + P / (rho0 c^2)` (the equation of state): the MPS analogue of the symmetric SPH gradient
+    /// `sum m_j (P_i / rho_i^2 + P_j / rho_j^2)`. The plain symmetric sum reads a density gradient as
+    /// a pressure gradient (`2 P grad n / n`, about 3 % of rho0 g at the bottom of 0.2 m of water at
+    /// Mach 0.2), so the water's own pressures settle that much below hydrostatic; these weights
+    /// cancel that term, and the pairs still exchange opposite forces.
+    Consistent,
 }
 
 /// Where the pressures of wall, dummy and rigid-body particles come from (see [`crate::wall_pressure`]).

@@ -4,6 +4,7 @@
 //! <grad P>_i = d / N_i * sum_{j != i} (P_j + P_i) r_ij / r^2 w_grad(r_ij)     (all kinds, dummies P_j = 0)
 //! N_i = n0_grad                              (GradientForm::Study)
 //! N_i = max(sum_j w_grad(r_ij), n0_grad)     (GradientForm::Corrected)
+//! N_i = n0_grad, P -> P (n0 / n)^2, n / n0 = 1 + P / (rho0 c^2)     (GradientForm::Consistent)
 //! u_i = u*_i - <grad P>_i / rho_i dt,   r_i = r*_i - <grad P>_i / rho_i dt^2
 //! ```
 //!
@@ -55,6 +56,7 @@ neighbour_pass! {
         density: &(impl Fn(usize) -> f64 + Sync),
         re: f64,
         n0_grad: f64,
+        stiffness: f64,
         form: GradientForm,
         mode: WallPressure,
         status: &[AtomicU8],
@@ -76,6 +78,7 @@ neighbour_pass! {
                     continue;
                 }
                 let p_i = pressure[i];
+                let weighted_i = weighted_pressure(p_i, stiffness, form);
                 if kind[i] == Kind::Rigid && mode == WallPressure::Extrapolated {
                     if let Some(grad) = corrected_gradient(grid, i, pos, kind, pressure, status, re, n0_grad) {
                         *o = vel[i] - grad / density(i) * dt;
@@ -91,7 +94,7 @@ neighbour_pass! {
                 grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
                     if r2 > 0.0 && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
                         let (_, w) = weights(r, inv_r, re, inv_re);
-                        let term = (pressure[j] + p_i) * (inv_r * inv_r * w) * d;
+                        let term = (weighted_pressure(pressure[j], stiffness, form) + weighted_i) * (inv_r * inv_r * w) * d;
                         sum += match slip {
                             Some(s) if matches!(kind[j], Kind::Wall | Kind::Dummy) => s.project(id[j], term),
                             _ => term,
@@ -100,13 +103,28 @@ neighbour_pass! {
                     }
                 });
                 let norm = match form {
-                    GradientForm::Study => n0_grad,
+                    GradientForm::Study | GradientForm::Consistent => n0_grad,
                     GradientForm::Corrected => weight_sum.max(n0_grad),
                 };
                 let grad = D / norm * sum;
                 *o = vel[i] - grad / density(i) * dt;
             }
         });
+    }
+}
+
+/// A particle's pressure as the gradient's sum takes it: P, or for [`GradientForm::Consistent`]
+/// P (n0 / n)^2 with n / n0 = 1 + P / (rho0 c^2) (`stiffness` = rho0 c^2), the particle's volume
+/// squared as the equation of state gives it (wall, dummy and body particles taken as water at
+/// their pressure).
+#[inline(always)]
+pub(crate) fn weighted_pressure(p: f64, stiffness: f64, form: GradientForm) -> f64 {
+    match form {
+        GradientForm::Consistent => {
+            let ratio = 1.0 + p.max(0.0) / stiffness;
+            p / (ratio * ratio)
+        }
+        _ => p,
     }
 }
 

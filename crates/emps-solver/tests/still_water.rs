@@ -196,3 +196,49 @@ fn the_hydrostatic_squeeze_does_not_depend_on_the_thread_count() {
     let (one, two) = (squeezed(1), squeezed(2));
     assert!(one.iter().zip(&two).all(|(a, b)| a.to_array().map(f64::to_bits) == b.to_array().map(f64::to_bits)));
 }
+
+/// The plain symmetric gradient reads the water's density gradient under its own weight as a
+/// pressure gradient (`2 P grad n / n`), so the water's pressures settle below the hydrostatic
+/// slope; [`GradientForm::Consistent`] weights each pressure by the particle's volume squared and
+/// settles at rho g (rho0 g plus the model water's compression, under 1 % here). Slope of the
+/// time-averaged pressure against height, from 3 cm above the floor to 3 cm below the surface.
+#[test]
+fn the_consistent_gradient_settles_the_water_to_the_hydrostatic_slope() {
+    let (l0, depth) = (0.01, 0.2);
+    let mut slopes = Vec::new();
+    for form in [GradientForm::Corrected, GradientForm::Consistent] {
+        let mut sim = still_water(l0, depth, 0.1, form);
+        let (mut pressure, mut height, mut samples) = (vec![0.0; 40], vec![0.0; 40], vec![0usize; 40]);
+        let steps = (1.5 / sim.params.dt).round() as u64;
+        for s in 0..steps {
+            sim.advance().unwrap();
+            if s * 2 < steps {
+                continue;
+            }
+            let p = &sim.state.particles;
+            for i in (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid) {
+                let k = (p.pos[i].z / l0).floor() as usize;
+                if k < 40 {
+                    pressure[k] += p.pressure[i];
+                    height[k] += p.pos[i].z;
+                    samples[k] += 1;
+                }
+            }
+        }
+        let p = &sim.state.particles;
+        let top = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.pos[i].z).fold(f64::MIN, f64::max);
+        let points: Vec<(f64, f64)> = (0..40)
+            .filter(|&k| samples[k] > 0)
+            .map(|k| (height[k] / samples[k] as f64, pressure[k] / samples[k] as f64))
+            .filter(|&(z, _)| z > 0.03 && z < top - 0.03)
+            .collect();
+        let n = points.len() as f64;
+        let (mz, mp) = (points.iter().map(|q| q.0).sum::<f64>() / n, points.iter().map(|q| q.1).sum::<f64>() / n);
+        let slope = points.iter().map(|q| (q.0 - mz) * (q.1 - mp)).sum::<f64>() / points.iter().map(|q| (q.0 - mz).powi(2)).sum::<f64>();
+        let ratio = -slope / (1000.0 * 9.81);
+        eprintln!("{form:?}: dP/dz over {} layers = {ratio:.4} rho0 g", points.len());
+        slopes.push(ratio);
+    }
+    assert!(slopes[0] < 0.985, "the corrected form's slope {} (it settles below rho0 g)", slopes[0]);
+    assert!((0.995..1.025).contains(&slopes[1]), "the consistent form's slope {}", slopes[1]);
+}
