@@ -23,6 +23,26 @@ use glam::DVec3;
 
 use crate::kernel::inverse_sqrt;
 
+/// For each 8-bit mask, the numbers of its set bits in increasing order (then zeros): the AVX2
+/// pair path's packing of a filter's survivors.
+#[cfg(target_arch = "x86_64")]
+static COMPRESS8: [[u32; 8]; 256] = {
+    let mut table = [[0u32; 8]; 256];
+    let mut m = 0;
+    while m < 256 {
+        let (mut k, mut bit) = (0, 0);
+        while bit < 8 {
+            if m & (1 << bit) != 0 {
+                table[m][k] = bit as u32;
+                k += 1;
+            }
+            bit += 1;
+        }
+        m += 1;
+    }
+    table
+};
+
 /// The grid and the cell of every (sorted) particle.
 #[derive(Clone, Debug, Default)]
 pub struct CellGrid {
@@ -957,13 +977,12 @@ impl CellGrid {
             }
             let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
             while a < b {
-                let mut mask = self.filter8(a, b, vx, vy, vz, vl);
-                while mask != 0 {
-                    let t = mask.trailing_zeros() as usize;
-                    mask &= mask - 1;
-                    packed[len] = (a + t) as u32;
-                    len += 1;
-                }
+                // The survivors' lane numbers from a table (AVX2 has no compress), in lane
+                // order, stored eight at a time: the same packing as a loop over the bits.
+                let mask = self.filter8(a, b, vx, vy, vz, vl);
+                let lanes = _mm256_loadu_si256(COMPRESS8[mask as usize].as_ptr() as *const __m256i);
+                _mm256_storeu_si256(packed.as_mut_ptr().add(len) as *mut __m256i, _mm256_add_epi32(_mm256_set1_epi32(a as i32), lanes));
+                len += mask.count_ones() as usize;
                 if len > FLUSH {
                     flush!();
                     len = 0;
