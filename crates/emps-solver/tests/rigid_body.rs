@@ -295,3 +295,67 @@ fn a_body_displaces_the_volume_its_mass_gives_it() {
     // rho_s l0^3, as before, read 0.735 here.
     assert!((ratio - 1.0).abs() < 0.10, "fluid force {ratio} of the solid's buoyancy");
 }
+
+fn sphere_cells(r: f64, gap: i64) -> Vec<[i64; 3]> {
+    let n = r.ceil() as i64 + 1;
+    let mut out = Vec::new();
+    for k in -n..=n {
+        for j in -n..=n {
+            for i in -n..=n {
+                let (x, y, z) = (i as f64 + 0.5, j as f64 + 0.5, k as f64 + 0.5);
+                if x * x + y * y + z * z <= r * r {
+                    out.push([10 + i, 10 + j, k]);
+                }
+            }
+        }
+    }
+    let lowest = out.iter().map(|c| c[2]).min().unwrap();
+    out.into_iter().map(|c| [c[0], c[1], c[2] - lowest + gap]).collect()
+}
+
+/// Opt-in measurement (issue 8): the fluid force on a sphere of 280 particles (r = 4 l0, density
+/// 2300) held still in 0.2 m of still water, its lowest particle `GAP` cells above the floor, as a
+/// fraction of rho0 g V over 0.25 s windows and over 0.5-2 s. Holding the body (its pose and its
+/// particles put back after every step) takes the body's own motion and contacts out of the
+/// figure. `GRADIENT=consistent` uses [`GradientForm::Consistent`]. Measures, asserts nothing:
+/// `GAP=3 cargo test --release -p emps-solver --test rigid_body -- --ignored --nocapture`.
+/// Results in docs/validation.md.
+#[test]
+#[ignore]
+fn a_held_sphere_in_still_water() {
+    let gap: i64 = std::env::var("GAP").ok().and_then(|g| g.parse().ok()).unwrap_or(3);
+    let gradient = match std::env::var("GRADIENT").as_deref() {
+        Ok("consistent") => GradientForm::Consistent,
+        Ok("study") => GradientForm::Study,
+        _ => GradientForm::Corrected,
+    };
+    let (l0, depth): (f64, f64) = (0.01, 0.2);
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.2, 0.2, 0.3) };
+    let cells = sphere_cells(4.0, gap);
+    let n = cells.len();
+    let (mut sim, _) = pool(interior, depth, vec![body("sphere", cells, 2300.0)], WallPressure::Extrapolated);
+    sim.params.gradient = gradient;
+    let held = sim.state.bodies[0].clone();
+    let dt = sim.params.dt;
+    let buoyancy = 1000.0 * 9.81 * n as f64 * l0.powi(3);
+    let mut windows = [(0.0, 0usize); 8];
+    for s in 0..(2.0 / dt) as usize {
+        sim.advance().unwrap();
+        let w = (s as f64 * dt / 0.25) as usize;
+        if w < 8 {
+            windows[w].0 += sim.state.bodies[0].fluid_force.z;
+            windows[w].1 += 1;
+        }
+        let b = &mut sim.state.bodies[0];
+        (b.position, b.orientation, b.velocity, b.angular_velocity) = (held.position, held.orientation, DVec3::ZERO, DVec3::ZERO);
+        let p = &mut sim.state.particles;
+        for i in 0..p.len() {
+            if p.kind[i] == Kind::Rigid {
+                (p.pos[i], p.vel[i]) = held.particle_state((p.id[i] - held.first_id) as usize);
+            }
+        }
+    }
+    let late = windows[2..].iter().map(|w| w.0).sum::<f64>() / windows[2..].iter().map(|w| w.1).sum::<usize>() as f64 / buoyancy;
+    let each: Vec<String> = windows.iter().map(|w| format!("{:.4}", w.0 / w.1 as f64 / buoyancy)).collect();
+    eprintln!("{gradient:?}, gap {gap} cells, {n} particles: 0.25 s windows {}; 0.5-2 s {late:.4} of rho0 g V", each.join(" "));
+}
