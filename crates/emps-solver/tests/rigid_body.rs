@@ -317,7 +317,8 @@ fn sphere_cells(r: f64, gap: i64) -> Vec<[i64; 3]> {
 /// 2300) held still in 0.2 m of still water, its lowest particle `GAP` cells above the floor, as a
 /// fraction of rho0 g V over 0.25 s windows and over 0.5-2 s. Holding the body (its pose and its
 /// particles put back after every step) takes the body's own motion and contacts out of the
-/// figure. `GRADIENT=consistent` uses [`GradientForm::Consistent`]. Measures, asserts nothing:
+/// figure. `GRADIENT=consistent` uses [`GradientForm::Consistent`]; `GAPDIAG=1` also prints the
+/// mean pressures over 1-2 s of the water under the body and away from it. Measures, asserts nothing:
 /// `GAP=3 cargo test --release -p emps-solver --test rigid_body -- --ignored --nocapture`.
 /// Results in docs/validation.md.
 #[test]
@@ -339,12 +340,48 @@ fn a_held_sphere_in_still_water() {
     let dt = sim.params.dt;
     let buoyancy = 1000.0 * 9.81 * n as f64 * l0.powi(3);
     let mut windows = [(0.0, 0usize); 8];
+    // GAPDIAG: mean pressures over 1-2 s: fluid under the body and far from it below z = 0.01,
+    // the body's lowest layer and the fluid far from it at that height.
+    let mut diag = [0.0f64; 8];
     for s in 0..(2.0 / dt) as usize {
         sim.advance().unwrap();
         let w = (s as f64 * dt / 0.25) as usize;
         if w < 8 {
             windows[w].0 += sim.state.bodies[0].fluid_force.z;
             windows[w].1 += 1;
+        }
+        if std::env::var_os("GAPDIAG").is_some() && s as f64 * dt > 1.0 {
+            let p = &sim.state.particles;
+            let c = held.position;
+            let low = (0..p.len()).filter(|&i| p.kind[i] == Kind::Rigid).map(|i| p.pos[i].z).fold(f64::MAX, f64::min);
+            for i in 0..p.len() {
+                let r = ((p.pos[i].x - c.x).powi(2) + (p.pos[i].y - c.y).powi(2)).sqrt();
+                if p.kind[i] == Kind::Fluid && p.pos[i].z < 0.01 {
+                    if r < 0.02 {
+                        diag[0] += p.pressure[i];
+                        diag[1] += 1.0;
+                    }
+                    if r > 0.07 && p.pos[i].x > 0.02 && p.pos[i].x < 0.18 && p.pos[i].y > 0.02 && p.pos[i].y < 0.18 {
+                        diag[2] += p.pressure[i];
+                        diag[3] += 1.0;
+                    }
+                }
+                if p.kind[i] == Kind::Rigid && p.pos[i].z < low + 1e-6 {
+                    diag[4] += p.pressure[i];
+                    diag[5] += 1.0;
+                }
+                if p.kind[i] == Kind::Fluid
+                    && (p.pos[i].z - low).abs() < 0.005
+                    && r > 0.07
+                    && p.pos[i].x > 0.02
+                    && p.pos[i].x < 0.18
+                    && p.pos[i].y > 0.02
+                    && p.pos[i].y < 0.18
+                {
+                    diag[6] += p.pressure[i];
+                    diag[7] += 1.0;
+                }
+            }
         }
         let b = &mut sim.state.bodies[0];
         (b.position, b.orientation, b.velocity, b.angular_velocity) = (held.position, held.orientation, DVec3::ZERO, DVec3::ZERO);
@@ -354,6 +391,15 @@ fn a_held_sphere_in_still_water() {
                 (p.pos[i], p.vel[i]) = held.particle_state((p.id[i] - held.first_id) as usize);
             }
         }
+    }
+    if diag[1] > 0.0 {
+        eprintln!(
+            "gap {gap}: fluid below z = 0.01 under the body {:.1} Pa, away from it {:.1} Pa; the body's lowest layer {:.1} Pa, fluid at its height away {:.1} Pa",
+            diag[0] / diag[1],
+            diag[2] / diag[3],
+            diag[4] / diag[5],
+            diag[6] / diag[7].max(1.0)
+        );
     }
     let late = windows[2..].iter().map(|w| w.0).sum::<f64>() / windows[2..].iter().map(|w| w.1).sum::<usize>() as f64 / buoyancy;
     let each: Vec<String> = windows.iter().map(|w| format!("{:.4}", w.0 / w.1 as f64 / buoyancy)).collect();
