@@ -931,8 +931,9 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
             })
         }).collect::<Vec<_>>(),
     });
-    // The stages' work scales with the fluid particles: the figure to compare between cases.
-    summary["fluid_particle_steps_per_second"] = json!(initial_counts[0] as f64 * steps_done as f64 / wall.max(1e-9));
+    // The stages' work scales with the fluid particles: the figure to compare between cases
+    // (counted in the same particle set as `n`).
+    summary["fluid_particle_steps_per_second"] = json!(sim.state.particles.counts()[0] as f64 * steps_done as f64 / wall.max(1e-9));
     // Grid rebuilds this run: at a step's start, and within steps (after a move).
     summary["grid_rebuilds"] = json!({ "at_step_start": sim.sorts, "within_steps": sim.extra_sorts });
     if !case.armour_info.is_empty() {

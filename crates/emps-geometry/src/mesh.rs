@@ -538,7 +538,7 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
     // neighbour, with the top bit set when both walk the edge in the same direction.
     use std::sync::atomic::{AtomicBool, AtomicU32, Ordering::Relaxed};
     const NONE: u32 = u32::MAX;
-    assert!(n < (1 << 31) - 1, "more triangles than 31-bit indices");
+    // Triangle indices fit in 31 bits: `Edges::new` asserts fewer than 2^31 / 3 triangles.
     let link: Vec<AtomicU32> = (0..3 * n).into_par_iter().map(|_| AtomicU32::new(NONE)).collect();
     let open_tris: Vec<AtomicBool> = (0..n).into_par_iter().map(|_| AtomicBool::new(false)).collect();
     let tris = &mesh.triangles;

@@ -11,7 +11,8 @@ pub enum GradientForm {
     Study,
     /// The same sum divided by `max(sum_j w_grad, n0_grad)` instead of `n0_grad`, so a particle
     /// with more neighbours than the ideal lattice (a disordered set) is not over-pushed. The
-    /// default: still water then matches rho0 g h (see the tests).
+    /// default: still water then reads within 5 % of rho0 g h at every depth (see the tests),
+    /// though its pressure rises at only about 0.98 rho0 g (see `Consistent`).
     Corrected,
     /// `d / n0_grad * sum (a_j P_j + a_i P_i) r_ij / r^2 w_grad` with `a = (n0 / n)^2` and `n / n0 =
     /// 1 + P / (rho0 c^2)` (the equation of state): the MPS analogue of the symmetric SPH gradient
