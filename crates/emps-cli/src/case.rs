@@ -345,6 +345,8 @@ pub struct SimulationSection {
     pub initial_state: InitialState,
     #[serde(default)]
     pub wall_slip: emps_solver::WallSlip,
+    #[serde(default)]
+    pub artificial_viscosity: f64,
 }
 
 fn default_initial_state() -> InitialState {
@@ -961,8 +963,13 @@ impl Case {
         params.gradient = s.gradient;
         params.wall_pressure = s.wall_pressure;
         params.wall_slip = s.wall_slip;
+        params.artificial_viscosity = s.artificial_viscosity;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
-        params.validate().map_err(|e| err(at("simulation", 0, "spacing"), "simulation", e.to_string()))?;
+        params.validate().map_err(|e| {
+            // Parameters that are not keys of [simulation] (the domain, the skin) point at the section.
+            let key = e.name();
+            err(at("simulation", 0, key), &format!("simulation.{key}"), e.to_string())
+        })?;
         if periodic_y {
             let reach = params.search_reach();
             if tmax.y - tmin.y < 3.0 * reach {

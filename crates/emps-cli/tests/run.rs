@@ -157,6 +157,12 @@ fn case_errors_name_the_field_and_the_line() {
         (good.replace("end_time = 0.06", "end_time = 0.06\nspeling = 3"), "simulation.speling", "unknown field"),
         (good.replace("spacing = 0.01", "spacing = \"fine\""), "simulation.spacing", "invalid type"),
         (good.replace("spacing = 0.01", "spacing = -0.01"), "simulation.spacing", "positive"),
+        (good.replace("end_time = 0.06", "end_time = 0.06\nrestitution = 3"), "simulation.restitution", "within 0 to 1"),
+        (
+            good.replace("end_time = 0.06", "end_time = 0.06\nartificial_viscosity = -0.5"),
+            "simulation.artificial_viscosity",
+            "within 0 to 1",
+        ),
         (good.replace("max = [0.06, 0.04, 0.08]", "max = [0.36, 0.04, 0.08]"), "fluid[0].max", "not inside the tank"),
         (good.replace("max = [0.2, 0.04, 0.1]", "max = [0.2055, 0.04, 0.1]"), "tank.max", "whole number"),
     ];

@@ -143,6 +143,7 @@ impl Cpu {
             params.re(),
             lambda_coeff,
             params.viscosity,
+            params.artificial_viscosity * params.sound_speed * params.spacing,
             params.gravity,
             params.dt,
             &scale,

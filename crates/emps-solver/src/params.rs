@@ -87,6 +87,11 @@ pub struct Parameters {
     /// this field existed read as the study's.
     #[serde(default)]
     pub wall_slip: crate::slip::WallSlip,
+    /// Acoustic damping alpha (dimensionless, default 0: the study's method, none): fluid pairs
+    /// that approach each other feel a viscosity `alpha c l0` along the line between them (see
+    /// [`crate::viscosity`]). Checkpoints written before this field existed read as 0.
+    #[serde(default)]
+    pub artificial_viscosity: f64,
 }
 
 /// The study's Mach number for the sound speed.
@@ -121,6 +126,7 @@ impl Parameters {
             blow_up_factor: 10.0,
             periodic_y: false,
             wall_slip: crate::slip::WallSlip::Study,
+            artificial_viscosity: 0.0,
         };
         p.dt = p.auto_dt();
         p
@@ -201,6 +207,9 @@ impl Parameters {
         if !(self.viscosity.is_finite() && self.viscosity >= 0.0) {
             return Err(ParameterError::NotPositive { name: "viscosity", value: self.viscosity });
         }
+        if !(0.0..=1.0).contains(&self.artificial_viscosity) {
+            return Err(ParameterError::OutOfRange { name: "artificial_viscosity", value: self.artificial_viscosity, range: "0 to 1" });
+        }
         if !(0.0..=1.0).contains(&self.restitution) {
             return Err(ParameterError::OutOfRange { name: "restitution", value: self.restitution, range: "0 to 1" });
         }
@@ -233,4 +242,13 @@ pub enum ParameterError {
     OutOfRange { name: &'static str, value: f64, range: &'static str },
     #[error("{name} must be finite (and the domain's min below its max)")]
     NotFinite { name: &'static str },
+}
+
+impl ParameterError {
+    /// The parameter it names.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ParameterError::NotPositive { name, .. } | ParameterError::OutOfRange { name, .. } | ParameterError::NotFinite { name } => name,
+        }
+    }
 }

@@ -7,6 +7,22 @@
 //!
 //! With free-slip walls ([`crate::slip`]) a wall particle's term in a fluid particle's sum keeps
 //! only its part along the wall's normal.
+//!
+//! Artificial viscosity (`Parameters::artificial_viscosity` = alpha, 0 by default, the study's
+//! method): explicit MPS has no dissipation of its own at the particle scale, so still water keeps
+//! ringing acoustically for seconds after a start or an impact, and its pressures with it.
+//! Monaghan's artificial viscosity for SPH (Monaghan 1992) damps that: fluid pairs that approach
+//! each other feel a viscosity `nu_a = alpha c l0` along the line between them,
+//!
+//! ```text
+//! a_i += nu_a 2 d / (lambda0 n0) * sum_{j fluid, (u_j - u_i) . r_ij < 0} ((u_j - u_i) . r_ij) r_ij / r^2 w(r_ij)
+//! ```
+//!
+//! (r_ij = r_j - r_i). Each pair's terms are equal and opposite and along the pair's line, so
+//! momentum and angular momentum are kept, and a translation or a rigid rotation of the water is
+//! not damped; pairs moving apart are not damped either. Short acoustic waves (a few l0) lose
+//! their energy within hundredths of a second at alpha = 0.02, gravity waves of a metre feel it
+//! little (docs/validation.md has the measurements).
 
 use glam::DVec3;
 use rayon::prelude::*;
@@ -35,6 +51,7 @@ neighbour_pass! {
         re: f64,
         laplacian_coefficient: f64,
         viscosity: f64,
+        damping: f64,
         gravity: DVec3,
         dt: f64,
         viscosity_scale: &(impl Fn(usize) -> f64 + Sync),
@@ -59,18 +76,32 @@ neighbour_pass! {
                 let own = if kind[i] == Kind::Rigid { group[i] } else { 0 };
                 // Free-slip walls act on fluid particles.
                 let slip = slip.filter(|_| kind[i] == Kind::Fluid);
-                if viscosity > 0.0 {
-                    grid.for_each_pair(i, pos, re2, |&Pair { j, r, inv_r, .. }| {
+                let mut bulk = DVec3::ZERO;
+                let damped = damping > 0.0 && kind[i] == Kind::Fluid;
+                if viscosity > 0.0 || damped {
+                    grid.for_each_pair(i, pos, re2, |&Pair { j, d, r, inv_r, .. }| {
                         if kind[j] != Kind::Dummy && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
-                            let term = (vel[j] - ui) * weights(r, inv_r, re, inv_re).0;
+                            let w = weights(r, inv_r, re, inv_re).0;
+                            let du = vel[j] - ui;
+                            let term = du * w;
                             lap += match slip {
                                 Some(s) if kind[j] == Kind::Wall => s.project(id[j], term),
                                 _ => term,
                             };
+                            if damped && kind[j] == Kind::Fluid {
+                                let along = du.dot(d);
+                                if along < 0.0 {
+                                    bulk += d * (along * w * inv_r * inv_r);
+                                }
+                            }
                         }
                     });
                 }
-                *o = ui + (gravity + viscosity_scale(i) * viscosity * laplacian_coefficient * lap) * dt;
+                let mut a = gravity + viscosity_scale(i) * viscosity * laplacian_coefficient * lap;
+                if damped {
+                    a += damping * laplacian_coefficient * bulk;
+                }
+                *o = ui + a * dt;
             }
         });
     }

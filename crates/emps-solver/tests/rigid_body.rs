@@ -313,12 +313,61 @@ fn sphere_cells(r: f64, gap: i64) -> Vec<[i64; 3]> {
     out.into_iter().map(|c| [c[0], c[1], c[2] - lowest + gap]).collect()
 }
 
-/// Opt-in measurement (issue 8): the fluid force on a sphere of 280 particles (r = 4 l0, density
-/// 2300) held still in 0.2 m of still water, its lowest particle `GAP` cells above the floor, as a
-/// fraction of rho0 g V over 0.25 s windows and over 0.5-2 s. Holding the body (its pose and its
-/// particles put back after every step) takes the body's own motion and contacts out of the
-/// figure. `GRADIENT=consistent` uses [`GradientForm::Consistent`]; `GAPDIAG=1` also prints the
-/// mean pressures over 1-2 s of the water under the body and away from it. Measures, asserts nothing:
+/// Sums of a least-squares line y = a + b x.
+#[derive(Default)]
+struct Fit {
+    n: f64,
+    x: f64,
+    y: f64,
+    xx: f64,
+    xy: f64,
+}
+
+impl Fit {
+    fn add(&mut self, x: f64, y: f64) {
+        (self.n, self.x, self.y, self.xx, self.xy) = (self.n + 1.0, self.x + x, self.y + y, self.xx + x * x, self.xy + x * y);
+    }
+
+    fn slope(&self) -> f64 {
+        (self.n * self.xy - self.x * self.y) / (self.n * self.xx - self.x * self.x)
+    }
+}
+
+/// The cells whose centres lie inside the built-in tetrapod (one leg up, or `turned` 90 degrees
+/// about x), centred over cell (10, 10), lowest layer `gap` cells above the floor.
+fn tetrapod_cells(turned: bool, gap: i64) -> Vec<[i64; 3]> {
+    let t = emps_geometry::TetrapodParameters::default();
+    let mut out = Vec::new();
+    for k in -8..8 {
+        for j in -8..8 {
+            for i in -8..8 {
+                let p = DVec3::new(i as f64 + 0.5, j as f64 + 0.5, k as f64 + 0.5) * 0.01;
+                // Turned: the block's z axis along y.
+                let q = if turned { DVec3::new(p.x, -p.z, p.y) } else { p };
+                if t.implicit(q) < 0.0 {
+                    out.push([10 + i, 10 + j, k]);
+                }
+            }
+        }
+    }
+    let lowest = out.iter().map(|c| c[2]).min().unwrap();
+    out.into_iter().map(|c| [c[0], c[1], c[2] - lowest + gap]).collect()
+}
+
+/// Opt-in measurement (issue 8): the fluid force on a body held still in 0.2 m of still water,
+/// as a fraction of rho0 g V over 0.25 s windows and over 0.5 s to the end. The body is a sphere
+/// of 280 particles (r = 4 l0, density 2300), or with `SHAPE=tetrapod` / `SHAPE=tetrapod_turned`
+/// the built-in tetrapod (156 particles) on three tips or turned 90 degrees about x; its lowest
+/// particle `GAP` cells above the floor. Holding the body (its pose and its particles put back
+/// after every step) takes the body's own motion and contacts out of the figure.
+/// - `GRADIENT=consistent` (or `study`) picks the gradient;
+/// - `DAMPING=A` sets the artificial viscosity;
+/// - `DURATION=S` runs S seconds (default 2);
+/// - `GAPDIAG=1` also prints, from 1 s to the end, the mean pressures of the water under the body
+///   and away from it, and least-squares pressure slopes of the body's particles and of the fluid
+///   away from it at the body's heights.
+///
+/// Measures, asserts nothing:
 /// `GAP=3 cargo test --release -p emps-solver --test rigid_body -- --ignored --nocapture`.
 /// Results in docs/validation.md.
 #[test]
@@ -332,28 +381,45 @@ fn a_held_sphere_in_still_water() {
     };
     let (l0, depth): (f64, f64) = (0.01, 0.2);
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.2, 0.2, 0.3) };
-    let cells = sphere_cells(4.0, gap);
+    let shape = std::env::var("SHAPE").unwrap_or_else(|_| "sphere".into());
+    let cells = match shape.as_str() {
+        "tetrapod" => tetrapod_cells(false, gap),
+        "tetrapod_turned" => tetrapod_cells(true, gap),
+        _ => sphere_cells(4.0, gap),
+    };
     let n = cells.len();
     let (mut sim, _) = pool(interior, depth, vec![body("sphere", cells, 2300.0)], WallPressure::Extrapolated);
     sim.params.gradient = gradient;
+    if let Some(a) = std::env::var("DAMPING").ok().and_then(|a| a.parse().ok()) {
+        sim.params.artificial_viscosity = a;
+    }
     let held = sim.state.bodies[0].clone();
     let dt = sim.params.dt;
     let buoyancy = 1000.0 * 9.81 * n as f64 * l0.powi(3);
-    let mut windows = [(0.0, 0usize); 8];
+    let duration: f64 = std::env::var("DURATION").ok().and_then(|g| g.parse().ok()).unwrap_or(2.0);
+    let count = (duration / 0.25).ceil() as usize;
+    let mut windows = vec![(0.0, 0usize); count];
+    let mut energy = vec![0.0; count];
     // GAPDIAG: mean pressures over 1-2 s: fluid under the body and far from it below z = 0.01,
     // the body's lowest layer and the fluid far from it at that height.
     let mut diag = [0.0f64; 8];
-    for s in 0..(2.0 / dt) as usize {
+    // GAPDIAG: least-squares P = a + b z of the body's particles, and of the fluid away from it
+    // over the body's heights.
+    let mut fit = [Fit::default(), Fit::default()];
+    for s in 0..(duration / dt) as usize {
         sim.advance().unwrap();
         let w = (s as f64 * dt / 0.25) as usize;
-        if w < 8 {
+        if w < count {
             windows[w].0 += sim.state.bodies[0].fluid_force.z;
             windows[w].1 += 1;
+            let p = &sim.state.particles;
+            energy[w] = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| 0.5 * p.vel[i].length_squared()).sum::<f64>();
         }
         if std::env::var_os("GAPDIAG").is_some() && s as f64 * dt > 1.0 {
             let p = &sim.state.particles;
             let c = held.position;
             let low = (0..p.len()).filter(|&i| p.kind[i] == Kind::Rigid).map(|i| p.pos[i].z).fold(f64::MAX, f64::min);
+            let high = (0..p.len()).filter(|&i| p.kind[i] == Kind::Rigid).map(|i| p.pos[i].z).fold(f64::MIN, f64::max);
             for i in 0..p.len() {
                 let r = ((p.pos[i].x - c.x).powi(2) + (p.pos[i].y - c.y).powi(2)).sqrt();
                 if p.kind[i] == Kind::Fluid && p.pos[i].z < 0.01 {
@@ -365,6 +431,12 @@ fn a_held_sphere_in_still_water() {
                         diag[2] += p.pressure[i];
                         diag[3] += 1.0;
                     }
+                }
+                if p.kind[i] == Kind::Rigid {
+                    fit[0].add(p.pos[i].z, p.pressure[i]);
+                }
+                if p.kind[i] == Kind::Fluid && r > 0.07 && p.pos[i].z >= low - 1e-6 && p.pos[i].z <= high + 1e-6 {
+                    fit[1].add(p.pos[i].z, p.pressure[i]);
                 }
                 if p.kind[i] == Kind::Rigid && p.pos[i].z < low + 1e-6 {
                     diag[4] += p.pressure[i];
@@ -392,6 +464,13 @@ fn a_held_sphere_in_still_water() {
             }
         }
     }
+    if fit[0].n > 0.0 {
+        eprintln!(
+            "pressure slope / rho0 g over 1 s to the end: the body's particles {:.4}, the fluid away at the body's heights {:.4}",
+            -fit[0].slope() / 9810.0,
+            -fit[1].slope() / 9810.0
+        );
+    }
     if diag[1] > 0.0 {
         eprintln!(
             "gap {gap}: fluid below z = 0.01 under the body {:.1} Pa, away from it {:.1} Pa; the body's lowest layer {:.1} Pa, fluid at its height away {:.1} Pa",
@@ -402,6 +481,11 @@ fn a_held_sphere_in_still_water() {
         );
     }
     let late = windows[2..].iter().map(|w| w.0).sum::<f64>() / windows[2..].iter().map(|w| w.1).sum::<usize>() as f64 / buoyancy;
+    let ke: Vec<String> = energy.iter().map(|e| format!("{:.2e}", e * 1000.0 * 1e-6)).collect();
+    eprintln!("fluid kinetic energy at the end of each window (J): {}", ke.join(" "));
     let each: Vec<String> = windows.iter().map(|w| format!("{:.4}", w.0 / w.1 as f64 / buoyancy)).collect();
-    eprintln!("{gradient:?}, gap {gap} cells, {n} particles: 0.25 s windows {}; 0.5-2 s {late:.4} of rho0 g V", each.join(" "));
+    eprintln!(
+        "{shape}, {gradient:?}, gap {gap} cells, {n} particles: 0.25 s windows {}; 0.5-{duration} s {late:.4} of rho0 g V",
+        each.join(" ")
+    );
 }
