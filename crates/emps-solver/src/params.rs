@@ -87,7 +87,7 @@ pub struct Parameters {
     /// this field existed read as the study's.
     #[serde(default)]
     pub wall_slip: crate::slip::WallSlip,
-    /// Acoustic damping alpha (dimensionless, default 0: the study's method, none): fluid pairs
+    /// Artificial viscosity alpha (dimensionless, default 0: the study's method, none): fluid pairs
     /// that approach each other feel a viscosity `alpha c l0` along the line between them (see
     /// [`crate::viscosity`]). Checkpoints written before this field existed read as 0.
     #[serde(default)]

@@ -19,10 +19,11 @@
 //! ```
 //!
 //! (r_ij = r_j - r_i). Each pair's terms are equal and opposite and along the pair's line, so
-//! momentum and angular momentum are kept, and a translation or a rigid rotation of the water is
-//! not damped; pairs moving apart are not damped either. Short acoustic waves (a few l0) lose
-//! their energy within hundredths of a second at alpha = 0.02, gravity waves of a metre feel it
-//! little (docs/validation.md has the measurements).
+//! the term keeps momentum and angular momentum, and a translation or a rigid rotation of the
+//! water is not damped; pairs moving apart are not damped either. At alpha = 0.02 still water
+//! 0.2 m deep has a seventh of the kinetic energy at 1 s, while a metre-long wave loses no more
+//! height than without it and the tank's slow acoustic motion (what sensors see) stays
+//! (docs/validation.md).
 
 use glam::DVec3;
 use rayon::prelude::*;
