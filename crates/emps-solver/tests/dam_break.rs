@@ -5,6 +5,9 @@
 
 use std::path::PathBuf;
 
+mod common;
+
+use common::Fit;
 use emps_solver::*;
 use glam::DVec3;
 
@@ -103,10 +106,7 @@ fn aligned_error(sim: &[(f64, f64)], exp: &[(f64, f64)], t_max: f64) -> (f64, f6
 
 /// Least-squares slope dZ/dT over T in [t0, t1].
 fn slope(points: &[(f64, f64)], t0: f64, t1: f64) -> f64 {
-    let p: Vec<&(f64, f64)> = points.iter().filter(|p| p.0 >= t0 && p.0 <= t1).collect();
-    let n = p.len() as f64;
-    let (mx, my) = (p.iter().map(|q| q.0).sum::<f64>() / n, p.iter().map(|q| q.1).sum::<f64>() / n);
-    p.iter().map(|q| (q.0 - mx) * (q.1 - my)).sum::<f64>() / p.iter().map(|q| (q.0 - mx).powi(2)).sum::<f64>()
+    Fit::of(points.iter().copied().filter(|p| p.0 >= t0 && p.0 <= t1)).slope()
 }
 
 #[test]

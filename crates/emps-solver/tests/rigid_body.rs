@@ -1,6 +1,9 @@
 //! Rigid bodies (METHOD.md section 7): free fall, free rotation, Archimedes, resting on the floor,
 //! and momentum exchanged with the fluid.
 
+mod common;
+
+use common::Fit;
 use emps_solver::*;
 use glam::DVec3;
 
@@ -313,26 +316,6 @@ fn sphere_cells(r: f64, gap: i64) -> Vec<[i64; 3]> {
     out.into_iter().map(|c| [c[0], c[1], c[2] - lowest + gap]).collect()
 }
 
-/// Sums of a least-squares line y = a + b x.
-#[derive(Default)]
-struct Fit {
-    n: f64,
-    x: f64,
-    y: f64,
-    xx: f64,
-    xy: f64,
-}
-
-impl Fit {
-    fn add(&mut self, x: f64, y: f64) {
-        (self.n, self.x, self.y, self.xx, self.xy) = (self.n + 1.0, self.x + x, self.y + y, self.xx + x * x, self.xy + x * y);
-    }
-
-    fn slope(&self) -> f64 {
-        (self.n * self.xy - self.x * self.y) / (self.n * self.xx - self.x * self.x)
-    }
-}
-
 /// The cells whose centres lie inside the built-in tetrapod (one leg up, or `turned` 90 degrees
 /// about x), centred over cell (10, 10), lowest layer `gap` cells above the floor.
 fn tetrapod_cells(turned: bool, gap: i64) -> Vec<[i64; 3]> {
@@ -464,7 +447,7 @@ fn a_held_sphere_in_still_water() {
             }
         }
     }
-    if fit[0].n > 0.0 {
+    if fit[0].count() > 0 {
         eprintln!(
             "pressure slope / rho0 g over 1 s to the end: the body's particles {:.4}, the fluid away at the body's heights {:.4}",
             -fit[0].slope() / 9810.0,

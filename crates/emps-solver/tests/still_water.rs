@@ -1,5 +1,8 @@
 //! Still water in a tank: hydrostatic pressure, rest, no leaks (METHOD.md sections 5a and 9).
 
+mod common;
+
+use common::Fit;
 use emps_solver::*;
 use glam::DVec3;
 
@@ -232,9 +235,7 @@ fn the_consistent_gradient_settles_the_water_to_the_hydrostatic_slope() {
             .map(|k| (height[k] / samples[k] as f64, pressure[k] / samples[k] as f64))
             .filter(|&(z, _)| z > 0.03 && z < top - 0.03)
             .collect();
-        let n = points.len() as f64;
-        let (mz, mp) = (points.iter().map(|q| q.0).sum::<f64>() / n, points.iter().map(|q| q.1).sum::<f64>() / n);
-        let slope = points.iter().map(|q| (q.0 - mz) * (q.1 - mp)).sum::<f64>() / points.iter().map(|q| (q.0 - mz).powi(2)).sum::<f64>();
+        let slope = Fit::of(points.iter().copied()).slope();
         let ratio = -slope / (1000.0 * 9.81);
         eprintln!("{form:?}: dP/dz over {} layers = {ratio:.4} rho0 g", points.len());
         slopes.push(ratio);
