@@ -8,12 +8,17 @@ use glam::DVec3;
 /// A free blob of 8 x 8 x 8 fluid particles (l0 = 10 mm) in zero gravity, its particles given
 /// `velocity(position)`, with the study's pressure gradient.
 fn blob(alpha: f64, velocity: impl Fn(DVec3) -> DVec3) -> Simulation {
+    blob_of(8, alpha, velocity)
+}
+
+/// The same with `side` x `side` x `side` particles.
+fn blob_of(side: usize, alpha: f64, velocity: impl Fn(DVec3) -> DVec3) -> Simulation {
     let l0 = 0.01;
     let spec = SceneSpec {
         spacing: l0,
         origin: DVec3::ZERO,
         tank: None,
-        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::splat(0.08) }],
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::splat(side as f64 * l0) }],
         gates: vec![],
         solids: vec![],
         bodies: vec![],
@@ -88,4 +93,20 @@ fn the_artificial_viscosity_leaves_a_rigid_rotation_alone() {
     // ...whereas a compression of the same speeds is damped.
     let worst = damped_by(|p| centre - p);
     assert!(worst > 1e-4, "a compression was not damped ({worst} m/s)");
+}
+
+#[test]
+fn the_artificial_viscosity_gives_the_same_bits_on_one_and_two_threads() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            // 4 096 particles: eight chunks of the passes, so two threads share the work.
+            let mut sim = blob_of(16, 0.05, jostle);
+            for _ in 0..20 {
+                sim.advance().unwrap();
+            }
+            sim.state.particles.vel.iter().flat_map(|v| v.to_array().map(f64::to_bits)).collect::<Vec<u64>>()
+        })
+    };
+    assert!(run(1) == run(2), "velocities differ between one and two threads");
 }
