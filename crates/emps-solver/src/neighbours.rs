@@ -16,7 +16,6 @@
 //! otherwise SSE2, four at a time. Both give the same neighbours in the same order and bitwise the
 //! same distance terms.
 
-#[cfg(target_arch = "x86_64")]
 use std::mem::MaybeUninit;
 
 use glam::DVec3;
@@ -34,6 +33,27 @@ static COMPRESS8: [[u32; 8]; 256] = {
         while bit < 8 {
             if m & (1 << bit) != 0 {
                 table[m][k] = bit as u32;
+                k += 1;
+            }
+            bit += 1;
+        }
+        m += 1;
+    }
+    table
+};
+
+/// For each 4-bit mask, the 32-bit lanes that gather its set 64-bit lanes first, in order (lanes
+/// 2 k and 2 k + 1 for each set bit k, then zeros): the AVX2 pair path's compress of four f64.
+#[cfg(target_arch = "x86_64")]
+static COMPRESS4_PD: [[u32; 8]; 16] = {
+    let mut table = [[0u32; 8]; 16];
+    let mut m = 0;
+    while m < 16 {
+        let (mut k, mut bit) = (0, 0);
+        while bit < 4 {
+            if m & (1 << bit) != 0 {
+                table[m][2 * k] = 2 * bit as u32;
+                table[m][2 * k + 1] = 2 * bit as u32 + 1;
                 k += 1;
             }
             bit += 1;
@@ -831,36 +851,214 @@ impl CellGrid {
     }
 }
 
+/// Packed pairs are handed on once more than this many are waiting.
+const FLUSH: usize = 64;
+/// Room for FLUSH + 16 packed entries plus the 8 that a last group of the exact stage may store
+/// beyond them.
+const ROOM: usize = FLUSH + 16 + 8;
+
+/// Where a pair scan of one particle stands between two batches.
+struct PairScan {
+    pi0: DVec3,
+    /// The particle's single-precision position (the grid's copies).
+    px: f32,
+    py0: f32,
+    pz: f32,
+    /// The filter's squared radius (single precision, with the rounding margin).
+    lim: f32,
+    /// The particle's cell, its padded y index (periodic grids) and the cells per row.
+    c: isize,
+    yc: usize,
+    span: usize,
+    /// The next row to start, and the candidates `a..b` of the row being read.
+    next_row: usize,
+    a: usize,
+    b: usize,
+    /// The y that the row being read is scanned from (`pi0.y`, or shifted by a period), and the
+    /// filter's single-precision copy of it.
+    y: f64,
+    fy: f32,
+}
+
+/// One batch of pairs, as the exact stage leaves them: j, dx, dy, dz, r2, r and 1 / r.
+struct PairBatch {
+    j: [MaybeUninit<u32>; ROOM],
+    t: [[MaybeUninit<f64>; ROOM]; 6],
+}
+
+impl PairBatch {
+    /// # Safety
+    /// Entry k must have been written.
+    #[inline(always)]
+    unsafe fn pair(&self, k: usize) -> Pair {
+        let v = |q: usize| self.t[q][k].assume_init();
+        Pair { j: self.j[k].assume_init() as usize, d: DVec3::new(v(0), v(1), v(2)), r2: v(3), r: v(4), inv_r: v(5) }
+    }
+
+    #[inline(always)]
+    fn put(&mut self, k: usize, j: usize, d: DVec3, r2: f64, r: f64, inv_r: f64) {
+        self.j[k] = MaybeUninit::new(j as u32);
+        for (q, v) in [d.x, d.y, d.z, r2, r, inv_r].into_iter().enumerate() {
+            self.t[q][k] = MaybeUninit::new(v);
+        }
+    }
+}
+
 impl CellGrid {
     /// Calls `f` for every particle j != i closer than `sqrt(r2max)` to particle i, in the order
     /// of [`for_each_neighbour`](Self::for_each_neighbour), with `r` and `1 / r` as well.
     ///
     /// `inv_r` is [`inverse_sqrt`]`(r2)` and `r` is `r2 * inv_r` (both within about two ulps of
-    /// the correctly rounded values). With the wide filter, the candidates that pass the
-    /// single-precision filter are packed and their exact distances and these terms computed eight
-    /// at a time, with the same IEEE operations in the same order, so the values are bitwise
-    /// those of the scalar path.
+    /// the correctly rounded values). The candidates that pass the single-precision filter are
+    /// packed, their exact distances and these terms computed (eight or four at a time with the
+    /// wide filters, with the same IEEE operations in the same order, so the values are bitwise
+    /// those of the scalar path) into a batch of about 64 pairs, and `f` then runs over the
+    /// batch. `f` is called from one place only whatever the filter, so that the compiler
+    /// inlines it into the pass (called from several, a pass's pair body stayed a function
+    /// call per pair, with its sums in memory: twice the time).
     #[inline(always)]
     pub fn for_each_pair(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(&Pair)) {
+        let (px, py0, pz) = (self.xs[i], self.ys[i], self.zs[i]);
+        let loose = r2max.sqrt() + 2.0 * self.filter_slack;
+        let c = self.cell[i] as isize;
+        let mut scan = PairScan {
+            pi0: pos[i],
+            px,
+            py0,
+            pz,
+            lim: (loose * loose * (1.0 + 1e-6)) as f32,
+            c,
+            yc: if self.periodic_y.is_some() { self.coords(c as usize)[1] } else { 0 },
+            span: 2 * self.per_reach[0] + 1,
+            next_row: 0,
+            a: 0,
+            b: 0,
+            y: pos[i].y,
+            fy: py0,
+        };
+        // Left uninitialised (clearing it cost more than a pass's arithmetic): every entry read
+        // was written by the fill first.
+        let mut batch = PairBatch { j: [MaybeUninit::uninit(); ROOM], t: [[MaybeUninit::uninit(); ROOM]; 6] };
         // The gathers index f64 coordinates with 32-bit offsets (3 per particle).
         #[cfg(target_arch = "x86_64")]
-        if self.filter == Filter::Avx512 && pos.len() <= (i32::MAX / 3) as usize {
-            // SAFETY: the AVX-512 filter is only chosen where the CPU has what it needs; callers
-            // compiled for it by `neighbour_pass!` inline it.
-            unsafe { self.for_each_pair_avx512(i, pos, r2max, &mut f) };
-            return;
+        let gathers = pos.len() <= (i32::MAX / 3) as usize;
+        loop {
+            let kept = match self.filter {
+                // SAFETY: the AVX-512 and AVX2 filters are only chosen where the CPU has what
+                // they need; callers compiled for them by `neighbour_pass!` inline them.
+                #[cfg(target_arch = "x86_64")]
+                Filter::Avx512 if gathers => unsafe { self.fill_avx512(&mut scan, i, pos, r2max, &mut batch) },
+                #[cfg(target_arch = "x86_64")]
+                Filter::Avx2 if gathers => unsafe { self.fill_avx2(&mut scan, i, pos, r2max, &mut batch) },
+                _ => self.fill_narrow(&mut scan, i, pos, r2max, &mut batch),
+            };
+            for k in 0..kept {
+                // SAFETY: the fill wrote the entries below `kept`.
+                f(&unsafe { batch.pair(k) });
+            }
+            if scan.a >= scan.b && scan.next_row == self.rows.len() {
+                return;
+            }
         }
-        #[cfg(target_arch = "x86_64")]
-        if self.filter == Filter::Avx2 && pos.len() <= (i32::MAX / 3) as usize {
-            // SAFETY: the AVX2 filter is only chosen where the CPU has AVX2; callers compiled for
-            // it by `neighbour_pass!` inline it.
-            unsafe { self.for_each_pair_avx2(i, pos, r2max, &mut f) };
-            return;
+    }
+
+    /// Starts the next row of `scan`: its candidates and the y it is scanned from. Returns false
+    /// where a batch is waiting that was packed with another y (it must be computed first).
+    #[inline(always)]
+    fn next_row(&self, scan: &mut PairScan, waiting: bool) -> bool {
+        let r = scan.next_row;
+        let (first, y) = self.row_start(scan.c, self.rows[r], self.row_dy[r], scan.yc, scan.pi0.y);
+        if y.to_bits() != scan.y.to_bits() {
+            if waiting {
+                return false;
+            }
+            scan.y = y;
+            scan.fy = self.filter_y(y, scan.pi0.y, scan.py0);
         }
-        self.for_each_neighbour(i, pos, r2max, |j, d, r2| {
-            let inv_r = inverse_sqrt(r2);
-            f(&Pair { j, d, r2, r: r2 * inv_r, inv_r });
-        });
+        (scan.a, scan.b) = (self.start[first] as usize, self.start[first + scan.span] as usize);
+        scan.next_row += 1;
+        true
+    }
+
+    /// The scalar pair path's next batch (four candidates per compare with SSE2 or NEON): the
+    /// candidates are tested in double precision one by one as the filter passes them. Returns
+    /// how many pairs it wrote.
+    #[inline(never)]
+    fn fill_narrow(&self, scan: &mut PairScan, i: usize, pos: &[DVec3], r2max: f64, out: &mut PairBatch) -> usize {
+        let mut kept = 0usize;
+        macro_rules! exact {
+            ($j:expr) => {{
+                let j = $j;
+                let d = pos[j] - DVec3::new(scan.pi0.x, scan.y, scan.pi0.z);
+                let r2 = d.x * d.x + d.y * d.y + d.z * d.z;
+                if r2 < r2max && j != i {
+                    let inv_r = inverse_sqrt(r2);
+                    out.put(kept, j, d, r2, r2 * inv_r, inv_r);
+                    kept += 1;
+                }
+            }};
+        }
+        // Four survivors at most per group: stop with room for one more.
+        while kept <= FLUSH {
+            if scan.a >= scan.b {
+                if scan.next_row == self.rows.len() {
+                    break;
+                }
+                self.next_row(scan, false);
+                continue;
+            }
+            let (a, (px, py, pz, lim)) = (scan.a, (scan.px, scan.fy, scan.pz, scan.lim));
+            if scan.b - a >= 4 {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    // SSE2 is part of x86_64: four candidates per compare, one movemask.
+                    use std::arch::x86_64::*;
+                    // SAFETY: SSE2 is always available on x86_64; the loads stay below b.
+                    let mut mask = unsafe {
+                        let dx = _mm_sub_ps(_mm_loadu_ps(self.xs.as_ptr().add(a)), _mm_set1_ps(px));
+                        let dy = _mm_sub_ps(_mm_loadu_ps(self.ys.as_ptr().add(a)), _mm_set1_ps(py));
+                        let dz = _mm_sub_ps(_mm_loadu_ps(self.zs.as_ptr().add(a)), _mm_set1_ps(pz));
+                        let r2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
+                        _mm_movemask_ps(_mm_cmplt_ps(r2, _mm_set1_ps(lim))) as u32
+                    };
+                    while mask != 0 {
+                        let t = mask.trailing_zeros() as usize;
+                        mask &= mask - 1;
+                        exact!(a + t);
+                    }
+                    scan.a += 4;
+                    continue;
+                }
+                #[cfg(target_arch = "aarch64")]
+                {
+                    // NEON is part of aarch64: four candidates per compare, the lanes' bits
+                    // gathered by a weighted horizontal add (no movemask on NEON).
+                    use std::arch::aarch64::*;
+                    // SAFETY: NEON is always available on aarch64; the loads stay below b.
+                    let mut mask = unsafe {
+                        let bit = vld1q_u32([1u32, 2, 4, 8].as_ptr());
+                        let dx = vsubq_f32(vld1q_f32(self.xs.as_ptr().add(a)), vdupq_n_f32(px));
+                        let dy = vsubq_f32(vld1q_f32(self.ys.as_ptr().add(a)), vdupq_n_f32(py));
+                        let dz = vsubq_f32(vld1q_f32(self.zs.as_ptr().add(a)), vdupq_n_f32(pz));
+                        let r2 = vaddq_f32(vaddq_f32(vmulq_f32(dx, dx), vmulq_f32(dy, dy)), vmulq_f32(dz, dz));
+                        vaddvq_u32(vandq_u32(vcltq_f32(r2, vdupq_n_f32(lim)), bit))
+                    };
+                    while mask != 0 {
+                        let t = mask.trailing_zeros() as usize;
+                        mask &= mask - 1;
+                        exact!(a + t);
+                    }
+                    scan.a += 4;
+                    continue;
+                }
+            }
+            let (dx, dy, dz) = (self.xs[a] - px, self.ys[a] - py, self.zs[a] - pz);
+            if dx * dx + dy * dy + dz * dz < lim {
+                exact!(a);
+            }
+            scan.a += 1;
+        }
+        kept
     }
 
     /// The AVX2 filter on candidates `a..min(a + 8, b)`: a bit for each within the squared radius
@@ -898,99 +1096,77 @@ impl CellGrid {
         (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl)) as u32) & valid
     }
 
-    /// Like the AVX-512 pair path with AVX2: candidates filtered eight at a time and packed, then
-    /// their exact distances, r and 1 / r four at a time with the scalar path's operations in
-    /// its order (so the values are bitwise those of [`for_each_neighbour`] with
-    /// [`inverse_sqrt`]).
+    /// The AVX2 pair path's next batch: candidates filtered eight at a time and packed until more
+    /// than FLUSH wait (or a row scanned from another y comes), then their exact distances, r and
+    /// 1 / r four at a time with the scalar path's operations in its order (so the values are
+    /// bitwise those of [`for_each_neighbour`] with [`inverse_sqrt`]). Returns how many pairs it
+    /// wrote.
     ///
     /// # Safety
-    /// The CPU must have AVX2.
+    /// The CPU must have AVX2, and `pos.len() <= i32::MAX / 3`.
     #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    unsafe fn for_each_pair_avx2(&self, i: usize, pos: &[DVec3], r2max: f64, f: &mut impl FnMut(&Pair)) {
+    #[target_feature(enable = "avx2,popcnt,bmi1")]
+    #[inline(never)]
+    unsafe fn fill_avx2(&self, scan: &mut PairScan, i: usize, pos: &[DVec3], r2max: f64, out: &mut PairBatch) -> usize {
         use std::arch::x86_64::*;
-        const FLUSH: usize = 64;
-        let pi0 = pos[i];
-        let (px, py0, pz) = (self.xs[i], self.ys[i], self.zs[i]);
-        let loose = r2max.sqrt() + 2.0 * self.filter_slack;
-        let lim = (loose * loose * (1.0 + 1e-6)) as f32;
-        let c = self.cell[i] as isize;
-        let span = 2 * self.per_reach[0] + 1;
-        let yc = if self.periodic_y.is_some() { self.coords(c as usize)[1] } else { 0 };
         // Room for FLUSH + 8 candidates, plus 3 a last group of four may read past them.
         let mut packed = [0u32; FLUSH + 8 + 3];
         let mut len = 0usize;
-        let base = pos.as_ptr() as *const f64;
-        let (qx, qz, vr2) = (_mm256_set1_pd(pi0.x), _mm256_set1_pd(pi0.z), _mm256_set1_pd(r2max));
-        let mut qy = _mm256_set1_pd(pi0.y);
-        let (one, three_halves, half_k) = (_mm_set1_epi32(1), _mm256_set1_pd(1.5), _mm256_set1_pd(0.5));
-        let me = i as u32;
-        macro_rules! flush {
-            () => {{
-                let mut g = 0;
-                while g < len {
-                    let n = (len - g).min(4);
-                    let idx = _mm_loadu_si128(packed.as_ptr().add(g) as *const __m128i);
-                    let lanes = _mm256_castsi256_pd(_mm256_cmpgt_epi64(_mm256_set1_epi64x(n as i64), _mm256_setr_epi64x(0, 1, 2, 3)));
-                    let ox = _mm_add_epi32(_mm_slli_epi32(idx, 1), idx);
-                    let oy = _mm_add_epi32(ox, one);
-                    let oz = _mm_add_epi32(oy, one);
-                    let zero = _mm256_setzero_pd();
-                    let dx = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, ox, lanes), qx);
-                    let dy = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, oy, lanes), qy);
-                    let dz = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, oz, lanes), qz);
-                    let r2 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz));
-                    let inside = _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(r2, vr2)) as u32 & ((1u32 << n) - 1);
-                    let seed = _mm256_cvtps_pd(_mm_div_ps(_mm_set1_ps(1.0), _mm_sqrt_ps(_mm256_cvtpd_ps(r2))));
-                    let half = _mm256_mul_pd(half_k, r2);
-                    let y = _mm256_mul_pd(seed, _mm256_sub_pd(three_halves, _mm256_mul_pd(_mm256_mul_pd(half, seed), seed)));
-                    let inv_r = _mm256_mul_pd(y, _mm256_sub_pd(three_halves, _mm256_mul_pd(_mm256_mul_pd(half, y), y)));
-                    let r = _mm256_mul_pd(r2, inv_r);
-                    let mut t = [[0.0f64; 4]; 6];
-                    for (q, v) in [dx, dy, dz, r2, r, inv_r].into_iter().enumerate() {
-                        _mm256_storeu_pd(t[q].as_mut_ptr(), v);
-                    }
-                    let mut m = inside;
-                    while m != 0 {
-                        let k = m.trailing_zeros() as usize;
-                        m &= m - 1;
-                        let j = packed[g + k];
-                        if j != me {
-                            f(&Pair { j: j as usize, d: DVec3::new(t[0][k], t[1][k], t[2][k]), r2: t[3][k], r: t[4][k], inv_r: t[5][k] });
-                        }
-                    }
-                    g += 4;
-                }
-            }};
-        }
-        let (vx, vz, vl) = (_mm256_set1_ps(px), _mm256_set1_ps(pz), _mm256_set1_ps(lim));
-        let mut vy = _mm256_set1_ps(py0);
-        let mut y_now = pi0.y;
-        for (&row, &dy) in self.rows.iter().zip(&self.row_dy) {
-            let (first, y) = self.row_start(c, row, dy, yc, pi0.y);
-            if y.to_bits() != y_now.to_bits() {
-                flush!();
-                len = 0;
-                y_now = y;
-                qy = _mm256_set1_pd(y);
-                vy = _mm256_set1_ps(self.filter_y(y, pi0.y, py0));
-            }
-            let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
-            while a < b {
+        let (vx, vz, vl) = (_mm256_set1_ps(scan.px), _mm256_set1_ps(scan.pz), _mm256_set1_ps(scan.lim));
+        while len <= FLUSH {
+            if scan.a < scan.b {
                 // The survivors' lane numbers from a table (AVX2 has no compress), in lane
                 // order, stored eight at a time: the same packing as a loop over the bits.
-                let mask = self.filter8(a, b, vx, vy, vz, vl);
+                let mask = self.filter8(scan.a, scan.b, vx, _mm256_set1_ps(scan.fy), vz, vl);
                 let lanes = _mm256_loadu_si256(COMPRESS8[mask as usize].as_ptr() as *const __m256i);
-                _mm256_storeu_si256(packed.as_mut_ptr().add(len) as *mut __m256i, _mm256_add_epi32(_mm256_set1_epi32(a as i32), lanes));
+                _mm256_storeu_si256(packed.as_mut_ptr().add(len) as *mut __m256i, _mm256_add_epi32(_mm256_set1_epi32(scan.a as i32), lanes));
                 len += mask.count_ones() as usize;
-                if len > FLUSH {
-                    flush!();
-                    len = 0;
-                }
-                a += 8;
+                scan.a += 8;
+                continue;
+            }
+            if scan.next_row == self.rows.len() || !self.next_row(scan, len > 0) {
+                break;
             }
         }
-        flush!();
+        let base = pos.as_ptr() as *const f64;
+        let (qx, qy, qz, vr2) = (_mm256_set1_pd(scan.pi0.x), _mm256_set1_pd(scan.y), _mm256_set1_pd(scan.pi0.z), _mm256_set1_pd(r2max));
+        let (one, three_halves, half_k) = (_mm_set1_epi32(1), _mm256_set1_pd(1.5), _mm256_set1_pd(0.5));
+        let me = i as u32;
+        let mut kept = 0usize;
+        let mut g = 0;
+        while g < len {
+            let n = (len - g).min(4);
+            let idx = _mm_loadu_si128(packed.as_ptr().add(g) as *const __m128i);
+            let lanes = _mm256_castsi256_pd(_mm256_cmpgt_epi64(_mm256_set1_epi64x(n as i64), _mm256_setr_epi64x(0, 1, 2, 3)));
+            let ox = _mm_add_epi32(_mm_slli_epi32(idx, 1), idx);
+            let oy = _mm_add_epi32(ox, one);
+            let oz = _mm_add_epi32(oy, one);
+            let zero = _mm256_setzero_pd();
+            let dx = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, ox, lanes), qx);
+            let dy = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, oy, lanes), qy);
+            let dz = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, oz, lanes), qz);
+            let r2 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz));
+            let inside = _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(r2, vr2)) as u32 & ((1u32 << n) - 1);
+            let seed = _mm256_cvtps_pd(_mm_div_ps(_mm_set1_ps(1.0), _mm_sqrt_ps(_mm256_cvtpd_ps(r2))));
+            let half = _mm256_mul_pd(half_k, r2);
+            let y = _mm256_mul_pd(seed, _mm256_sub_pd(three_halves, _mm256_mul_pd(_mm256_mul_pd(half, seed), seed)));
+            let inv_r = _mm256_mul_pd(y, _mm256_sub_pd(three_halves, _mm256_mul_pd(_mm256_mul_pd(half, y), y)));
+            let r = _mm256_mul_pd(r2, inv_r);
+            // The survivors other than i itself, compressed into the batch in lane order by
+            // a permutation from a table (AVX2 has no compress): full-width stores, the lanes
+            // past the survivors overwritten by the next group or never read.
+            let me_lanes = _mm_movemask_ps(_mm_castsi128_ps(_mm_cmpeq_epi32(idx, _mm_set1_epi32(me as i32)))) as u32;
+            let keep = (inside & !me_lanes) as usize;
+            let perm = _mm256_loadu_si256(COMPRESS4_PD[keep].as_ptr() as *const __m256i);
+            let js = _mm_castps_si128(_mm_permutevar_ps(_mm_castsi128_ps(idx), _mm_loadu_si128(COMPRESS8[keep].as_ptr() as *const __m128i)));
+            _mm_storeu_si128(out.j.as_mut_ptr().add(kept) as *mut __m128i, js);
+            for (q, v) in [dx, dy, dz, r2, r, inv_r].into_iter().enumerate() {
+                _mm256_storeu_pd(out.t[q].as_mut_ptr().add(kept) as *mut f64, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), perm)));
+            }
+            kept += keep.count_ones() as usize;
+            g += 4;
+        }
+        kept
     }
 
     /// The wide filter on candidates `a..min(a + 16, b)`: a bit for each within the squared radius
@@ -1019,106 +1195,73 @@ impl CellGrid {
         _mm512_mask_cmplt_ps_mask(lanes, r2, vl)
     }
 
+    /// The AVX-512 pair path's next batch: candidates filtered sixteen at a time and packed until
+    /// more than FLUSH wait (or a row scanned from another y comes), then every group of eight
+    /// computed and its survivors compressed into the batch (no data-dependent branch, so the
+    /// groups overlap in the pipeline). Returns how many pairs it wrote.
+    ///
     /// # Safety
-    /// The CPU must support what [`Filter::Avx512`] needs.
+    /// The CPU must support what [`Filter::Avx512`] needs, and `pos.len() <= i32::MAX / 3`.
     #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    unsafe fn for_each_pair_avx512(&self, i: usize, pos: &[DVec3], r2max: f64, f: &mut impl FnMut(&Pair)) {
+    #[target_feature(enable = "avx512f,avx512vl,avx2,popcnt,bmi1")]
+    #[inline(never)]
+    unsafe fn fill_avx512(&self, scan: &mut PairScan, i: usize, pos: &[DVec3], r2max: f64, out: &mut PairBatch) -> usize {
         use std::arch::x86_64::*;
-        /// Packed candidates are processed once more than this many are waiting.
-        const FLUSH: usize = 64;
-        /// Room for FLUSH + 16 packed entries plus the 8 a last group may touch beyond them.
-        const ROOM: usize = FLUSH + 16 + 8;
-        let pi0 = pos[i];
-        let (px, py0, pz) = (self.xs[i], self.ys[i], self.zs[i]);
-        let loose = r2max.sqrt() + 2.0 * self.filter_slack;
-        let lim = (loose * loose * (1.0 + 1e-6)) as f32;
-        let c = self.cell[i] as isize;
-        let span = 2 * self.per_reach[0] + 1;
-        let yc = if self.periodic_y.is_some() { self.coords(c as usize)[1] } else { 0 };
-        // Left uninitialised (clearing them cost more than a pass's arithmetic): every element
-        // read below was written first, and the partial group is read with a masked load.
+        // Left uninitialised: every element read below was written first, and the partial group
+        // is read with a masked load.
         let mut packed = [MaybeUninit::<u32>::uninit(); ROOM];
         let mut len = 0usize;
-        // The exact stage's results, packed: j, dx, dy, dz, r2, r, 1 / r.
-        let mut js = [MaybeUninit::<u32>::uninit(); ROOM];
-        let mut t = [[MaybeUninit::<f64>::uninit(); ROOM]; 6];
-        let base = pos.as_ptr() as *const f64;
-        let (qx, qz, vr2) = (_mm512_set1_pd(pi0.x), _mm512_set1_pd(pi0.z), _mm512_set1_pd(r2max));
-        // The y of the scanning position: shifted by a period for rows that wrap (the packed
-        // candidates are flushed before it changes).
-        let mut y_now = pi0.y;
-        let mut qy = _mm512_set1_pd(pi0.y);
-        let (one, me, three_halves) = (_mm256_set1_epi32(1), _mm256_set1_epi32(i as i32), _mm512_set1_pd(1.5));
-        // A macro, not a closure, so that it inlines into the AVX-512 caller. First every group
-        // of eight is computed and its survivors packed (no data-dependent branch, so groups
-        // overlap in the pipeline), then `f` runs over the survivors in order.
-        macro_rules! flush {
-            () => {{
-                let mut kept = 0usize;
-                let mut g = 0;
-                while g < len {
-                    let lanes: u8 = if len - g >= 8 { u8::MAX } else { (1u8 << (len - g)) - 1 };
-                    let idx = _mm256_maskz_loadu_epi32(lanes, packed.as_ptr().add(g) as *const i32);
-                    // Offsets of x, y, z in units of f64 (a DVec3 is three f64s).
-                    let ox = _mm256_add_epi32(_mm256_slli_epi32(idx, 1), idx);
-                    let oy = _mm256_add_epi32(ox, one);
-                    let oz = _mm256_add_epi32(oy, one);
-                    let zero = _mm512_setzero_pd();
-                    let dx = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, ox, base), qx);
-                    let dy = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, oy, base), qy);
-                    let dz = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, oz, base), qz);
-                    // The order of operations of the scalar `d.x * d.x + d.y * d.y + d.z * d.z`.
-                    let r2 = _mm512_add_pd(_mm512_add_pd(_mm512_mul_pd(dx, dx), _mm512_mul_pd(dy, dy)), _mm512_mul_pd(dz, dz));
-                    let keep = _mm512_mask_cmplt_pd_mask(lanes, r2, vr2) & _mm256_cmpneq_epi32_mask(idx, me);
-                    // `inverse_sqrt`, operation for operation: a correctly rounded f32 seed,
-                    // then two Newton steps in f64.
-                    let seed = _mm512_cvtps_pd(_mm256_div_ps(_mm256_set1_ps(1.0), _mm256_sqrt_ps(_mm512_cvtpd_ps(r2))));
-                    let half = _mm512_mul_pd(_mm512_set1_pd(0.5), r2);
-                    let y = _mm512_mul_pd(seed, _mm512_sub_pd(three_halves, _mm512_mul_pd(_mm512_mul_pd(half, seed), seed)));
-                    let inv_r = _mm512_mul_pd(y, _mm512_sub_pd(three_halves, _mm512_mul_pd(_mm512_mul_pd(half, y), y)));
-                    let r = _mm512_mul_pd(r2, inv_r);
-                    // Full-width stores of the compressed vectors: the lanes past the survivors
-                    // are overwritten by the next group or never read.
-                    _mm256_storeu_si256(js.as_mut_ptr().add(kept) as *mut __m256i, _mm256_maskz_compress_epi32(keep, idx));
-                    for (q, v) in [dx, dy, dz, r2, r, inv_r].into_iter().enumerate() {
-                        _mm512_storeu_pd(t[q].as_mut_ptr().add(kept) as *mut f64, _mm512_maskz_compress_pd(keep, v));
-                    }
-                    kept += keep.count_ones() as usize;
-                    g += 8;
-                }
-                for k in 0..kept {
-                    let v = |q: usize| t[q][k].assume_init();
-                    f(&Pair { j: js[k].assume_init() as usize, d: DVec3::new(v(0), v(1), v(2)), r2: v(3), r: v(4), inv_r: v(5) });
-                }
-            }};
-        }
-        let (vx, vz, vl) = (_mm512_set1_ps(px), _mm512_set1_ps(pz), _mm512_set1_ps(lim));
-        let mut vy = _mm512_set1_ps(py0);
+        let (vx, vz, vl) = (_mm512_set1_ps(scan.px), _mm512_set1_ps(scan.pz), _mm512_set1_ps(scan.lim));
         let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-        for (&row, &dy) in self.rows.iter().zip(&self.row_dy) {
-            let (first, y) = self.row_start(c, row, dy, yc, pi0.y);
-            if y.to_bits() != y_now.to_bits() {
-                flush!();
-                len = 0;
-                y_now = y;
-                qy = _mm512_set1_pd(y);
-                vy = _mm512_set1_ps(self.filter_y(y, pi0.y, py0));
-            }
-            let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
-            while a < b {
-                let mask = self.filter16(a, b, vx, vy, vz, vl);
-                let idx = _mm512_add_epi32(_mm512_set1_epi32(a as i32), iota);
+        while len <= FLUSH {
+            if scan.a < scan.b {
+                let mask = self.filter16(scan.a, scan.b, vx, _mm512_set1_ps(scan.fy), vz, vl);
+                let idx = _mm512_add_epi32(_mm512_set1_epi32(scan.a as i32), iota);
                 _mm512_storeu_si512(packed.as_mut_ptr().add(len) as *mut __m512i, _mm512_maskz_compress_epi32(mask, idx));
                 len += mask.count_ones() as usize;
-                if len > FLUSH {
-                    flush!();
-                    len = 0;
-                }
-                a += 16;
+                scan.a += 16;
+                continue;
+            }
+            if scan.next_row == self.rows.len() || !self.next_row(scan, len > 0) {
+                break;
             }
         }
-        flush!();
+        let base = pos.as_ptr() as *const f64;
+        let (qx, qy, qz, vr2) = (_mm512_set1_pd(scan.pi0.x), _mm512_set1_pd(scan.y), _mm512_set1_pd(scan.pi0.z), _mm512_set1_pd(r2max));
+        let (one, me, three_halves) = (_mm256_set1_epi32(1), _mm256_set1_epi32(i as i32), _mm512_set1_pd(1.5));
+        let mut kept = 0usize;
+        let mut g = 0;
+        while g < len {
+            let lanes: u8 = if len - g >= 8 { u8::MAX } else { (1u8 << (len - g)) - 1 };
+            let idx = _mm256_maskz_loadu_epi32(lanes, packed.as_ptr().add(g) as *const i32);
+            // Offsets of x, y, z in units of f64 (a DVec3 is three f64s).
+            let ox = _mm256_add_epi32(_mm256_slli_epi32(idx, 1), idx);
+            let oy = _mm256_add_epi32(ox, one);
+            let oz = _mm256_add_epi32(oy, one);
+            let zero = _mm512_setzero_pd();
+            let dx = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, ox, base), qx);
+            let dy = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, oy, base), qy);
+            let dz = _mm512_sub_pd(_mm512_mask_i32gather_pd::<8>(zero, lanes, oz, base), qz);
+            // The order of operations of the scalar `d.x * d.x + d.y * d.y + d.z * d.z`.
+            let r2 = _mm512_add_pd(_mm512_add_pd(_mm512_mul_pd(dx, dx), _mm512_mul_pd(dy, dy)), _mm512_mul_pd(dz, dz));
+            let keep = _mm512_mask_cmplt_pd_mask(lanes, r2, vr2) & _mm256_cmpneq_epi32_mask(idx, me);
+            // `inverse_sqrt`, operation for operation: a correctly rounded f32 seed, then two
+            // Newton steps in f64.
+            let seed = _mm512_cvtps_pd(_mm256_div_ps(_mm256_set1_ps(1.0), _mm256_sqrt_ps(_mm512_cvtpd_ps(r2))));
+            let half = _mm512_mul_pd(_mm512_set1_pd(0.5), r2);
+            let y = _mm512_mul_pd(seed, _mm512_sub_pd(three_halves, _mm512_mul_pd(_mm512_mul_pd(half, seed), seed)));
+            let inv_r = _mm512_mul_pd(y, _mm512_sub_pd(three_halves, _mm512_mul_pd(_mm512_mul_pd(half, y), y)));
+            let r = _mm512_mul_pd(r2, inv_r);
+            // Full-width stores of the compressed vectors: the lanes past the survivors are
+            // overwritten by the next group or never read.
+            _mm256_storeu_si256(out.j.as_mut_ptr().add(kept) as *mut __m256i, _mm256_maskz_compress_epi32(keep, idx));
+            for (q, v) in [dx, dy, dz, r2, r, inv_r].into_iter().enumerate() {
+                _mm512_storeu_pd(out.t[q].as_mut_ptr().add(kept) as *mut f64, _mm512_maskz_compress_pd(keep, v));
+            }
+            kept += keep.count_ones() as usize;
+            g += 8;
+        }
+        kept
     }
 }
 
