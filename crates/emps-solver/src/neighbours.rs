@@ -1360,7 +1360,17 @@ mod tests {
         let mut rnd = lcg(11);
         let (lo, hi) = (DVec3::new(0.0, -0.03, 0.0), DVec3::new(0.2, 0.052, 0.1));
         let period = hi.y - lo.y;
-        let pts: Vec<DVec3> = (0..2500).map(|_| lo + (hi - lo) * DVec3::new(rnd(), rnd(), rnd())).collect();
+        let mut pts: Vec<DVec3> = (0..2500).map(|_| lo + (hi - lo) * DVec3::new(rnd(), rnd(), rnd())).collect();
+        // A dense cluster across the period's ends: hundreds of neighbours, many seen through the
+        // wrap, so that the pair path's batches fill up within a row and also end where a row
+        // scanned from another y comes.
+        pts.extend((0..400).map(|_| {
+            let mut p = DVec3::new(0.1, lo.y - 0.005, 0.05) + 0.01 * DVec3::new(rnd(), rnd(), rnd());
+            if p.y < lo.y {
+                p.y += period;
+            }
+            p
+        }));
         let image = |d: DVec3| {
             let mut d = d;
             if d.y > 0.5 * period {
