@@ -184,34 +184,19 @@ pub fn place_bodies(
             }
         }
     } else {
-        let keep: Vec<bool> =
-            (0..particles.len()).map(|i| particles.kind[i] != Kind::Fluid || closest(particles.pos[i], None).is_none()).collect();
-        removed = keep.iter().filter(|k| !**k).count();
-        let p = std::mem::take(particles);
-        for (i, keep) in keep.into_iter().enumerate() {
-            if keep {
-                particles.pos.push(p.pos[i]);
-                particles.vel.push(p.vel[i]);
-                particles.kind.push(p.kind[i]);
-                particles.group.push(p.group[i]);
-                particles.id.push(p.id[i]);
-                particles.pressure.push(p.pressure[i]);
-                particles.number_density.push(p.number_density[i]);
-            }
-        }
+        let keep: Vec<u32> = (0..particles.len())
+            .filter(|&i| particles.kind[i] != Kind::Fluid || closest(particles.pos[i], None).is_none())
+            .map(|i| i as u32)
+            .collect();
+        removed = particles.len() - keep.len();
+        particles.select(&keep);
     }
     let mut next = particles.id.iter().map(|&i| i + 1).max().unwrap_or(0);
     for (b, body) in bodies.iter_mut().enumerate().skip(first) {
         body.first_id = next;
         for k in 0..body.offsets.len() {
             let (x, u) = body.particle_state(k);
-            particles.pos.push(x);
-            particles.vel.push(u);
-            particles.kind.push(Kind::Rigid);
-            particles.group.push((b + 1) as u16);
-            particles.id.push(next);
-            particles.pressure.push(0.0);
-            particles.number_density.push(0.0);
+            particles.push_moving(x, u, Kind::Rigid, (b + 1) as u16, next);
             next += 1;
         }
     }

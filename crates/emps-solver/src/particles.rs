@@ -1,6 +1,7 @@
 //! The particle set, as a structure of arrays.
 
 use glam::DVec3;
+use rayon::prelude::*;
 
 /// What a particle is (METHOD.md sections 5 to 7).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
@@ -62,15 +63,36 @@ impl Particles {
         self.pos.is_empty()
     }
 
-    /// Appends a particle at rest.
+    /// Appends a particle at rest, with the next id (its index).
     pub fn push(&mut self, pos: DVec3, kind: Kind, group: u16) {
-        self.id.push(self.pos.len() as u32);
+        self.push_moving(pos, DVec3::ZERO, kind, group, self.pos.len() as u32);
+    }
+
+    /// Appends a particle with velocity `vel` and id `id` (no pressure yet).
+    pub fn push_moving(&mut self, pos: DVec3, vel: DVec3, kind: Kind, group: u16, id: u32) {
+        self.id.push(id);
         self.pos.push(pos);
-        self.vel.push(DVec3::ZERO);
+        self.vel.push(vel);
         self.kind.push(kind);
         self.group.push(group);
         self.pressure.push(0.0);
         self.number_density.push(0.0);
+    }
+
+    /// Keeps the particles that `order` lists (indices into the present arrays), in that
+    /// order: every field gathered alike.
+    pub fn select(&mut self, order: &[u32]) {
+        fn gather<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
+            let picked: Vec<T> = order.par_iter().map(|&o| v[o as usize]).collect();
+            *v = picked;
+        }
+        gather(&mut self.pos, order);
+        gather(&mut self.vel, order);
+        gather(&mut self.kind, order);
+        gather(&mut self.group, order);
+        gather(&mut self.id, order);
+        gather(&mut self.pressure, order);
+        gather(&mut self.number_density, order);
     }
 
     /// Number of particles of each kind, indexed by `Kind as usize`.

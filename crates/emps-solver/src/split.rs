@@ -325,16 +325,6 @@ fn select<T: Copy + Send + Sync>(v: &mut Vec<T>, keep: &[u32]) {
     permute(v, keep, &mut Vec::new());
 }
 
-fn select_particles(p: &mut Particles, keep: &[u32]) {
-    select(&mut p.pos, keep);
-    select(&mut p.vel, keep);
-    select(&mut p.kind, keep);
-    select(&mut p.group, keep);
-    select(&mut p.id, keep);
-    select(&mut p.pressure, keep);
-    select(&mut p.number_density, keep);
-}
-
 /// One rank of a split simulation: the CPU backend over this rank's slab and halo, and the
 /// decomposition.
 pub struct Split {
@@ -387,7 +377,7 @@ impl Split {
                 zone.push(if own { INTERIOR } else { HALO });
             }
         }
-        select_particles(&mut st.particles, &keep);
+        st.particles.select(&keep);
         let cells: Vec<u32> = keep.iter().map(|&i| cpu.grid.cell[i as usize]).collect();
         // A subset of particles in (cell, id) order is still in that order.
         let restored = cpu.grid.restore(&cells);
@@ -496,7 +486,7 @@ impl Split {
         let me = d.rank();
         let p = &mut st.particles;
         let owned: Vec<u32> = (0..p.len() as u32).filter(|&i| d.zone[i as usize] != HALO).collect();
-        select_particles(p, &owned);
+        p.select(&owned);
         if cpu.grid.periodic_y().is_some() {
             for x in &mut p.pos {
                 if x.is_finite() {
@@ -512,7 +502,7 @@ impl Split {
                 st.removed[p.kind[i] as usize] += 1;
             }
         }
-        select_particles(p, &inside);
+        p.select(&inside);
         select(&mut cells, &inside);
         // New cuts from the cost of every rank's particles.
         let (stride, dim, pad) = (d.stride, d.dim, d.pad);
@@ -539,7 +529,7 @@ impl Split {
             }
         }
         let got = d.exchange(out.into_iter().map(|w| w.0).collect());
-        select_particles(p, &stay);
+        p.select(&stay);
         select(&mut cells, &stay);
         for bytes in &got {
             let mut r = Reader::new(bytes);
@@ -754,7 +744,7 @@ impl Backend for Split {
         }
         let mut order: Vec<u32> = (0..whole.len() as u32).collect();
         order.sort_unstable_by_key(|&i| (cells[i as usize], whole.id[i as usize]));
-        select_particles(&mut whole, &order);
+        whole.select(&order);
         select(&mut cells, &order);
         // In (cell, id) order, so the cells fit.
         let mut grid = cpu.grid.over(&cells).unwrap_or_default();
