@@ -689,7 +689,7 @@ impl Case {
                 ));
             }
             let v = DVec3::from_array(g.velocity);
-            if !v.is_finite() || !(g.travel.is_finite() && g.travel >= 0.0) || !g.start_time.is_finite() {
+            if !v.is_finite() || !g.travel.is_finite() || g.travel < 0.0 || !g.start_time.is_finite() {
                 return Err(err(
                     at("gate", i, "velocity"),
                     &format!("gate[{i}]"),

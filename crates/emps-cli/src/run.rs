@@ -182,7 +182,7 @@ impl Progress {
 
     fn update(&mut self, quiet: bool, sim: &Simulation, end_step: u64, first: u64) {
         if let Some(b) = &self.bar {
-            if sim.state.step % 16 == 0 || sim.state.step == end_step {
+            if sim.state.step.is_multiple_of(16) || sim.state.step == end_step {
                 b.set_position(sim.state.step);
                 b.set_message(format!("{:.4} / {:.4} s", sim.time(), end_step as f64 * sim.params.dt));
             }

@@ -54,8 +54,8 @@ fn lobovsky_2014_downstream_wall_pressures() {
         .output()
         .unwrap();
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let (h, g, rho) = (0.3, 9.81, 1000.0);
-    let (ts, ps) = ((g / h as f64).sqrt(), rho * g * h);
+    let (h, g, rho): (f64, f64, f64) = (0.3, 9.81, 1000.0);
+    let (ts, ps) = ((g / h).sqrt(), rho * g * h);
     let sensor = |n: &str| -> Vec<(f64, f64)> {
         columns(&out.join(format!("instruments/{n}.csv")), None, 0, 1).into_iter().map(|(t, p)| (t * ts, p / ps)).collect()
     };

@@ -112,8 +112,8 @@ mod tests {
         assert!((m.volume - 6.0).abs() < 1e-12);
         assert!((m.centre_of_mass - DVec3::new(5.5, 0.0, 3.5)).length() < 1e-12);
         let expect = [6.0 * 13.0 / 12.0, 6.0 * 10.0 / 12.0, 6.0 * 5.0 / 12.0];
-        for k in 0..3 {
-            assert!((m.inertia[k][k] - expect[k]).abs() < 1e-10, "{:?}", m.inertia);
+        for (k, e) in expect.iter().enumerate() {
+            assert!((m.inertia[k][k] - e).abs() < 1e-10, "{:?}", m.inertia);
         }
         assert!(m.inertia[0][1].abs() < 1e-12 && m.inertia[1][2].abs() < 1e-12);
     }
@@ -132,8 +132,8 @@ mod tests {
         let m = particle_mass_properties(&pts, 0.5);
         assert!((m.volume - 6.0).abs() < 1e-12);
         let expect = [6.0 * 13.0 / 12.0, 6.0 * 10.0 / 12.0, 6.0 * 5.0 / 12.0];
-        for k in 0..3 {
-            assert!((m.inertia[k][k] - expect[k]).abs() < 1e-10, "{:?}", m.inertia);
+        for (k, e) in expect.iter().enumerate() {
+            assert!((m.inertia[k][k] - e).abs() < 1e-10, "{:?}", m.inertia);
         }
     }
 }

@@ -636,9 +636,9 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
     }
     report.bodies = bodies.len();
     report.non_orientable_bodies = inconsistent_bodies.iter().filter(|&&b| b).count();
-    for t in 0..n {
-        if flip[t] {
-            mesh.triangles[t].swap(1, 2);
+    for (triangle, &flip) in mesh.triangles.iter_mut().zip(&flip) {
+        if flip {
+            triangle.swap(1, 2);
             report.flipped_triangles += 1;
         }
     }

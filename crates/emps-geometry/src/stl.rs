@@ -239,11 +239,8 @@ fn parse_ascii(bytes: &[u8]) -> Result<Stl, StlParseError> {
     let mut solid_names = Vec::new();
     let mut warnings = Vec::new();
     let mut polygon = Vec::with_capacity(3);
-    loop {
-        // Between solids: `solid [name]` or the end.
-        let Some((w, line)) = words.next_word() else {
-            break;
-        };
+    // Between solids: `solid [name]` or the end.
+    while let Some((w, line)) = words.next_word() {
         if !w.eq_ignore_ascii_case(b"solid") {
             return Err(StlParseError::Syntax { line, expected: "'solid'", found: shown(w) });
         }

@@ -102,12 +102,11 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles, Option<GridSta
         return Err(damaged(&format!("{} bytes of particle data for {n} particles", body.len())));
     }
     let f = |o: usize| f64::from_le_bytes(body[o..o + 8].try_into().unwrap());
-    let mut p = Particles::default();
-    p.pos = (0..n).map(|i| DVec3::new(f(24 * i), f(24 * i + 8), f(24 * i + 16))).collect();
+    let pos = (0..n).map(|i| DVec3::new(f(24 * i), f(24 * i + 8), f(24 * i + 16))).collect();
     let v0 = 24 * n;
-    p.vel = (0..n).map(|i| DVec3::new(f(v0 + 24 * i), f(v0 + 24 * i + 8), f(v0 + 24 * i + 16))).collect();
+    let vel = (0..n).map(|i| DVec3::new(f(v0 + 24 * i), f(v0 + 24 * i + 8), f(v0 + 24 * i + 16))).collect();
     let k0 = 48 * n;
-    p.kind = body[k0..k0 + n]
+    let kind = body[k0..k0 + n]
         .iter()
         .map(|&k| match k {
             0 => Ok(Kind::Fluid),
@@ -118,11 +117,10 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles, Option<GridSta
         })
         .collect::<Result<_, _>>()?;
     let g0 = k0 + n;
-    p.group = (0..n).map(|i| u16::from_le_bytes([body[g0 + 2 * i], body[g0 + 2 * i + 1]])).collect();
+    let group = (0..n).map(|i| u16::from_le_bytes([body[g0 + 2 * i], body[g0 + 2 * i + 1]])).collect();
     let i0 = g0 + 2 * n;
-    p.id = (0..n).map(|i| u32::from_le_bytes(body[i0 + 4 * i..i0 + 4 * i + 4].try_into().unwrap())).collect();
-    p.pressure = vec![0.0; n];
-    p.number_density = vec![0.0; n];
+    let id = (0..n).map(|i| u32::from_le_bytes(body[i0 + 4 * i..i0 + 4 * i + 4].try_into().unwrap())).collect();
+    let p = Particles { pos, vel, kind, group, id, pressure: vec![0.0; n], number_density: vec![0.0; n] };
     let c0 = i0 + 4 * n;
     let grid = header.grid_drift.map(|drift| GridState {
         cells: (0..n).map(|i| u32::from_le_bytes(body[c0 + 4 * i..c0 + 4 * i + 4].try_into().unwrap())).collect(),

@@ -347,7 +347,7 @@ impl InstrumentObserver {
     pub fn observe(&mut self, sim: &Simulation) -> Result<(), IoError> {
         let sorts = sim.sorts + sim.extra_sorts;
         for (k, (ins, file)) in self.instruments.iter_mut().enumerate() {
-            let due = sim.state.step % ins.every == 0;
+            let due = sim.state.step.is_multiple_of(ins.every);
             let mut reading = None;
             if let Measure::Sensor { mount, radius, footprint, window } = &ins.measure {
                 if *window > 0 || due {

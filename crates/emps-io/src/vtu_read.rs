@@ -190,7 +190,7 @@ pub fn parse_vtu(bytes: &[u8]) -> Result<Vtu, String> {
                         _ => {}
                     }
                 } else if section == "Points" {
-                    if components != 3 || values.len() % 3 != 0 {
+                    if components != 3 || !values.len().is_multiple_of(3) {
                         return Err("points are not triples".into());
                     }
                     vtu.points = values.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();

@@ -70,7 +70,7 @@ fn run_dam_break(
     let start = glam::DVec2::new(0.5 * l0, 0.5 * width);
     while sim.time() * scale < t_end {
         sim.advance().unwrap();
-        if sim.state.step % every == 0 {
+        if sim.state.step.is_multiple_of(every) {
             let p = &sim.state.particles;
             let x = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.pos[i].x).fold(0.0, f64::max) + 0.5 * l0;
             fronts.farthest.push((sim.time() * scale, x / a));
