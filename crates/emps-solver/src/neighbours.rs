@@ -1119,7 +1119,10 @@ impl CellGrid {
                 // order, stored eight at a time: the same packing as a loop over the bits.
                 let mask = self.filter8(scan.a, scan.b, vx, _mm256_set1_ps(scan.fy), vz, vl);
                 let lanes = _mm256_loadu_si256(COMPRESS8[mask as usize].as_ptr() as *const __m256i);
-                _mm256_storeu_si256(packed.as_mut_ptr().add(len) as *mut __m256i, _mm256_add_epi32(_mm256_set1_epi32(scan.a as i32), lanes));
+                _mm256_storeu_si256(
+                    packed.as_mut_ptr().add(len) as *mut __m256i,
+                    _mm256_add_epi32(_mm256_set1_epi32(scan.a as i32), lanes),
+                );
                 len += mask.count_ones() as usize;
                 scan.a += 8;
                 continue;
@@ -1158,10 +1161,14 @@ impl CellGrid {
             let me_lanes = _mm_movemask_ps(_mm_castsi128_ps(_mm_cmpeq_epi32(idx, _mm_set1_epi32(me as i32)))) as u32;
             let keep = (inside & !me_lanes) as usize;
             let perm = _mm256_loadu_si256(COMPRESS4_PD[keep].as_ptr() as *const __m256i);
-            let js = _mm_castps_si128(_mm_permutevar_ps(_mm_castsi128_ps(idx), _mm_loadu_si128(COMPRESS8[keep].as_ptr() as *const __m128i)));
+            let js =
+                _mm_castps_si128(_mm_permutevar_ps(_mm_castsi128_ps(idx), _mm_loadu_si128(COMPRESS8[keep].as_ptr() as *const __m128i)));
             _mm_storeu_si128(out.j.as_mut_ptr().add(kept) as *mut __m128i, js);
             for (q, v) in [dx, dy, dz, r2, r, inv_r].into_iter().enumerate() {
-                _mm256_storeu_pd(out.t[q].as_mut_ptr().add(kept) as *mut f64, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), perm)));
+                _mm256_storeu_pd(
+                    out.t[q].as_mut_ptr().add(kept) as *mut f64,
+                    _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), perm)),
+                );
             }
             kept += keep.count_ones() as usize;
             g += 4;
