@@ -792,53 +792,14 @@ impl CellGrid {
             let (xs, ys, zs) = (&self.xs[a..b], &self.ys[a..b], &self.zs[a..b]);
             let n = b - a;
             let mut k = 0;
-            #[cfg(target_arch = "x86_64")]
-            {
-                // SSE2 is part of x86_64: four candidates per compare, one movemask.
-                use std::arch::x86_64::*;
-                // SAFETY: SSE2 is always available on x86_64; loads are unaligned and stay within
-                // the slices (k + 4 <= n).
-                unsafe {
-                    let (vx, vy, vz, vl) = (_mm_set1_ps(px), _mm_set1_ps(py), _mm_set1_ps(pz), _mm_set1_ps(lim));
-                    while k + 4 <= n {
-                        let dx = _mm_sub_ps(_mm_loadu_ps(xs.as_ptr().add(k)), vx);
-                        let dy = _mm_sub_ps(_mm_loadu_ps(ys.as_ptr().add(k)), vy);
-                        let dz = _mm_sub_ps(_mm_loadu_ps(zs.as_ptr().add(k)), vz);
-                        let r2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
-                        let mut mask = _mm_movemask_ps(_mm_cmplt_ps(r2, vl)) as u32;
-                        while mask != 0 {
-                            let t = mask.trailing_zeros() as usize;
-                            mask &= mask - 1;
-                            exact!(a + k + t);
-                        }
-                        k += 4;
-                    }
+            while k + 4 <= n {
+                let mut mask = self.filter4(a + k, px, py, pz, lim);
+                while mask != 0 {
+                    let t = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    exact!(a + k + t);
                 }
-            }
-            #[cfg(target_arch = "aarch64")]
-            {
-                // NEON is part of aarch64: four candidates per compare, the lanes' bits gathered
-                // by a weighted horizontal add (no movemask on NEON).
-                use std::arch::aarch64::*;
-                // SAFETY: NEON is always available on aarch64; loads stay within the slices
-                // (k + 4 <= n).
-                unsafe {
-                    let (vx, vy, vz, vl) = (vdupq_n_f32(px), vdupq_n_f32(py), vdupq_n_f32(pz), vdupq_n_f32(lim));
-                    let bit = vld1q_u32([1u32, 2, 4, 8].as_ptr());
-                    while k + 4 <= n {
-                        let dx = vsubq_f32(vld1q_f32(xs.as_ptr().add(k)), vx);
-                        let dy = vsubq_f32(vld1q_f32(ys.as_ptr().add(k)), vy);
-                        let dz = vsubq_f32(vld1q_f32(zs.as_ptr().add(k)), vz);
-                        let r2 = vaddq_f32(vaddq_f32(vmulq_f32(dx, dx), vmulq_f32(dy, dy)), vmulq_f32(dz, dz));
-                        let mut mask = vaddvq_u32(vandq_u32(vcltq_f32(r2, vl), bit));
-                        while mask != 0 {
-                            let t = mask.trailing_zeros() as usize;
-                            mask &= mask - 1;
-                            exact!(a + k + t);
-                        }
-                        k += 4;
-                    }
-                }
+                k += 4;
             }
             while k < n {
                 let (dx, dy, dz) = (xs[k] - px, ys[k] - py, zs[k] - pz);
@@ -1009,48 +970,14 @@ impl CellGrid {
             }
             let (a, (px, py, pz, lim)) = (scan.a, (scan.px, scan.fy, scan.pz, scan.lim));
             if scan.b - a >= 4 {
-                #[cfg(target_arch = "x86_64")]
-                {
-                    // SSE2 is part of x86_64: four candidates per compare, one movemask.
-                    use std::arch::x86_64::*;
-                    // SAFETY: SSE2 is always available on x86_64; the loads stay below b.
-                    let mut mask = unsafe {
-                        let dx = _mm_sub_ps(_mm_loadu_ps(self.xs.as_ptr().add(a)), _mm_set1_ps(px));
-                        let dy = _mm_sub_ps(_mm_loadu_ps(self.ys.as_ptr().add(a)), _mm_set1_ps(py));
-                        let dz = _mm_sub_ps(_mm_loadu_ps(self.zs.as_ptr().add(a)), _mm_set1_ps(pz));
-                        let r2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
-                        _mm_movemask_ps(_mm_cmplt_ps(r2, _mm_set1_ps(lim))) as u32
-                    };
-                    while mask != 0 {
-                        let t = mask.trailing_zeros() as usize;
-                        mask &= mask - 1;
-                        exact!(a + t);
-                    }
-                    scan.a += 4;
-                    continue;
+                let mut mask = self.filter4(a, px, py, pz, lim);
+                while mask != 0 {
+                    let t = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    exact!(a + t);
                 }
-                #[cfg(target_arch = "aarch64")]
-                {
-                    // NEON is part of aarch64: four candidates per compare, the lanes' bits
-                    // gathered by a weighted horizontal add (no movemask on NEON).
-                    use std::arch::aarch64::*;
-                    // SAFETY: NEON is always available on aarch64; the loads stay below b.
-                    let mut mask = unsafe {
-                        let bit = vld1q_u32([1u32, 2, 4, 8].as_ptr());
-                        let dx = vsubq_f32(vld1q_f32(self.xs.as_ptr().add(a)), vdupq_n_f32(px));
-                        let dy = vsubq_f32(vld1q_f32(self.ys.as_ptr().add(a)), vdupq_n_f32(py));
-                        let dz = vsubq_f32(vld1q_f32(self.zs.as_ptr().add(a)), vdupq_n_f32(pz));
-                        let r2 = vaddq_f32(vaddq_f32(vmulq_f32(dx, dx), vmulq_f32(dy, dy)), vmulq_f32(dz, dz));
-                        vaddvq_u32(vandq_u32(vcltq_f32(r2, vdupq_n_f32(lim)), bit))
-                    };
-                    while mask != 0 {
-                        let t = mask.trailing_zeros() as usize;
-                        mask &= mask - 1;
-                        exact!(a + t);
-                    }
-                    scan.a += 4;
-                    continue;
-                }
+                scan.a += 4;
+                continue;
             }
             let (dx, dy, dz) = (self.xs[a] - px, self.ys[a] - py, self.zs[a] - pz);
             if dx * dx + dy * dy + dz * dz < lim {
@@ -1059,6 +986,47 @@ impl CellGrid {
             scan.a += 1;
         }
         kept
+    }
+
+    /// The baseline filter on candidates `a..a + 4` (all four must exist): a bit for each within
+    /// the squared radius `lim` of (px, py, pz), in single precision, with the arithmetic of the
+    /// wider filters. SSE2 on x86_64 (one movemask), NEON on aarch64 (the lanes' bits gathered by
+    /// a weighted horizontal add: NEON has no movemask), one by one elsewhere.
+    #[inline(always)]
+    fn filter4(&self, a: usize, px: f32, py: f32, pz: f32, lim: f32) -> u32 {
+        assert!(a + 4 <= self.xs.len() && a + 4 <= self.ys.len() && a + 4 <= self.zs.len());
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::*;
+            // SAFETY: SSE2 is part of x86_64; the unaligned loads stay within the arrays (above).
+            unsafe {
+                let dx = _mm_sub_ps(_mm_loadu_ps(self.xs.as_ptr().add(a)), _mm_set1_ps(px));
+                let dy = _mm_sub_ps(_mm_loadu_ps(self.ys.as_ptr().add(a)), _mm_set1_ps(py));
+                let dz = _mm_sub_ps(_mm_loadu_ps(self.zs.as_ptr().add(a)), _mm_set1_ps(pz));
+                let r2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
+                _mm_movemask_ps(_mm_cmplt_ps(r2, _mm_set1_ps(lim))) as u32
+            }
+        }
+        #[cfg(target_arch = "aarch64")]
+        {
+            use std::arch::aarch64::*;
+            // SAFETY: NEON is part of aarch64; the loads stay within the arrays (above).
+            unsafe {
+                let bit = vld1q_u32([1u32, 2, 4, 8].as_ptr());
+                let dx = vsubq_f32(vld1q_f32(self.xs.as_ptr().add(a)), vdupq_n_f32(px));
+                let dy = vsubq_f32(vld1q_f32(self.ys.as_ptr().add(a)), vdupq_n_f32(py));
+                let dz = vsubq_f32(vld1q_f32(self.zs.as_ptr().add(a)), vdupq_n_f32(pz));
+                let r2 = vaddq_f32(vaddq_f32(vmulq_f32(dx, dx), vmulq_f32(dy, dy)), vmulq_f32(dz, dz));
+                vaddvq_u32(vandq_u32(vcltq_f32(r2, vdupq_n_f32(lim)), bit))
+            }
+        }
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+        {
+            (0..4).fold(0u32, |mask, k| {
+                let (dx, dy, dz) = (self.xs[a + k] - px, self.ys[a + k] - py, self.zs[a + k] - pz);
+                mask | ((dx * dx + dy * dy + dz * dz < lim) as u32) << k
+            })
+        }
     }
 
     /// The AVX2 filter on candidates `a..min(a + 8, b)`: a bit for each within the squared radius
