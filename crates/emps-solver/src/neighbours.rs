@@ -1101,21 +1101,26 @@ impl CellGrid {
         }
         let base = pos.as_ptr() as *const f64;
         let (qx, qy, qz, vr2) = (_mm256_set1_pd(scan.pi0.x), _mm256_set1_pd(scan.y), _mm256_set1_pd(scan.pi0.z), _mm256_set1_pd(r2max));
-        let (one, three_halves, half_k) = (_mm_set1_epi32(1), _mm256_set1_pd(1.5), _mm256_set1_pd(0.5));
+        let (three_halves, half_k) = (_mm256_set1_pd(1.5), _mm256_set1_pd(0.5));
         let me = i as u32;
         let mut kept = 0usize;
+        // The lanes past the last candidate read particle i itself (a valid index, never kept).
+        packed[len..len + 3].fill(me);
         let mut g = 0;
         while g < len {
             let n = (len - g).min(4);
             let idx = _mm_loadu_si128(packed.as_ptr().add(g) as *const __m128i);
-            let lanes = _mm256_castsi256_pd(_mm256_cmpgt_epi64(_mm256_set1_epi64x(n as i64), _mm256_setr_epi64x(0, 1, 2, 3)));
-            let ox = _mm_add_epi32(_mm_slli_epi32(idx, 1), idx);
-            let oy = _mm_add_epi32(ox, one);
-            let oz = _mm_add_epi32(oy, one);
-            let zero = _mm256_setzero_pd();
-            let dx = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, ox, lanes), qx);
-            let dy = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, oy, lanes), qy);
-            let dz = _mm256_sub_pd(_mm256_mask_i32gather_pd::<8>(zero, base, oz, lanes), qz);
+            // Four positions loaded whole and transposed: on AMD's cores (Zen 3 here) three
+            // gathers of four cost more than these eight loads and five shuffles.
+            let at = |q: usize| base.add(3 * *packed.get_unchecked(g + q) as usize);
+            let (p0, p1, p2, p3) = (at(0), at(1), at(2), at(3));
+            let xy02 = _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(_mm_loadu_pd(p0)), _mm_loadu_pd(p2));
+            let xy13 = _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(_mm_loadu_pd(p1)), _mm_loadu_pd(p3));
+            let z01 = _mm_loadh_pd(_mm_load_sd(p0.add(2)), p1.add(2));
+            let z23 = _mm_loadh_pd(_mm_load_sd(p2.add(2)), p3.add(2));
+            let dx = _mm256_sub_pd(_mm256_unpacklo_pd(xy02, xy13), qx);
+            let dy = _mm256_sub_pd(_mm256_unpackhi_pd(xy02, xy13), qy);
+            let dz = _mm256_sub_pd(_mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(z01), z23), qz);
             let r2 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz));
             let inside = _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(r2, vr2)) as u32 & ((1u32 << n) - 1);
             let seed = _mm256_cvtps_pd(_mm_div_ps(_mm_set1_ps(1.0), _mm_sqrt_ps(_mm256_cvtpd_ps(r2))));
