@@ -670,9 +670,9 @@ impl CellGrid {
     /// after positions change and before the next neighbour pass.
     pub fn refresh_positions(&mut self, pos: &[DVec3]) {
         use rayon::prelude::*;
-        self.xs.resize(pos.len(), 0.0);
-        self.ys.resize(pos.len(), 0.0);
-        self.zs.resize(pos.len(), 0.0);
+        self.xs.resize(pos.len() + PAD, 0.0);
+        self.ys.resize(pos.len() + PAD, 0.0);
+        self.zs.resize(pos.len() + PAD, 0.0);
         let largest = pos.par_iter().map(|p| p.abs().max_element()).reduce(|| 0.0, f64::max);
         // Rounding to f32 moves each coordinate by at most half an ulp of the largest.
         self.filter_slack = 4.0 * f32::EPSILON as f64 * largest.max(1e-30);
@@ -814,6 +814,9 @@ impl CellGrid {
 
 /// Packed pairs are handed on once more than this many are waiting.
 const FLUSH: usize = 64;
+/// Entries past the last particle in the single-precision arrays, so that a wide filter may
+/// read a whole vector at the end of a row.
+const PAD: usize = 16;
 /// Room for FLUSH + 16 packed entries plus the 8 that a last group of the exact stage may store
 /// beyond them.
 const ROOM: usize = FLUSH + 16 + 8;
@@ -1031,10 +1034,11 @@ impl CellGrid {
 
     /// The AVX2 filter on candidates `a..min(a + 8, b)`: a bit for each within the squared radius
     /// `vl` of the point (vx, vy, vz), in single precision, with the arithmetic of the other
-    /// filters. A last partial group is read with a masked load (only lanes below `b`).
+    /// filters.
     ///
     /// # Safety
-    /// The CPU must have AVX2, and `b <= xs.len()`.
+    /// The CPU must have AVX2, and `a + 8 <= xs.len()` (so for any `a` below the particle count:
+    /// the arrays have PAD entries past it).
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     unsafe fn filter8(
@@ -1047,20 +1051,14 @@ impl CellGrid {
         vl: std::arch::x86_64::__m256,
     ) -> u32 {
         use std::arch::x86_64::*;
-        let left = b - a;
-        let (x, y, z) = if left >= 8 {
-            (_mm256_loadu_ps(self.xs.as_ptr().add(a)), _mm256_loadu_ps(self.ys.as_ptr().add(a)), _mm256_loadu_ps(self.zs.as_ptr().add(a)))
-        } else {
-            let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32(left as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
-            (
-                _mm256_maskload_ps(self.xs.as_ptr().add(a), lanes),
-                _mm256_maskload_ps(self.ys.as_ptr().add(a), lanes),
-                _mm256_maskload_ps(self.zs.as_ptr().add(a), lanes),
-            )
-        };
+        // Eight lanes read whatever the count (the arrays have PAD entries past the last
+        // particle), and the lanes past `b` are masked off afterwards: no branch on the row's
+        // tail, which the predictor misses once a row.
+        let (x, y, z) =
+            (_mm256_loadu_ps(self.xs.as_ptr().add(a)), _mm256_loadu_ps(self.ys.as_ptr().add(a)), _mm256_loadu_ps(self.zs.as_ptr().add(a)));
         let (dx, dy, dz) = (_mm256_sub_ps(x, vx), _mm256_sub_ps(y, vy), _mm256_sub_ps(z, vz));
         let r2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
-        let valid: u32 = if left >= 8 { 0xff } else { (1u32 << left) - 1 };
+        let valid = (1u32 << (b - a).min(8)) - 1;
         (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl)) as u32) & valid
     }
 
