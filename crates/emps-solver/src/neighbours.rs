@@ -149,7 +149,7 @@ impl Filter {
             use std::arch::is_x86_feature_detected as has;
             match self {
                 Filter::Sse2 => true,
-                Filter::Avx2 => has!("avx2") && has!("popcnt") && has!("bmi1"),
+                Filter::Avx2 => has!("avx2") && has!("fma") && has!("popcnt") && has!("bmi1"),
                 Filter::Avx512 => has!("avx512f") && has!("avx512vl") && has!("avx2") && has!("popcnt") && has!("bmi1"),
             }
         }
@@ -1071,7 +1071,7 @@ impl CellGrid {
     /// # Safety
     /// The CPU must have AVX2, and `pos.len() <= i32::MAX / 3`.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,popcnt,bmi1")]
+    #[target_feature(enable = "avx2,fma,popcnt,bmi1")]
     #[inline(never)]
     unsafe fn fill_avx2(&self, scan: &mut PairScan, i: usize, pos: &[DVec3], r2max: f64, out: &mut PairBatch) -> usize {
         use std::arch::x86_64::*;
@@ -1079,18 +1079,37 @@ impl CellGrid {
         let mut packed = [0u32; FLUSH + 8 + 3];
         let mut len = 0usize;
         let (vx, vz, vl) = (_mm256_set1_ps(scan.px), _mm256_set1_ps(scan.pz), _mm256_set1_ps(scan.lim));
+        let (xs, ys, zs) = (self.xs.as_ptr(), self.ys.as_ptr(), self.zs.as_ptr());
+        let (iota, eight) = (_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32(8));
         while len <= FLUSH {
             if scan.a < scan.b {
-                // The survivors' lane numbers from a table (AVX2 has no compress), in lane
-                // order, stored eight at a time: the same packing as a loop over the bits.
-                let mask = self.filter8(scan.a, scan.b, vx, _mm256_set1_ps(scan.fy), vz, vl);
-                let lanes = _mm256_loadu_si256(COMPRESS8[mask as usize].as_ptr() as *const __m256i);
-                _mm256_storeu_si256(
-                    packed.as_mut_ptr().add(len) as *mut __m256i,
-                    _mm256_add_epi32(_mm256_set1_epi32(scan.a as i32), lanes),
-                );
-                len += mask.count_ones() as usize;
-                scan.a += 8;
+                // The rest of the row, eight candidates at a time (whole vectors: the arrays
+                // are padded), until it ends or the batch is full. `lane` holds the candidates'
+                // indices; those at or past b are masked off.
+                let (mut a, b) = (scan.a, scan.b);
+                let (vy, vb) = (_mm256_set1_ps(scan.fy), _mm256_set1_epi32(b as i32));
+                let mut lane = _mm256_add_epi32(_mm256_set1_epi32(a as i32), iota);
+                loop {
+                    let dx = _mm256_sub_ps(_mm256_loadu_ps(xs.add(a)), vx);
+                    let dy = _mm256_sub_ps(_mm256_loadu_ps(ys.add(a)), vy);
+                    let dz = _mm256_sub_ps(_mm256_loadu_ps(zs.add(a)), vz);
+                    // Fused multiply-adds: a filter only has to keep every pair within the
+                    // radius (its margin covers either rounding); the exact stage decides.
+                    let r2 = _mm256_fmadd_ps(dz, dz, _mm256_fmadd_ps(dy, dy, _mm256_mul_ps(dx, dx)));
+                    let near = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl), _mm256_castsi256_ps(_mm256_cmpgt_epi32(vb, lane)));
+                    let mask = _mm256_movemask_ps(near) as usize;
+                    // The survivors' indices packed in lane order by a permutation from a table
+                    // (AVX2 has no compress), stored eight at a time.
+                    let order = _mm256_loadu_si256(COMPRESS8[mask].as_ptr() as *const __m256i);
+                    _mm256_storeu_si256(packed.as_mut_ptr().add(len) as *mut __m256i, _mm256_permutevar8x32_epi32(lane, order));
+                    len += mask.count_ones() as usize;
+                    a += 8;
+                    lane = _mm256_add_epi32(lane, eight);
+                    if a >= b || len > FLUSH {
+                        break;
+                    }
+                }
+                scan.a = a;
                 continue;
             }
             if scan.next_row == self.rows.len() || !self.next_row(scan, len > 0) {
