@@ -487,100 +487,91 @@ fn bucket_sort<T: Ord + Send + Sync + Copy + Default>(
     out
 }
 
-/// The triangles that share each edge: per undirected edge (low vertex, high vertex), the slots
-/// `3 t + k` of the triangles whose edge k (corner k to corner k + 1) it is, in that order, each
-/// as `2 slot + 1` where the triangle walks the edge from low to high, else `2 slot`.
-struct Edges {
-    entries: Vec<(u32, u32, u32)>,
+/// What [`manifold_adjacency`] finds for one triangle: its neighbours across its manifold edges
+/// (edges that exactly one other triangle shares) as (neighbour, whether both walk the edge in
+/// the same direction), in the order of the edges' (low vertex, high vertex); how many; whether
+/// it has an open or non-manifold edge; and the open edges and non-manifold edges it counts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Adjacent {
+    neighbours: [(u32, bool); 3],
+    count: u8,
+    open: bool,
+    open_edges: u8,
+    non_manifold_edges: u8,
 }
 
-impl Edges {
-    fn new(mesh: &Mesh) -> Edges {
-        let tris = &mesh.triangles;
-        let ends = |slot: usize| {
-            let tri = tris[slot / 3];
-            let (a, b) = (tri[slot % 3], tri[(slot + 1) % 3]);
-            (a.min(b), a.max(b))
-        };
-        assert!(tris.len() < (1 << 31) / 3, "more triangles than 31-bit edge slots");
-        let entries = bucket_sort(
-            tris.len() * 3,
-            mesh.vertices.len(),
-            |slot| ends(slot).0 as usize,
-            |slot| {
-                let tri = tris[slot / 3];
-                let (a, b) = (tri[slot % 3], tri[(slot + 1) % 3]);
-                (a.min(b), a.max(b), (2 * slot) as u32 | (a < b) as u32)
-            },
-        );
-        Edges { entries }
-    }
-
-    /// Calls `f` with each group of entries sharing one undirected edge, in parallel over chunks
-    /// of the table (each chunk starts at a group's first entry); returns what `f` gave, summed.
-    fn groups(&self, f: impl Fn(&[(u32, u32, u32)]) -> [usize; 2] + Sync) -> [usize; 2] {
-        let e = &self.entries;
-        let same_edge = |a: &(u32, u32, u32), b: &(u32, u32, u32)| (a.0, a.1) == (b.0, b.1);
-        chunk_cuts(e, 16384, same_edge)
-            .par_windows(2)
-            .map(|w| {
-                let e = &e[w[0]..w[1]];
-                runs(e, same_edge).map(|r| f(&e[r])).fold([0, 0], |a, b| [a[0] + b[0], a[1] + b[1]])
-            })
-            .reduce(|| [0, 0], |a, b| [a[0] + b[0], a[1] + b[1]])
-    }
-}
-
-fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
-    let n = mesh.triangles.len();
-    let edges = Edges::new(mesh);
-    // Adjacency through manifold edges, one per slot (triangle t's edge k at 3 t + k): the
-    // neighbour, with the top bit set when both walk the edge in the same direction.
-    use std::sync::atomic::{AtomicBool, AtomicU32, Ordering::Relaxed};
-    const NONE: u32 = u32::MAX;
-    // Triangle indices fit in 31 bits: `Edges::new` asserts fewer than 2^31 / 3 triangles.
-    let link: Vec<AtomicU32> = (0..3 * n).into_par_iter().map(|_| AtomicU32::new(NONE)).collect();
-    let open_tris: Vec<AtomicBool> = (0..n).into_par_iter().map(|_| AtomicBool::new(false)).collect();
+/// Every triangle's [`Adjacent`]. Through each vertex's corners: the triangles that share edge
+/// (a, b) of t are those with a corner at a, other than t's, whose next or previous corner is b
+/// (any two corners of a triangle are joined by one of its edges). The corners at a vertex
+/// are listed as (slot `3 u + k`, next corner's vertex, previous corner's vertex), in slot
+/// order. Each triangle is then done on its own, in parallel; a non-manifold edge is counted by
+/// the lowest of its slots, an open edge by its one slot.
+fn manifold_adjacency(mesh: &Mesh) -> Vec<Adjacent> {
     let tris = &mesh.triangles;
-    let [open_edges, non_manifold_edges] = edges.groups(|g| match g.len() {
-        1 => {
-            open_tris[g[0].2 as usize / 6].store(true, Relaxed);
-            [1, 0]
+    assert!(tris.len() < (1 << 31) / 3, "more triangles than 31-bit edge slots");
+    let nv = mesh.vertices.len();
+    let mut start = vec![0u32; nv + 1];
+    for t in tris {
+        for &v in t {
+            start[v as usize + 1] += 1;
         }
-        2 => {
-            let same = (g[0].2 & 1 == g[1].2 & 1) as u32;
-            let (s0, s1) = (g[0].2 >> 1, g[1].2 >> 1);
-            link[s0 as usize].store((s1 / 3) | (same << 31), Relaxed);
-            link[s1 as usize].store((s0 / 3) | (same << 31), Relaxed);
-            [0, 0]
+    }
+    for v in 0..nv {
+        start[v + 1] += start[v];
+    }
+    let mut fill = start.clone();
+    let mut corners = vec![[0u32; 3]; 3 * tris.len()];
+    for (t, tri) in tris.iter().enumerate() {
+        for k in 0..3 {
+            let v = tri[k] as usize;
+            corners[fill[v] as usize] = [(3 * t + k) as u32, tri[(k + 1) % 3], tri[(k + 2) % 3]];
+            fill[v] += 1;
         }
-        _ => {
-            for e in g {
-                open_tris[e.2 as usize / 6].store(true, Relaxed);
-            }
-            [0, 1]
-        }
-    });
-    report.open_edges += open_edges;
-    report.non_manifold_edges += non_manifold_edges;
-    let open_tris: Vec<bool> = open_tris.into_iter().map(AtomicBool::into_inner).collect();
-    // Each triangle's neighbours (neighbour, same direction) in the order of their edges (low
-    // vertex, high vertex), and how many.
-    let adjacency: Vec<([(u32, bool); 3], u8)> = (0..n)
+    }
+    drop(fill);
+    (0..tris.len())
         .into_par_iter()
         .map(|t| {
             let tri = tris[t];
             let mut found = [((0u32, 0u32), 0u32, false); 3];
-            let mut count = 0;
+            let mut out = Adjacent { neighbours: [(0, false); 3], count: 0, open: false, open_edges: 0, non_manifold_edges: 0 };
             for k in 0..3 {
-                let l = link[3 * t + k].load(Relaxed);
-                if l != NONE {
-                    let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                    found[count] = ((a.min(b), a.max(b)), l & !(1 << 31), l >> 31 == 1);
-                    count += 1;
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                let slot = (3 * t + k) as u32;
+                let (mut sharing, mut lowest, mut other) = (0, slot, (0u32, false));
+                for &[s, next, prev] in &corners[start[a as usize] as usize..start[a as usize + 1] as usize] {
+                    // The other triangle's slot of the edge: its edge from a when it walks a ->
+                    // b (b next), else its edge from b, the corner before a.
+                    let edge = if s == slot {
+                        continue;
+                    } else if next == b {
+                        s
+                    } else if prev == b {
+                        s - s % 3 + (s % 3 + 2) % 3
+                    } else {
+                        continue;
+                    };
+                    lowest = lowest.min(edge);
+                    other = (s / 3, next == b);
+                    sharing += 1;
+                }
+                match sharing {
+                    0 => {
+                        out.open = true;
+                        out.open_edges += 1;
+                    }
+                    1 => {
+                        found[out.count as usize] = ((a.min(b), a.max(b)), other.0, other.1);
+                        out.count += 1;
+                    }
+                    _ => {
+                        out.open = true;
+                        out.non_manifold_edges += (lowest == slot) as u8;
+                    }
                 }
             }
             // Three at most: a sorting network.
+            let count = out.count as usize;
             let mut swap_if = |i: usize, j: usize| {
                 if j < count && found[j].0 < found[i].0 {
                     found.swap(i, j);
@@ -589,10 +580,17 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
             swap_if(0, 1);
             swap_if(1, 2);
             swap_if(0, 1);
-            (found.map(|f| (f.1, f.2)), count as u8)
+            out.neighbours = found.map(|f| (f.1, f.2));
+            out
         })
-        .collect();
-    drop(link);
+        .collect()
+}
+
+fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
+    let n = mesh.triangles.len();
+    let adjacency = manifold_adjacency(mesh);
+    report.open_edges += adjacency.par_iter().map(|a| a.open_edges as usize).sum::<usize>();
+    report.non_manifold_edges += adjacency.par_iter().map(|a| a.non_manifold_edges as usize).sum::<usize>();
 
     // Bodies by breadth-first search; `flip[t]` makes t agree with the body's seed.
     let mut body = vec![u32::MAX; n];
@@ -610,8 +608,8 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
         body[seed] = id;
         queue.push_back(seed as u32);
         while let Some(t) = queue.pop_front() {
-            let (adjacent, count) = &adjacency[t as usize];
-            for &(u, same) in &adjacent[..*count as usize] {
+            let a = &adjacency[t as usize];
+            for &(u, same) in &a.neighbours[..a.count as usize] {
                 // Two triangles agree when they walk their shared edge in opposite directions.
                 let want = flip[t as usize] ^ same;
                 if body[u as usize] == u32::MAX {
@@ -646,7 +644,7 @@ fn orient(mesh: &mut Mesh, report: &mut MeshReport) {
     // Each body outward (positive signed volume).
     let mut closed = vec![true; bodies.len()];
     for (b, members) in bodies.iter().enumerate() {
-        if members.iter().any(|&t| open_tris[t as usize]) || inconsistent_bodies[b] {
+        if members.iter().any(|&t| adjacency[t as usize].open) || inconsistent_bodies[b] {
             closed[b] = false;
         }
         if signed_volume(mesh, members) < 0.0 {
@@ -849,6 +847,109 @@ mod tests {
         soup.extend(cube_soup(DVec3::ONE, 2.0));
         let (_, r) = repair(&soup, RepairOptions::default());
         assert_eq!((r.bodies, r.cavities), (2, 0));
+    }
+
+    /// The definition of [`manifold_adjacency`]: the slots grouped by undirected edge.
+    #[allow(clippy::type_complexity)]
+    fn adjacency_brute_force(mesh: &Mesh) -> (Vec<([(u32, bool); 3], u8)>, Vec<bool>, usize, usize) {
+        let tris = &mesh.triangles;
+        let mut groups: std::collections::BTreeMap<(u32, u32), Vec<(usize, bool)>> = Default::default();
+        for (t, tri) in tris.iter().enumerate() {
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                groups.entry((a.min(b), a.max(b))).or_default().push((t, a < b));
+            }
+        }
+        let mut open = vec![false; tris.len()];
+        let mut links: Vec<Vec<((u32, u32), u32, bool)>> = vec![Vec::new(); tris.len()];
+        let (mut open_edges, mut non_manifold) = (0, 0);
+        for (edge, g) in &groups {
+            match g.len() {
+                1 => {
+                    open[g[0].0] = true;
+                    open_edges += 1;
+                }
+                2 => {
+                    let same = g[0].1 == g[1].1;
+                    links[g[0].0].push((*edge, g[1].0 as u32, same));
+                    links[g[1].0].push((*edge, g[0].0 as u32, same));
+                }
+                _ => {
+                    non_manifold += 1;
+                    g.iter().for_each(|&(t, _)| open[t] = true);
+                }
+            }
+        }
+        let adjacency = links
+            .into_iter()
+            .map(|mut l| {
+                l.sort();
+                let mut out = [(0u32, false); 3];
+                for (q, &(_, u, same)) in l.iter().enumerate() {
+                    out[q] = (u, same);
+                }
+                (out, l.len() as u8)
+            })
+            .collect();
+        (adjacency, open, open_edges, non_manifold)
+    }
+
+    #[test]
+    fn manifold_adjacency_matches_the_edge_groups() {
+        let mut rnd = {
+            let mut state = 99u64;
+            move || {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (state >> 33) as usize
+            }
+        };
+        let sphere = repair(&crate::shapes::uv_sphere(DVec3::ZERO, 1.0, 12), RepairOptions::default()).0;
+        let mut meshes = vec![sphere.clone()];
+        // Open: triangles removed; flipped: some reversed; non-manifold: fins on edges, a
+        // fan of four around one edge.
+        let mut holed = sphere.clone();
+        for _ in 0..10 {
+            let t = rnd() % holed.triangles.len();
+            holed.triangles.remove(t);
+        }
+        meshes.push(holed);
+        let mut flipped = sphere.clone();
+        for t in 0..flipped.triangles.len() {
+            if rnd() % 3 == 0 {
+                flipped.triangles[t].swap(1, 2);
+            }
+        }
+        meshes.push(flipped);
+        let mut fins = sphere.clone();
+        for _ in 0..6 {
+            let tri = fins.triangles[rnd() % fins.triangles.len()];
+            fins.vertices.push(DVec3::new(3.0, rnd() as f64, 0.0));
+            let v = (fins.vertices.len() - 1) as u32;
+            fins.triangles.push(if rnd() % 2 == 0 { [tri[0], tri[1], v] } else { [tri[1], tri[0], v] });
+        }
+        meshes.push(fins);
+        let fan = Mesh {
+            vertices: (0..6).map(|k| DVec3::new(k as f64, (k * k) as f64, 1.0)).collect(),
+            triangles: vec![[0, 1, 2], [1, 0, 3], [0, 1, 4], [5, 1, 0], [2, 1, 3]],
+        };
+        meshes.push(fan);
+        let summary = |mesh: &Mesh| {
+            let a = manifold_adjacency(mesh);
+            let open: usize = a.iter().map(|a| a.open_edges as usize).sum();
+            let non_manifold: usize = a.iter().map(|a| a.non_manifold_edges as usize).sum();
+            (
+                a.iter().map(|a| (a.neighbours, a.count)).collect::<Vec<_>>(),
+                a.iter().map(|a| a.open).collect::<Vec<_>>(),
+                open,
+                non_manifold,
+            )
+        };
+        for (m, mesh) in meshes.iter().enumerate() {
+            assert_eq!(summary(mesh), adjacency_brute_force(mesh), "mesh {m}");
+        }
+        let (_, _, open, non_manifold) = summary(&meshes[3]);
+        assert!(open > 0 && non_manifold > 0, "the fins make open and non-manifold edges");
+        assert_eq!(summary(&meshes[4]).3, 1);
     }
 
     #[test]
