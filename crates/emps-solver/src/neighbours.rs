@@ -666,6 +666,18 @@ impl CellGrid {
         self.scan(i, pos, r2max, &rows[..n], &dys[..n], 3, f);
     }
 
+    /// Panics unless every candidate index (below the number of particles sorted) lies in `pos`
+    /// and a whole vector from it in the single-precision arrays (refreshed since the sort):
+    /// the wide filters and the exact stages read unchecked.
+    #[inline(always)]
+    fn check_lengths(&self, pos: &[DVec3]) {
+        let sorted = self.start.last().map_or(0, |&s| s as usize);
+        assert!(
+            sorted <= pos.len() && sorted + PAD <= self.xs.len() && sorted + PAD <= self.ys.len() && sorted + PAD <= self.zs.len(),
+            "the neighbour grid holds {sorted} particles: pass their positions, refreshed since the sort"
+        );
+    }
+
     /// Copies the positions into the single-precision arrays the candidate filter reads. Call
     /// after positions change and before the next neighbour pass.
     pub fn refresh_positions(&mut self, pos: &[DVec3]) {
@@ -713,6 +725,7 @@ impl CellGrid {
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn scan(&self, i: usize, pos: &[DVec3], r2max: f64, rows: &[isize], dys: &[isize], span: usize, mut f: impl FnMut(usize, DVec3, f64)) {
+        self.check_lengths(pos);
         let pi0 = pos[i];
         let (px, py0, pz) = (self.xs[i], self.ys[i], self.zs[i]);
         let loose = r2max.sqrt() + 2.0 * self.filter_slack;
@@ -882,6 +895,7 @@ impl CellGrid {
     /// call per pair, with its sums in memory: twice the time).
     #[inline(always)]
     pub fn for_each_pair(&self, i: usize, pos: &[DVec3], r2max: f64, mut f: impl FnMut(&Pair)) {
+        self.check_lengths(pos);
         let (px, py0, pz) = (self.xs[i], self.ys[i], self.zs[i]);
         let loose = r2max.sqrt() + 2.0 * self.filter_slack;
         let c = self.cell[i] as isize;
