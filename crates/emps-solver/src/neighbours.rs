@@ -186,7 +186,7 @@ macro_rules! neighbour_pass {
             #[allow(clippy::too_many_arguments)]
             unsafe fn wide($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,popcnt,bmi1")]
+            #[target_feature(enable = "avx2,fma,popcnt,bmi1")]
             #[allow(clippy::too_many_arguments)]
             unsafe fn avx2($grid: &CellGrid $(, $arg: $ty)*) $(-> $ret)? $body
             #[allow(clippy::too_many_arguments)]
@@ -749,24 +749,28 @@ impl CellGrid {
         #[cfg(target_arch = "x86_64")]
         if self.filter == Filter::Avx2 {
             use std::arch::x86_64::*;
-            // SAFETY: the AVX2 filter is only chosen where the CPU has AVX2; callers compiled for
-            // it by `neighbour_pass!` inline it. Full loads stay below b; the last partial group
-            // is read with a masked load, which touches only the lanes below b.
+            // SAFETY: the AVX2 filter is only chosen where the CPU has AVX2 and FMA; callers
+            // compiled for it by `neighbour_pass!` inline it. Rows end within the arrays, and
+            // whole vectors from below the particle count stay within their padding
+            // (`check_lengths` above).
             unsafe {
                 let (vx, vz, vl) = (_mm256_set1_ps(px), _mm256_set1_ps(pz), _mm256_set1_ps(lim));
+                let (iota, eight) = (_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32(8));
                 for (&row, &dy) in rows.iter().zip(dys) {
                     let (first, y) = self.row_start(c, row, dy, yc, pi0.y);
                     pi = DVec3::new(pi0.x, y, pi0.z);
                     let vy = _mm256_set1_ps(self.filter_y(y, pi0.y, py0));
                     let (mut a, b) = (self.start[first] as usize, self.start[first + span] as usize);
+                    let (vb, mut lane) = (_mm256_set1_epi32(b as i32), _mm256_add_epi32(_mm256_set1_epi32(a as i32), iota));
                     while a < b {
-                        let mut mask = self.filter8(a, b, vx, vy, vz, vl);
+                        let mut mask = self.filter8(a, lane, vb, vx, vy, vz, vl);
                         while mask != 0 {
                             let t = mask.trailing_zeros() as usize;
                             mask &= mask - 1;
                             exact!(a + t);
                         }
                         a += 8;
+                        lane = _mm256_add_epi32(lane, eight);
                     }
                 }
             }
@@ -1046,34 +1050,36 @@ impl CellGrid {
         }
     }
 
-    /// The AVX2 filter on candidates `a..min(a + 8, b)`: a bit for each within the squared radius
-    /// `vl` of the point (vx, vy, vz), in single precision, with the arithmetic of the other
-    /// filters.
+    /// The AVX2 filter on the eight candidates from `a` whose indices `lane` holds (a + 0..8): a
+    /// bit for each below `vb` (the row's end b in every lane) and within the squared radius `vl`
+    /// of the point (vx, vy, vz), in single precision. Whole vectors are read whatever the count
+    /// (the arrays have PAD entries past the last particle), so a row's tail needs no branch.
+    /// r^2 is taken by fused multiply-adds: a filter only has to keep every pair within the
+    /// radius (its margin covers either rounding), and the exact double-precision test decides.
     ///
     /// # Safety
-    /// The CPU must have AVX2, and `a + 8 <= xs.len()` (so for any `a` below the particle count:
-    /// the arrays have PAD entries past it).
+    /// The CPU must have AVX2 and FMA, and `a + 8 <= xs.len()` (so for any `a` below the
+    /// particle count: the arrays have PAD entries past it).
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn filter8(
         &self,
         a: usize,
-        b: usize,
+        lane: std::arch::x86_64::__m256i,
+        vb: std::arch::x86_64::__m256i,
         vx: std::arch::x86_64::__m256,
         vy: std::arch::x86_64::__m256,
         vz: std::arch::x86_64::__m256,
         vl: std::arch::x86_64::__m256,
-    ) -> u32 {
+    ) -> usize {
         use std::arch::x86_64::*;
-        // Eight lanes read whatever the count (the arrays have PAD entries past the last
-        // particle), and the lanes past `b` are masked off afterwards: no branch on the row's
-        // tail, which the predictor misses once a row.
-        let (x, y, z) =
-            (_mm256_loadu_ps(self.xs.as_ptr().add(a)), _mm256_loadu_ps(self.ys.as_ptr().add(a)), _mm256_loadu_ps(self.zs.as_ptr().add(a)));
-        let (dx, dy, dz) = (_mm256_sub_ps(x, vx), _mm256_sub_ps(y, vy), _mm256_sub_ps(z, vz));
-        let r2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
-        let valid = (1u32 << (b - a).min(8)) - 1;
-        (_mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl)) as u32) & valid
+        let dx = _mm256_sub_ps(_mm256_loadu_ps(self.xs.as_ptr().add(a)), vx);
+        let dy = _mm256_sub_ps(_mm256_loadu_ps(self.ys.as_ptr().add(a)), vy);
+        let dz = _mm256_sub_ps(_mm256_loadu_ps(self.zs.as_ptr().add(a)), vz);
+        let r2 = _mm256_fmadd_ps(dz, dz, _mm256_fmadd_ps(dy, dy, _mm256_mul_ps(dx, dx)));
+        let near = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl), _mm256_castsi256_ps(_mm256_cmpgt_epi32(vb, lane)));
+        _mm256_movemask_ps(near) as usize
     }
 
     /// The AVX2 pair path's next batch: candidates filtered eight at a time and packed until more
@@ -1089,11 +1095,11 @@ impl CellGrid {
     #[inline(never)]
     unsafe fn fill_avx2(&self, scan: &mut PairScan, i: usize, pos: &[DVec3], r2max: f64, out: &mut PairBatch) -> usize {
         use std::arch::x86_64::*;
-        // Room for FLUSH + 8 candidates, plus 3 a last group of four may read past them.
-        let mut packed = [0u32; FLUSH + 8 + 3];
+        // Room for FLUSH + 8 candidates, plus 3 a last group of four may read past them. Left
+        // uninitialised (as the AVX-512 fill's): every entry below len + 3 is written first.
+        let mut packed = [MaybeUninit::<u32>::uninit(); FLUSH + 8 + 3];
         let mut len = 0usize;
         let (vx, vz, vl) = (_mm256_set1_ps(scan.px), _mm256_set1_ps(scan.pz), _mm256_set1_ps(scan.lim));
-        let (xs, ys, zs) = (self.xs.as_ptr(), self.ys.as_ptr(), self.zs.as_ptr());
         let (iota, eight) = (_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32(8));
         while len <= FLUSH {
             if scan.a < scan.b {
@@ -1104,14 +1110,7 @@ impl CellGrid {
                 let (vy, vb) = (_mm256_set1_ps(scan.fy), _mm256_set1_epi32(b as i32));
                 let mut lane = _mm256_add_epi32(_mm256_set1_epi32(a as i32), iota);
                 loop {
-                    let dx = _mm256_sub_ps(_mm256_loadu_ps(xs.add(a)), vx);
-                    let dy = _mm256_sub_ps(_mm256_loadu_ps(ys.add(a)), vy);
-                    let dz = _mm256_sub_ps(_mm256_loadu_ps(zs.add(a)), vz);
-                    // Fused multiply-adds: a filter only has to keep every pair within the
-                    // radius (its margin covers either rounding); the exact stage decides.
-                    let r2 = _mm256_fmadd_ps(dz, dz, _mm256_fmadd_ps(dy, dy, _mm256_mul_ps(dx, dx)));
-                    let near = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, vl), _mm256_castsi256_ps(_mm256_cmpgt_epi32(vb, lane)));
-                    let mask = _mm256_movemask_ps(near) as usize;
+                    let mask = self.filter8(a, lane, vb, vx, vy, vz, vl);
                     // The survivors' indices packed in lane order by a permutation from a table
                     // (AVX2 has no compress), stored eight at a time.
                     let order = _mm256_loadu_si256(COMPRESS8[mask].as_ptr() as *const __m256i);
@@ -1136,14 +1135,14 @@ impl CellGrid {
         let me = i as u32;
         let mut kept = 0usize;
         // The lanes past the last candidate read particle i itself (a valid index, never kept).
-        packed[len..len + 3].fill(me);
+        packed[len..len + 3].fill(MaybeUninit::new(me));
         let mut g = 0;
         while g < len {
             let n = (len - g).min(4);
             let idx = _mm_loadu_si128(packed.as_ptr().add(g) as *const __m128i);
             // Four positions loaded whole and transposed: on AMD's cores (Zen 3 here) three
             // gathers of four cost more than these eight loads and five shuffles.
-            let at = |q: usize| base.add(3 * *packed.get_unchecked(g + q) as usize);
+            let at = |q: usize| base.add(3 * packed.get_unchecked(g + q).assume_init() as usize);
             let (p0, p1, p2, p3) = (at(0), at(1), at(2), at(3));
             let xy02 = _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(_mm_loadu_pd(p0)), _mm_loadu_pd(p2));
             let xy13 = _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(_mm_loadu_pd(p1)), _mm_loadu_pd(p3));
