@@ -89,12 +89,24 @@ impl Cpu {
             });
         }
         let grid = &self.grid;
-        let pos = &st.particles.pos;
+        let (pos, kind, group) = (&st.particles.pos, &st.particles.kind, &st.particles.group);
+        // Fixed walls and dummies (not gates or paddles) never move: where the grid's cells are
+        // those of the particles in their present order (after a sort, or a restored grid), a
+        // fixed particle's cell is the one it had, and need not be computed again.
+        let known = grid.cell.len() == n;
         self.scratch.cells.resize(n, 0);
         self.scratch.cells.par_chunks_mut(4096).enumerate().for_each(|(c, chunk)| {
             for (k, cell) in chunk.iter_mut().enumerate() {
-                let p = pos[c * 4096 + k];
-                *cell = if p.is_finite() { grid.cell_of(p) } else { OUTSIDE };
+                let i = c * 4096 + k;
+                let p = pos[i];
+                *cell = if known && group[i] == 0 && matches!(kind[i], Kind::Wall | Kind::Dummy) {
+                    debug_assert_eq!(grid.cell[i], grid.cell_of(p), "a fixed wall particle moved");
+                    grid.cell[i]
+                } else if p.is_finite() {
+                    grid.cell_of(p)
+                } else {
+                    OUTSIDE
+                };
             }
         });
         for i in 0..n {
