@@ -1,7 +1,7 @@
-//! A standing wave in a closed tank, periodic across its width: linear theory keeps its energy
-//! (the viscous decay of a 0.4 m wave over a few periods is under 0.1 %), so the mechanical
-//! energy it loses measures the method's own dissipation, the loss behind the wave flume's
-//! falling heights (docs/waves.md).
+//! A standing wave in a closed tank, periodic across its width: linear theory keeps its height
+//! (water's viscosity takes under 0.1 % of a 0.4 m wave over a few periods, and the free-slip
+//! walls have no boundary layer), so the height it loses measures the method's own dissipation,
+//! the loss behind the wave flume's falling heights (docs/waves.md).
 //!
 //! The tank is one wavelength long (the second sloshing mode); the water starts in its
 //! hydrostatic state with a flat surface and the velocity field of linear theory at the instant
@@ -109,8 +109,8 @@ impl Decay {
     }
 }
 
-/// Runs the wave of `w` for `periods` periods after `prerun` seconds of still water (with
-/// `prerun_tune` applied for the prerun only, then undone by `wave_tune`).
+/// Runs the wave of `w` for `periods` periods after `prerun` seconds of still water; `wave_tune`
+/// changes the parameters when the wave starts (after the prerun).
 fn measure(w: &Wave, sim: &mut Simulation, prerun: f64, periods: f64, wave_tune: impl FnOnce(&mut Parameters), trace: bool) -> Decay {
     while sim.time() < prerun {
         sim.advance().unwrap();
