@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Opt-in: issue 8's resting-block check as an ensemble. A single run of a block resting on the
+# floor settles into its own packing of the water around the block's contacts, and its fluid
+# force differs from the next run's by several per cent (docs/validation.md), so a 2-3 %
+# target needs the mean of several runs. This writes N copies of the built-in tetrapod's resting
+# case (density 2300, on the floor of a 0.3 x 0.2 m tank, 0.15 m of water), each with the
+# block's density changed by k x 1e-5 kg/m^3 (a change of roundings only; a body whose contacts
+# stay below the friction limit is not perturbed by its friction), runs them one after the other
+# and prints each run's mean fluid force over rho0 g V_cad from FROM s to the end, then the
+# ensemble's mean, standard deviation and standard error.
+#
+#   bench/resting_ensemble.sh [SPACING [RUNS [END [FROM [THREADS]]]]]
+#
+# Defaults: 0.01 m, 6 runs, 4 s, from 1 s, 2 threads (about 2 min a run at 10 mm on 2 cores;
+# 0.005 m takes about ten times as long). Output in out/resting_ensemble_SPACING/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+spacing=${1:-0.01}
+runs=${2:-6}
+end=${3:-4.0}
+from=${4:-1.0}
+threads=${5:-2}
+dir=out/resting_ensemble_$spacing
+mkdir -p "$dir"
+cargo build --release -q -p emps-cli
+for k in $(seq 0 $((runs - 1))); do
+  density=$(python3 -c "print(2300 + $k * 1e-5)")
+  case_file=$dir/run_$k.toml
+  cat > "$case_file" <<EOF
+[simulation]
+spacing = $spacing
+end_time = $end
+[output]
+interval = 1.0
+checkpoint_interval = 100.0
+[tank]
+min = [0.0, 0.0, 0.0]
+max = [0.3, 0.2, 0.25]
+[[fluid]]
+min = [0.0, 0.0, 0.0]
+max = [0.3, 0.2, 0.15]
+[[body]]
+name = "block"
+shape = "tetrapod"
+density = $density
+translate = [0.15, 0.1, 0.0]
+on_floor = true
+[[load]]
+name = "block"
+body = "block"
+EOF
+  ./target/release/emps run "$case_file" -o "$dir/run_$k" --threads "$threads" --quiet --force
+done
+python3 - "$dir" "$runs" "$from" <<'PY'
+import csv, json, statistics, sys
+folder, runs, start = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+ratios = []
+for k in range(runs):
+    run = f"{folder}/run_{k}"
+    body = json.load(open(f"{run}/summary.json"))["bodies"][0]
+    buoyancy = 1000.0 * 9.81 * body["cad_volume"]
+    with open(f"{run}/instruments/block.csv") as f:
+        rows = csv.reader(f)
+        head = next(rows)
+        t, fz = head.index("time [s]"), head.index("fz [N]")
+        values = [float(r[fz]) for r in rows if float(r[t]) >= start]
+    ratio = sum(values) / len(values) / buoyancy
+    ratios.append(ratio)
+    print(f"run {k}: fluid force up / rho0 g V_cad = {ratio:.4f} ({len(values)} samples)")
+if len(ratios) > 1:
+    sd = statistics.stdev(ratios)
+    print(f"mean {statistics.mean(ratios):.4f}, standard deviation {sd:.4f}, standard error {sd / len(ratios) ** 0.5:.4f}, {len(ratios)} runs")
+PY
