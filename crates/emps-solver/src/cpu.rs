@@ -99,7 +99,7 @@ impl Cpu {
             for (k, cell) in chunk.iter_mut().enumerate() {
                 let i = c * 4096 + k;
                 let p = pos[i];
-                *cell = if known && group[i] == 0 && matches!(kind[i], Kind::Wall | Kind::Dummy) {
+                *cell = if known && kind[i].is_fixed_boundary(group[i]) {
                     debug_assert_eq!(grid.cell[i], grid.cell_of(p), "a fixed wall particle moved");
                     grid.cell[i]
                 } else if p.is_finite() {

@@ -34,6 +34,13 @@ impl Kind {
     pub fn moves_freely(self) -> bool {
         matches!(self, Kind::Fluid | Kind::Rigid)
     }
+
+    /// A wall or dummy particle of the fixed boundary (group 0: the tank and the obstacles, not
+    /// a gate or paddle): it never moves.
+    #[inline(always)]
+    pub fn is_fixed_boundary(self, group: u16) -> bool {
+        matches!(self, Kind::Wall | Kind::Dummy) && group == 0
+    }
 }
 
 /// All particles. Arrays are reordered by cell regularly; `id` follows each particle.

@@ -270,7 +270,7 @@ fn build(spec: &SceneSpec, need_fluid: bool) -> Result<(Particles, Vec<Motion>, 
     report.solid_ids = vec![Vec::new(); spec.solids.len()];
     for (c, kind, group) in by_kind {
         let p = o + l0 * (DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) + DVec3::splat(0.5));
-        if matches!(kind, Kind::Wall | Kind::Dummy) && group == 0 {
+        if kind.is_fixed_boundary(group) {
             if let Some(&k) = solid_of.get(&c) {
                 report.solid_ids[k].push(particles.len() as u32);
             }

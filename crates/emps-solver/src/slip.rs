@@ -38,7 +38,7 @@ use std::collections::HashSet;
 use glam::DVec3;
 
 use crate::params::Parameters;
-use crate::particles::{Kind, Particles};
+use crate::particles::Particles;
 
 /// How the wall lattice acts along a wall (see the module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -67,7 +67,7 @@ impl Slip {
         let mut normals = vec![DVec3::ZERO; max_id];
         // Fixed boundary particles in id order (the same whatever the sort order).
         let mut list: Vec<(u32, DVec3)> = (0..particles.len())
-            .filter(|&i| matches!(particles.kind[i], Kind::Wall | Kind::Dummy) && particles.group[i] == 0)
+            .filter(|&i| particles.kind[i].is_fixed_boundary(particles.group[i]))
             .map(|i| (particles.id[i], particles.pos[i]))
             .collect();
         if list.is_empty() {
@@ -166,6 +166,7 @@ fn thin_axis(second: [[i64; 3]; 3]) -> DVec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::particles::Kind;
     use crate::scene::{build_scene, Box3, GateSpec, SceneSpec, TankSpec};
 
     fn scene(periodic: bool, gate: bool) -> (Particles, Parameters) {
