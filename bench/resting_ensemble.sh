@@ -2,10 +2,11 @@
 # Opt-in: issue 8's resting-block check as an ensemble. A single run of a block resting on the
 # floor settles into its own packing of the water around the block's contacts, and its fluid
 # force differs from the next run's by several per cent (docs/validation.md), so a 2-3 %
-# target needs the mean of several runs. This writes N copies of the built-in tetrapod's resting
-# case (density 2300, on the floor of a 0.3 x 0.2 m tank, 0.15 m of water), each with the
-# block's density changed by k x 1e-5 kg/m^3 (a change of roundings only; a body whose contacts
-# stay below the friction limit is not perturbed by its friction), runs them one after the other
+# target needs the mean of several runs. This writes N copies of cases/tetrapod_resting.toml
+# (the built-in tetrapod, density 2300, on the floor of a 0.3 x 0.2 m tank under 0.15 m of
+# water), each at SPACING and with the block's density changed by k x 1e-5 kg/m^3 (a change
+# of roundings only; a body whose contacts stay below the friction limit is not perturbed by
+# its friction), runs them one after the other
 # and prints each run's mean fluid force over rho0 g V_cad from FROM s to the end, then the
 # ensemble's mean, standard deviation and standard error.
 #
@@ -26,30 +27,9 @@ cargo build --release -q -p emps-cli
 for k in $(seq 0 $((runs - 1))); do
   density=$(python3 -c "print(2300 + $k * 1e-5)")
   case_file=$dir/run_$k.toml
-  cat > "$case_file" <<EOF
-[simulation]
-spacing = $spacing
-end_time = $end
-[output]
-interval = 1.0
-checkpoint_interval = 100.0
-[tank]
-min = [0.0, 0.0, 0.0]
-max = [0.3, 0.2, 0.25]
-[[fluid]]
-min = [0.0, 0.0, 0.0]
-max = [0.3, 0.2, 0.15]
-[[body]]
-name = "block"
-shape = "tetrapod"
-density = $density
-translate = [0.15, 0.1, 0.0]
-on_floor = true
-[[load]]
-name = "block"
-body = "block"
-EOF
-  ./target/release/emps run "$case_file" -o "$dir/run_$k" --threads "$threads" --quiet --force
+  # The shipped case with this run's spacing and density.
+  sed -e "s/^spacing = .*/spacing = $spacing/" -e "s/^density = .*/density = $density/" cases/tetrapod_resting.toml > "$case_file"
+  ./target/release/emps run "$case_file" -o "$dir/run_$k" --end-time "$end" --threads "$threads" --quiet --force
 done
 python3 - "$dir" "$runs" "$from" <<'PY'
 import csv, json, statistics, sys
