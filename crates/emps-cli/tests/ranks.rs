@@ -206,6 +206,57 @@ face = "y_max"
     assert_eq!(std::fs::read_dir(one.join("instruments")).unwrap().count(), 9);
 }
 
+/// In a tank periodic across y the instruments read through the seam, on ranks as on one process:
+/// a split run gathers the particles across the seam for them too (a collapsing column, gauges
+/// and a probe on the seam, a sensor beside it, floor and end-wall loads).
+#[test]
+fn instruments_on_a_periodic_seam_read_the_same_on_three_ranks() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = dir.path().join("periodic.toml");
+    std::fs::write(
+        &case,
+        r#"
+[simulation]
+spacing = 0.01
+end_time = 0.12
+wall_slip = "free"
+[output]
+interval = 0.06
+[tank]
+min = [0.0, 0.0, 0.0]
+max = [0.3, 0.08, 0.2]
+periodic = ["y"]
+[[fluid]]
+min = [0.0, 0.0, 0.0]
+max = [0.12, 0.08, 0.14]
+[[gauge]]
+name = "seam"
+position = [0.05, 0.0]
+[[gauge]]
+name = "top"
+position = [0.2, 0.079]
+[[probe]]
+name = "p"
+position = [0.06, 0.001, 0.04]
+[[pressure_sensor]]
+name = "x0"
+position = [0.0, 0.075, 0.03]
+[[load]]
+name = "floor"
+face = "floor"
+[[load]]
+name = "xmax"
+face = "x_max"
+"#,
+    )
+    .unwrap();
+    let (one, three) = (dir.path().join("one"), dir.path().join("three"));
+    ok(emps(&["run", s(&case), "-o", s(&one), "--quiet"]));
+    ok(emps(&["run", s(&case), "-o", s(&three), "--quiet", "--ranks", "3"]));
+    same_outputs(&one, &three);
+    assert_eq!(std::fs::read_dir(one.join("instruments")).unwrap().count(), 6);
+}
+
 /// A blow-up stops every rank at the same step: exit code 3, the same message, and the same last
 /// good state as on one process.
 #[test]

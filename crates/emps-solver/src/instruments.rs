@@ -30,6 +30,9 @@
 //!
 //!   With free-slip walls each term keeps its part along the wall particle's normal, as in the
 //!   step ([`crate::slip`]). Loads on bodies are the fluid and contact forces the body integrates each step.
+//!
+//! On a periodic y axis every query reads through the seam: each particle is seen at its image
+//! nearest the point, column or fluid particle asking ([`crate::neighbours::CellGrid::for_each_image_in_box`]).
 
 use glam::DVec3;
 
@@ -68,11 +71,11 @@ fn column(sim: &Simulation, x: f64, y: f64, radius: f64, floor: f64, along: glam
     let l0 = sim.params.spacing;
     let mut fluid: Vec<(f64, f64)> = Vec::new();
     let mut solid: Vec<f64> = Vec::new();
-    sim.for_each_in_column(x, y, radius, |i| {
+    sim.for_each_in_column(x, y, radius, |i, at| {
         if p.kind[i] == Kind::Fluid {
-            fluid.push((p.pos[i].z, along.x * p.pos[i].x + along.y * p.pos[i].y));
+            fluid.push((at.z, along.x * at.x + along.y * at.y));
         } else {
-            solid.push(p.pos[i].z);
+            solid.push(at.z);
         }
     });
     fluid.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
@@ -154,10 +157,10 @@ pub fn point_value(sim: &Simulation, x: DVec3, radius: f64) -> PointValue {
     let p = &sim.state.particles;
     let (rho0, g) = (sim.params.density, sim.params.gravity);
     let (mut num, mut vel, mut den) = (0.0, DVec3::ZERO, 0.0);
-    sim.for_each_near_point(x, radius, |i| {
+    sim.for_each_near_point(x, radius, |i, at| {
         if p.kind[i] == Kind::Fluid {
-            let w = wendland(p.pos[i].distance(x) / radius);
-            num += w * (p.pressure[i] + rho0 * g.dot(x - p.pos[i]));
+            let w = wendland(at.distance(x) / radius);
+            num += w * (p.pressure[i] + rho0 * g.dot(x - at));
             vel += w * p.vel[i];
             den += w;
         }
@@ -186,12 +189,13 @@ pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) 
     // The fluid particles that may lie within re of a member, in index order.
     let margin = DVec3::splat(re + if sim.drift().is_finite() { sim.drift() } else { 0.0 });
     let mut fluid: Vec<usize> = Vec::new();
-    sim.grid().for_each_in_box(lo - margin, hi + margin, |f| {
+    sim.grid().for_each_image_in_box(lo - margin, hi + margin, |f, _| {
         if p.kind[f] == Kind::Fluid {
             fluid.push(f);
         }
     });
     fluid.sort_unstable();
+    fluid.dedup();
     let n0_grad = sim.reference.n0_grad;
     let stiffness = sim.params.density * sim.params.sound_speed * sim.params.sound_speed;
     let parts: Vec<Load> = fluid
@@ -201,8 +205,8 @@ pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) 
             for &f in chunk {
                 let (xf, pf) = (p.pos[f], p.pressure[f]);
                 let (mut weight_sum, mut sum, mut moment) = (0.0, DVec3::ZERO, DVec3::ZERO);
-                sim.for_each_near_point(xf, re, |j| {
-                    let d = p.pos[j] - xf;
+                sim.for_each_near_point(xf, re, |j, xj| {
+                    let d = xj - xf;
                     let r2 = d.length_squared();
                     if j == f || r2 == 0.0 || r2 >= re * re {
                         return;

@@ -540,17 +540,59 @@ impl CellGrid {
     /// Calls `f(j)` for every particle j within `radius` of the point `x` at positions `pos`,
     /// where no particle has moved farther than `margin` since the grid was built; in particle
     /// order within each row of cells, rows in a fixed order (so sums over them are deterministic).
-    pub fn for_each_near_point(&self, x: DVec3, radius: f64, margin: f64, pos: &[DVec3], mut f: impl FnMut(usize)) {
+    ///
+    /// `f` gets j and the position of j's image seen from `x`: its own position, or on a periodic
+    /// y axis the one shifted by a period where j lies across the seam (see
+    /// [`for_each_image_in_box`](Self::for_each_image_in_box)).
+    pub fn for_each_near_point(&self, x: DVec3, radius: f64, margin: f64, pos: &[DVec3], mut f: impl FnMut(usize, DVec3)) {
         if radius.is_nan() || radius < 0.0 {
             return;
         }
         let r2 = radius * radius;
         let reach = DVec3::splat(radius + margin);
-        self.for_each_in_box(x - reach, x + reach, |j| {
-            if pos[j].distance_squared(x) <= r2 {
-                f(j);
+        self.for_each_image_in_box(x - reach, x + reach, |j, shift| {
+            let image = if shift == 0.0 { pos[j] } else { pos[j] + DVec3::new(0.0, shift, 0.0) };
+            if image.distance_squared(x) <= r2 {
+                f(j, image);
             }
         });
+    }
+
+    /// Like [`for_each_in_box`](Self::for_each_in_box), and on a periodic y axis also through
+    /// the seam: the rows of cells past either end of the period are those at the other end,
+    /// and `f(j, shift)` gets the y shift (0, or a whole number of periods) that brings j's
+    /// position into the box's frame. A box longer than the period covers each row once, from
+    /// its lower end. Without a periodic axis the shift is 0 and the order is
+    /// `for_each_in_box`'s; with one, rows within the period come in the same order too.
+    pub fn for_each_image_in_box(&self, lo: DVec3, hi: DVec3, mut f: impl FnMut(usize, f64)) {
+        let Some(per) = self.periodic_y else {
+            return self.for_each_in_box(lo, hi, |j| f(j, 0.0));
+        };
+        if self.cell.is_empty() || !lo.is_finite() || !hi.is_finite() {
+            return;
+        }
+        let m = self.per_reach;
+        let a = ((lo - self.origin) / self.cell_size).floor();
+        let b = ((hi - self.origin) / self.cell_size).floor();
+        let clamp = |v: f64, k: usize| (v + m[k] as f64).clamp(0.0, (self.dims[k] - 1) as f64) as usize;
+        let (x0, x1) = (clamp(a.x, 0), clamp(b.x, 0));
+        let (z0, z1) = (clamp(a.z, 2), clamp(b.z, 2));
+        let cells = per.cells as i64;
+        // Unwrapped row numbers (0..cells is the period), bounded so that the casts cannot overflow.
+        let bound = 1e15;
+        let y0 = a.y.clamp(-bound, bound) as i64;
+        let y1 = (b.y.clamp(-bound, bound) as i64).min(y0 + cells - 1);
+        for z in z0..=z1 {
+            for yy in y0..=y1 {
+                let y = yy.rem_euclid(cells) as usize + m[1];
+                let shift = yy.div_euclid(cells) as f64 * per.length;
+                let row = (z * self.dims[1] + y) * self.dims[0];
+                let (s, e) = (self.start[row + x0] as usize, self.start[row + x1 + 1] as usize);
+                for j in s..e {
+                    f(j, shift);
+                }
+            }
+        }
     }
 
     /// Calls `f(j)` for every particle binned in a cell that overlaps the box `[lo, hi]`
@@ -1443,6 +1485,27 @@ mod tests {
                 }
             }
             assert!(wrapped_pairs > 100, "{wrapped_pairs} pairs across the period's ends");
+            // The point query (the instruments'): every particle within a radius of a point,
+            // through the seam, each once, seen at its nearest image; points on and off the seam,
+            // some outside the period.
+            let mut seen_across = 0;
+            for k in 0..200 {
+                let x = DVec3::new(lo.x + 0.2 * rnd(), lo.y - 0.01 + (period + 0.02) * rnd(), lo.z + 0.1 * rnd());
+                let radius = if k % 2 == 0 { re } else { 0.5 * re };
+                let mut found = Vec::new();
+                grid.for_each_near_point(x, radius, skin, &moved, |j, at| {
+                    assert!((at - x - image(moved[j] - x)).length() < 1e-12, "point {x}, particle {j} seen at {at}");
+                    seen_across += (at.y != moved[j].y) as usize;
+                    found.push(j);
+                });
+                let n = found.len();
+                found.sort();
+                found.dedup();
+                assert_eq!(found.len(), n, "point {x}: a particle seen twice");
+                let brute: Vec<usize> = (0..moved.len()).filter(|&j| image(moved[j] - x).length() <= radius).collect();
+                assert_eq!(found, brute, "point {x}, radius {radius}, cells per reach {per_reach:?}");
+            }
+            assert!(seen_across > 20, "{seen_across} particles seen across the seam");
         }
         // Too narrow a period is refused.
         assert!(

@@ -269,29 +269,31 @@ impl Simulation {
         self.backend.grid().filter()
     }
 
-    /// Calls `f(i)` for every particle within `radius` of `x` (the point query of the
-    /// instruments), in a fixed order.
-    pub fn for_each_near_point(&self, x: DVec3, radius: f64, f: impl FnMut(usize)) {
+    /// Calls `f(i, image)` for every particle within `radius` of `x` (the point query of the
+    /// instruments), in a fixed order. `image` is i's position as seen from `x`: on a periodic y
+    /// axis, shifted by a period where i lies across the seam; otherwise its own.
+    pub fn for_each_near_point(&self, x: DVec3, radius: f64, f: impl FnMut(usize, DVec3)) {
         let drift = self.backend.drift();
         let margin = if drift.is_finite() { drift } else { 0.0 };
         self.backend.grid().for_each_near_point(x, radius, margin, &self.state.particles.pos, f);
     }
 
-    /// Calls `f(i)` for every particle whose centre lies within `radius` of the vertical line
-    /// through (x, y), from the bottom of the grid to its top, in a fixed order.
-    pub fn for_each_in_column(&self, x: f64, y: f64, radius: f64, mut f: impl FnMut(usize)) {
+    /// Calls `f(i, image)` for every particle whose centre (its image, as in
+    /// [`for_each_near_point`](Self::for_each_near_point)) lies within `radius` of the vertical
+    /// line through (x, y), from the bottom of the grid to its top, in a fixed order.
+    pub fn for_each_in_column(&self, x: f64, y: f64, radius: f64, mut f: impl FnMut(usize, DVec3)) {
         let drift = self.backend.drift();
         let margin = if drift.is_finite() { drift } else { 0.0 };
         let reach = radius + margin;
         let (lo, hi) = (self.params.domain_min, self.params.domain_max);
         let pos = &self.state.particles.pos;
-        self.backend.grid().for_each_in_box(
+        self.backend.grid().for_each_image_in_box(
             DVec3::new(x - reach, y - reach, lo.z - reach),
             DVec3::new(x + reach, y + reach, hi.z + reach),
-            |j| {
-                let d = pos[j];
+            |j, shift| {
+                let d = if shift == 0.0 { pos[j] } else { pos[j] + DVec3::new(0.0, shift, 0.0) };
                 if (d.x - x) * (d.x - x) + (d.y - y) * (d.y - y) < radius * radius {
-                    f(j);
+                    f(j, d);
                 }
             },
         );

@@ -129,3 +129,53 @@ fn free_slip_results_do_not_depend_on_the_thread_count() {
     assert_eq!(bits(&a.1), bits(&b.1));
     assert_eq!(a.2.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), b.2.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
 }
+
+/// Still water in a tank periodic across y: the instruments read the same wherever they stand,
+/// on the seam as in the middle. A floor strip straddling the seam carries the load of a strip
+/// in the middle, the whole floor carries the water's weight, a point on the seam sees as much
+/// fluid as one in the middle, and a gauge on the seam reads the same level.
+#[test]
+fn instruments_read_across_a_periodic_seam() {
+    let l0 = 0.01;
+    let (length, width, depth) = (0.1, 0.08, 0.06);
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(length, width, depth + 0.04) };
+    let (mut particles, gates, bodies) = water_in_tank(l0, interior, DVec3::new(length, width, depth), true);
+    let margin = DVec3::new(0.05, 0.0, 0.05);
+    let mut params = Parameters::new(l0, (2.0 * 9.81 * depth).sqrt(), interior.min - margin, interior.max + margin);
+    params.periodic_y = true;
+    params.wall_slip = WallSlip::Free;
+    initial::hydrostatic(&mut particles, DVec3::ZERO, &params).unwrap();
+    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+    let floor = |p: &Particles, j: usize| !p.kind[j].moves_freely() && p.pos[j].z < 0.0;
+    // Floor strips 2 spacings wide (in y), a quarter of the period: one in the middle, one
+    // across the seam at y = 0.
+    let strip = |p: &Particles, j: usize, y0: f64| floor(p, j) && (p.pos[j].y - y0).rem_euclid(width) < 2.0 * l0;
+    let (below, above) = (DVec3::new(-0.1, -0.1, -0.1), DVec3::new(0.2, 0.2, 0.0));
+    let (mut middle, mut seam, mut whole, mut samples) = (0.0, 0.0, 0.0, 0);
+    // Averaged over 0.2 to 0.6 s: the load rings by a third about its mean at this size.
+    while sim.time() < 0.6 {
+        sim.advance().unwrap();
+        if sim.time() > 0.2 && sim.state.step.is_multiple_of(4) {
+            let p = &sim.state.particles;
+            middle += instruments::wall_load(&sim, below, above, |j| strip(p, j, 0.03), DVec3::ZERO).force.z;
+            seam += instruments::wall_load(&sim, below, above, |j| strip(p, j, -l0), DVec3::ZERO).force.z;
+            whole += instruments::wall_load(&sim, below, above, |j| floor(p, j), DVec3::ZERO).force.z;
+            samples += 1;
+        }
+    }
+    let (middle, seam, whole) = (middle / samples as f64, seam / samples as f64, whole / samples as f64);
+    let weight = 1000.0 * 9.81 * depth * length * width;
+    eprintln!("floor strips: middle {middle:.4} N, across the seam {seam:.4} N; whole floor {whole:.4} N, weight {weight:.4} N");
+    assert!((seam / middle - 1.0).abs() < 0.02, "strip across the seam {seam:.4} N, in the middle {middle:.4} N");
+    assert!((-whole / weight - 1.0).abs() < 0.03, "whole floor {:.4} N against the weight {weight:.4} N", -whole);
+    // Points at mid-depth: as much fluid around one on the seam as around one in the middle.
+    let (a, b) = (DVec3::new(0.05, 0.035, 0.03), DVec3::new(0.05, 0.0, 0.03));
+    let (pa, pb) = (instruments::point_value(&sim, a, 2.0 * l0), instruments::point_value(&sim, b, 2.0 * l0));
+    eprintln!("points: middle {:.1} Pa weight {:.3}, seam {:.1} Pa weight {:.3}", pa.pressure, pa.weight, pb.pressure, pb.weight);
+    assert!((pb.weight / pa.weight - 1.0).abs() < 0.05, "weight on the seam {:.3}, in the middle {:.3}", pb.weight, pa.weight);
+    assert!((pb.pressure / pa.pressure - 1.0).abs() < 0.03, "pressure on the seam {:.1}, in the middle {:.1}", pb.pressure, pa.pressure);
+    // Gauges in the middle and on the seam, with a radius that reaches across it.
+    let (la, lb) = (instruments::water_level(&sim, 0.05, 0.035, 1.5 * l0, 0.0), instruments::water_level(&sim, 0.05, 0.0, 1.5 * l0, 0.0));
+    eprintln!("levels: middle {:.4} m, seam {:.4} m", la.surface, lb.surface);
+    assert!((la.surface - lb.surface).abs() < 0.25 * l0, "level on the seam {:.4}, in the middle {:.4}", lb.surface, la.surface);
+}
