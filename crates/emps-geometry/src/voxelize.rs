@@ -299,14 +299,15 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
     }
     starts.push(crossings.len());
     let x_of = |i: i64| lattice.point([i + grid_min[0], 0, 0]).x;
-    let per_row: Vec<Vec<[i64; 3]>> = starts
+    // Per row, the runs of inside cells (first, past the last); then each row's cells written
+    // straight into its place of one array (no per-row vectors to gather).
+    let runs: Vec<Vec<(i64, i64)>> = starts
         .par_windows(2)
         .map(|w| {
             let group = &crossings[w[0]..w[1]];
-            let row = group[0].row as i64;
-            let (j, k) = (row % ny + grid_min[1], row / ny + grid_min[2]);
-            let mut out = Vec::new();
+            let mut out: Vec<(i64, i64)> = Vec::new();
             let (mut next, mut winding, mut count) = (0usize, 0i32, 0u32);
+            let mut open: Option<i64> = None;
             for i in 0..dims[0] as i64 {
                 let x = x_of(i);
                 while next < group.len() && group[next].x <= x {
@@ -315,15 +316,44 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
                     next += 1;
                 }
                 let inside = if parity { count % 2 == 1 } else { winding != 0 };
-                if inside {
-                    out.push([i + grid_min[0], j, k]);
+                match (inside, open) {
+                    (true, None) => open = Some(i),
+                    (false, Some(a)) => {
+                        out.push((a, i));
+                        open = None;
+                    }
+                    _ => {}
                 }
                 if next == group.len() && !inside {
                     break;
                 }
             }
+            if let Some(a) = open {
+                out.push((a, dims[0] as i64));
+            }
             out
         })
         .collect();
-    per_row.concat()
+    let total: usize = runs.iter().flatten().map(|&(a, b)| (b - a) as usize).sum();
+    let mut cells = vec![[0i64; 3]; total];
+    let mut slices: Vec<&mut [[i64; 3]]> = Vec::with_capacity(runs.len());
+    let mut rest: &mut [[i64; 3]] = &mut cells;
+    for r in &runs {
+        let len: usize = r.iter().map(|&(a, b)| (b - a) as usize).sum();
+        let (part, tail) = std::mem::take(&mut rest).split_at_mut(len);
+        slices.push(part);
+        rest = tail;
+    }
+    slices.into_par_iter().zip(runs.par_iter().zip(starts.par_windows(2))).for_each(|(part, (r, w))| {
+        let row = crossings[w[0]].row as i64;
+        let (j, k) = (row % ny + grid_min[1], row / ny + grid_min[2]);
+        let mut at = 0;
+        for &(a, b) in r {
+            for i in a..b {
+                part[at] = [i + grid_min[0], j, k];
+                at += 1;
+            }
+        }
+    });
+    cells
 }
