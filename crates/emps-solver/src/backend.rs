@@ -2,7 +2,7 @@
 //! stages, backend).
 //!
 //! [`Simulation::advance`](crate::Simulation::advance) is the list of METHOD.md section 5's
-//! stages; each is a call on a [`Backend`] over the [`State`](crate::State). Two backends
+//! stages; each is a call on a [`Backend`] over the [`State`]. Two backends
 //! implement it:
 //!
 //! - [`Cpu`](crate::cpu::Cpu): one process. It owns the neighbour grid, the work arrays, the

@@ -40,7 +40,7 @@ use crate::kernel::weights;
 use crate::neighbours::{neighbour_pass, CellGrid, Pair};
 use crate::particles::Kind;
 
-/// Status of a particle in [`extrapolate`]: nobody needs its pressure.
+/// Status of a particle in the extrapolation (`extrapolate`): nobody needs its pressure.
 pub const NOT_NEEDED: u8 = 0;
 /// Another body's particle has it within re.
 pub const NEEDED: u8 = 1;
