@@ -472,3 +472,92 @@ fn a_held_sphere_in_still_water() {
         each.join(" ")
     );
 }
+
+/// Issue 8's floating box, resolved in particles: a box 100 x 100 x 50 mm of density 500 in a
+/// square tank `TANK` m wide (default 0.3) with `DEPTH` m of water (0.15), from the hydrostatic
+/// start with its bottom at Archimedes' draft (25 mm; metacentric height 21 mm, so it floats
+/// upright) below the still level, run to `END` s (default 3) at `L0` (m, default 0.01; 0.005 is
+/// the 2 % row). Opt-in; it prints and asserts nothing:
+/// `L0=0.005 TANK=0.2 DEPTH=0.1 END=2 cargo test --release -p emps-solver --test rigid_body floating_box_draft -- --ignored --nocapture`.
+/// The draft is read from `FROM` s (default 1) on as the still level less the box's bottom (its
+/// centre of mass less half its height, from the pose), with the level read two ways: by four
+/// gauges between the box and the tank's corners, and from the pressure at four probes 3 cm
+/// below the box's mid-draft (z + P / (rho0 g)). Results in docs/validation.md.
+#[test]
+#[ignore]
+fn floating_box_draft() {
+    let env = |name: &str, d: f64| std::env::var(name).ok().map(|v| v.parse::<f64>().unwrap()).unwrap_or(d);
+    let l0 = env("L0", 0.01);
+    let end = env("END", 3.0);
+    let from = env("FROM", 1.0);
+    let tank = env("TANK", 0.3);
+    let depth = env("DEPTH", 0.15);
+    let (side, height, density) = (0.1, 0.05, 500.0);
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(tank, tank, depth + 0.1) };
+    let cells = |x: f64| (x / l0).round() as i64;
+    let draft0 = density / 1000.0 * height;
+    let lo = [cells((tank - side) / 2.0), cells((tank - side) / 2.0), cells(depth - draft0)];
+    let box_spec = body("box", block(lo, [cells(side), cells(side), cells(height)]), density);
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
+        fluids: vec![Box3 { min: interior.min, max: DVec3::new(interior.max.x, interior.max.y, depth) }],
+        gates: vec![],
+        solids: vec![],
+        bodies: vec![box_spec],
+    };
+    let (mut particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let margin = DVec3::splat(6.0 * l0);
+    let params = Parameters::new(l0, (2.0 * 9.81 * depth).sqrt(), interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
+    initial::hydrostatic(&mut particles, DVec3::ZERO, &params).unwrap();
+    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+    sim.tank = Some(interior);
+    let (a, b) = (0.25 * (tank - side), tank - 0.25 * (tank - side));
+    let corners = [(a, a), (b, a), (a, b), (b, b)];
+    let (mut gauge, mut probe, mut bottom, mut tilt, mut n) = (0.0, 0.0, 0.0, 0.0f64, 0);
+    let mut window = (0.0, 0.0, 0.0, 0);
+    while sim.time() < end {
+        sim.advance().unwrap();
+        if sim.time() < from || !sim.state.step.is_multiple_of(10) {
+            continue;
+        }
+        let b = &sim.state.bodies[0];
+        let g = corners.iter().map(|&(x, y)| instruments::water_level(&sim, x, y, 1.5 * l0, 0.0).surface).sum::<f64>() / 4.0;
+        let z = depth - 0.5 * draft0 - 0.03;
+        let p = corners
+            .iter()
+            .map(|&(x, y)| z + instruments::point_value(&sim, DVec3::new(x, y, z), 2.0 * l0).pressure / (1000.0 * 9.81))
+            .sum::<f64>()
+            / 4.0;
+        let bot = b.position.z - height / 2.0;
+        gauge += g;
+        probe += p;
+        bottom += bot;
+        tilt = tilt.max(b.orientation.angle_between(glam::DQuat::IDENTITY).to_degrees());
+        n += 1;
+        window = (window.0 + g, window.1 + p, window.2 + bot, window.3 + 1);
+        if (sim.time() * 2.0).fract() < (sim.params.dt * 10.0 * 2.0) {
+            let k = window.3 as f64;
+            eprintln!(
+                "t {:.2}: draft by gauges {:.5} m, by probes {:.5} m (levels {:.5}, {:.5}; bottom {:.5})",
+                sim.time(),
+                (window.0 - window.2) / k,
+                (window.1 - window.2) / k,
+                window.0 / k,
+                window.1 / k,
+                window.2 / k
+            );
+            window = (0.0, 0.0, 0.0, 0);
+        }
+    }
+    let k = n as f64;
+    let (gauge, probe, bottom) = (gauge / k, probe / k, bottom / k);
+    eprintln!(
+        "l0 {l0}, tank {tank} m, depth {depth} m: mean over {from}-{end} s: draft by gauges {:.5} m ({:.4} of {draft0}), by probes {:.5} m ({:.4}); levels {gauge:.5} / {probe:.5} m, bottom {bottom:.5} m, largest tilt {tilt:.2} degrees",
+        gauge - bottom,
+        (gauge - bottom) / draft0,
+        probe - bottom,
+        (probe - bottom) / draft0
+    );
+}
