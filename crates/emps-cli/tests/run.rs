@@ -197,6 +197,29 @@ fn check_prints_counts_and_time_step() {
     assert!(text.contains("Courant numbers: acoustic c dt / l0 = 0.400"), "{text}");
 }
 
+/// Every shipped case is valid as shipped: `emps check` accepts it and builds particles. The
+/// armour case settles its layer before it can count (minutes); the armour tests check it with
+/// a short settling phase instead (`the_shipped_armour_case_runs_short`).
+#[test]
+fn every_shipped_case_passes_check() {
+    let cases = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../cases");
+    let mut names: Vec<PathBuf> =
+        std::fs::read_dir(&cases).unwrap().flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "toml")).collect();
+    names.sort();
+    let mut checked = 0;
+    for case in &names {
+        if std::fs::read_to_string(case).unwrap().contains("[[armour]]") {
+            eprintln!("{}: armour, checked by the armour tests", case.display());
+            continue;
+        }
+        let out = ok(emps(&["check", s(case)]));
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.contains(": valid") && text.contains(" in all)") && !text.contains(" (0 in all)"), "{}: {text}", case.display());
+        checked += 1;
+    }
+    assert!(checked >= 8, "only {checked} shipped cases found in {}", cases.display());
+}
+
 fn pvd_has_part(out: &Path, part: u32) -> bool {
     std::fs::read_to_string(out.join("particles.pvd")).unwrap().contains(&format!("part=\"{part}\""))
 }

@@ -537,7 +537,7 @@ impl CellGrid {
 }
 
 impl CellGrid {
-    /// Calls `f(j)` for every particle j within `radius` of the point `x` at positions `pos`,
+    /// Calls `f(j, image)` for every particle j within `radius` of the point `x` at positions `pos`,
     /// where no particle has moved farther than `margin` since the grid was built; in particle
     /// order within each row of cells, rows in a fixed order (so sums over them are deterministic).
     ///
