@@ -117,7 +117,18 @@ fn momentum_lost_by_the_body_is_gained_by_the_fluid() {
 /// Water `depth` deep over the whole floor of a tank with 2 wall and 2 dummy layers at l0 = 1 cm,
 /// with `bodies` (the water they overlap removed), the bodies touching the tank's faces as planes.
 fn pool(interior: Box3, depth: f64, bodies: Vec<BodySpec>, wall_pressure: WallPressure) -> (Simulation, SceneReport) {
-    let l0 = 0.01;
+    pool_at(0.01, interior, depth, bodies, wall_pressure, false)
+}
+
+/// [`pool`] at spacing `l0`, the water on the lattice or in its hydrostatic state.
+fn pool_at(
+    l0: f64,
+    interior: Box3,
+    depth: f64,
+    bodies: Vec<BodySpec>,
+    wall_pressure: WallPressure,
+    hydrostatic: bool,
+) -> (Simulation, SceneReport) {
     let spec = SceneSpec {
         spacing: l0,
         origin: DVec3::ZERO,
@@ -127,11 +138,14 @@ fn pool(interior: Box3, depth: f64, bodies: Vec<BodySpec>, wall_pressure: WallPr
         solids: vec![],
         bodies,
     };
-    let (particles, gates, bodies, report) = build_scene(&spec).unwrap();
+    let (mut particles, gates, bodies, report) = build_scene(&spec).unwrap();
     let u_max = (2.0 * 9.81 * depth).sqrt();
     let margin = DVec3::splat(6.0 * l0);
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
     params.wall_pressure = wall_pressure;
+    if hydrostatic {
+        initial::hydrostatic(&mut particles, spec.origin, &params).unwrap();
+    }
     let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
     sim.tank = Some(interior);
     (sim, report)
@@ -498,21 +512,7 @@ fn floating_box_draft() {
     let draft0 = density / 1000.0 * height;
     let lo = [cells((tank - side) / 2.0), cells((tank - side) / 2.0), cells(depth - draft0)];
     let box_spec = body("box", block(lo, [cells(side), cells(side), cells(height)]), density);
-    let spec = SceneSpec {
-        spacing: l0,
-        origin: DVec3::ZERO,
-        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: false }),
-        fluids: vec![Box3 { min: interior.min, max: DVec3::new(interior.max.x, interior.max.y, depth) }],
-        gates: vec![],
-        solids: vec![],
-        bodies: vec![box_spec],
-    };
-    let (mut particles, gates, bodies, _) = build_scene(&spec).unwrap();
-    let margin = DVec3::splat(6.0 * l0);
-    let params = Parameters::new(l0, (2.0 * 9.81 * depth).sqrt(), interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
-    initial::hydrostatic(&mut particles, DVec3::ZERO, &params).unwrap();
-    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
-    sim.tank = Some(interior);
+    let (mut sim, _) = pool_at(l0, interior, depth, vec![box_spec], WallPressure::Extrapolated, true);
     let (a, b) = (0.25 * (tank - side), tank - 0.25 * (tank - side));
     let corners = [(a, a), (b, a), (a, b), (b, b)];
     let (mut gauge, mut probe, mut bottom, mut tilt, mut n) = (0.0, 0.0, 0.0, 0.0f64, 0);
