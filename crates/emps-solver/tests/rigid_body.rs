@@ -489,9 +489,10 @@ fn a_held_sphere_in_still_water() {
 
 /// Issue 8's floating box, resolved in particles: a box 100 x 100 x 50 mm of density 500 in a
 /// square tank `TANK` m wide (default 0.3) with `DEPTH` m of water (0.15), from the hydrostatic
-/// start with its bottom at Archimedes' draft (25 mm; metacentric height 21 mm, so it floats
-/// upright) below the still level, run to `END` s (default 3) at `L0` (m, default 0.01; 0.005 is
-/// the 2 % row). Opt-in; it prints and asserts nothing:
+/// start with its bottom on the lattice plane nearest Archimedes' draft (25 mm; metacentric
+/// height 21 mm, so it floats upright) below the still level, run to `END` s (default 3) at `L0` (m, default 0.01; 0.005 is
+/// the 2 % row); `DENSITY` (default 500) perturbs the runs of an ensemble. Opt-in; it prints and
+/// asserts nothing:
 /// `L0=0.005 TANK=0.2 DEPTH=0.1 END=2 cargo test --release -p emps-solver --test rigid_body floating_box_draft -- --ignored --nocapture`.
 /// The draft is read from `FROM` s (default 1) on as the still level less the box's bottom (its
 /// centre of mass less half its height, from the pose), with the level read two ways: by four
@@ -506,11 +507,13 @@ fn floating_box_draft() {
     let from = env("FROM", 1.0);
     let tank = env("TANK", 0.3);
     let depth = env("DEPTH", 0.15);
-    let (side, height, density) = (0.1, 0.05, 500.0);
+    let (side, height, density) = (0.1, 0.05, env("DENSITY", 500.0));
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(tank, tank, depth + 0.1) };
     let cells = |x: f64| (x / l0).round() as i64;
     let draft0 = density / 1000.0 * height;
-    let lo = [cells((tank - side) / 2.0), cells((tank - side) / 2.0), cells(depth - draft0)];
+    // The bottom on the lattice plane nearest the draft at density 500 (the same start for every
+    // run of an ensemble).
+    let lo = [cells((tank - side) / 2.0), cells((tank - side) / 2.0), cells(depth - 0.5 * height)];
     let box_spec = body("box", block(lo, [cells(side), cells(side), cells(height)]), density);
     let (mut sim, _) = pool_at(l0, interior, depth, vec![box_spec], WallPressure::Extrapolated, true);
     let (a, b) = (0.25 * (tank - side), tank - 0.25 * (tank - side));
