@@ -334,12 +334,11 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
             out
         })
         .collect();
-    let total: usize = runs.iter().flatten().map(|&(a, b)| (b - a) as usize).sum();
-    let mut cells = vec![[0i64; 3]; total];
+    let lens: Vec<usize> = runs.iter().map(|r| r.iter().map(|&(a, b)| (b - a) as usize).sum()).collect();
+    let mut cells = vec![[0i64; 3]; lens.iter().sum()];
     let mut slices: Vec<&mut [[i64; 3]]> = Vec::with_capacity(runs.len());
     let mut rest: &mut [[i64; 3]] = &mut cells;
-    for r in &runs {
-        let len: usize = r.iter().map(|&(a, b)| (b - a) as usize).sum();
+    for &len in &lens {
         let (part, tail) = std::mem::take(&mut rest).split_at_mut(len);
         slices.push(part);
         rest = tail;

@@ -269,17 +269,6 @@ pub fn support(instruments: &[Instrument], step: u64, sim: &Simulation) -> Optio
             Measure::BodyLoad { .. } => {}
         }
     }
-    // Across a periodic seam the particles an instrument reads lie at the other end, where the
-    // ranks keep them (positions are wrapped into the period): the boxes shifted by a period.
-    if let Some(per) = sim.grid().periodic_y() {
-        let shift = DVec3::new(0.0, per.length, 0.0);
-        let wrapped: Vec<(DVec3, DVec3)> = out
-            .iter()
-            .filter(|(lo, hi)| lo.y < per.min || hi.y >= per.min + per.length)
-            .flat_map(|&(lo, hi)| [(lo + shift, hi + shift), (lo - shift, hi - shift)])
-            .collect();
-        out.extend(wrapped);
-    }
     Some(out)
 }
 

@@ -121,8 +121,9 @@ pub trait Backend: Send + Sync {
     /// The fastest particle over all ranks as (speed squared, id, kind), from this rank's
     /// (speed squared, local index); the first in the one-process order among equals.
     fn worst_particle(&mut self, st: &State, local: Option<(f64, usize)>) -> Option<(f64, u32, Kind)>;
-    /// The owned particles (only those in one of `boxes`, each (lo, hi), where given) for rank
-    /// 0 to observe (collective).
+    /// The owned particles (only those in one of `boxes`, each (lo, hi), where given; on a
+    /// periodic y axis also those a box reaches across the seam) for rank 0 to observe
+    /// (collective).
     fn gather(&mut self, st: &State, boxes: Option<&[(DVec3, DVec3)]>, unreached: usize) -> Gathered;
 
     /// The neighbour grid over the local particles, as last built (point and box queries of the

@@ -195,7 +195,6 @@ pub fn wall_load(sim: &Simulation, lo: DVec3, hi: DVec3, member: impl Fn(usize) 
         }
     });
     fluid.sort_unstable();
-    fluid.dedup();
     let n0_grad = sim.reference.n0_grad;
     let stiffness = sim.params.density * sim.params.sound_speed * sim.params.sound_speed;
     let parts: Vec<Load> = fluid

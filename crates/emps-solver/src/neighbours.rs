@@ -204,6 +204,26 @@ macro_rules! neighbour_pass {
 }
 pub(crate) use neighbour_pass;
 
+/// `p` moved by `shift` along y (its own bits where the shift is 0): a particle's image from
+/// [`CellGrid::for_each_image_in_box`]'s shift.
+#[inline]
+pub fn shifted_y(p: DVec3, shift: f64) -> DVec3 {
+    if shift == 0.0 {
+        p
+    } else {
+        DVec3::new(p.x, p.y + shift, p.z)
+    }
+}
+
+/// A box's corners in unpadded cell coordinates (floored), and its padded cell ranges along x
+/// and z clamped to the grid.
+struct BoxCells {
+    a: DVec3,
+    b: DVec3,
+    x: (usize, usize),
+    z: (usize, usize),
+}
+
 /// Marks a particle outside the grid.
 pub const OUTSIDE: u32 = u32::MAX;
 
@@ -551,7 +571,7 @@ impl CellGrid {
         let r2 = radius * radius;
         let reach = DVec3::splat(radius + margin);
         self.for_each_image_in_box(x - reach, x + reach, |j, shift| {
-            let image = if shift == 0.0 { pos[j] } else { pos[j] + DVec3::new(0.0, shift, 0.0) };
+            let image = shifted_y(pos[j], shift);
             if image.distance_squared(x) <= r2 {
                 f(j, image);
             }
@@ -568,27 +588,16 @@ impl CellGrid {
         let Some(per) = self.periodic_y else {
             return self.for_each_in_box(lo, hi, |j| f(j, 0.0));
         };
-        if self.cell.is_empty() || !lo.is_finite() || !hi.is_finite() {
-            return;
-        }
-        let m = self.per_reach;
-        let a = ((lo - self.origin) / self.cell_size).floor();
-        let b = ((hi - self.origin) / self.cell_size).floor();
-        let clamp = |v: f64, k: usize| (v + m[k] as f64).clamp(0.0, (self.dims[k] - 1) as f64) as usize;
-        let (x0, x1) = (clamp(a.x, 0), clamp(b.x, 0));
-        let (z0, z1) = (clamp(a.z, 2), clamp(b.z, 2));
+        let Some(BoxCells { a, b, x, z }) = self.box_cells(lo, hi) else { return };
         let cells = per.cells as i64;
         // Unwrapped row numbers (0..cells is the period), bounded so that the casts cannot overflow.
         let bound = 1e15;
         let y0 = a.y.clamp(-bound, bound) as i64;
         let y1 = (b.y.clamp(-bound, bound) as i64).min(y0 + cells - 1);
-        for z in z0..=z1 {
+        for z in z.0..=z.1 {
             for yy in y0..=y1 {
-                let y = yy.rem_euclid(cells) as usize + m[1];
                 let shift = yy.div_euclid(cells) as f64 * per.length;
-                let row = (z * self.dims[1] + y) * self.dims[0];
-                let (s, e) = (self.start[row + x0] as usize, self.start[row + x1 + 1] as usize);
-                for j in s..e {
+                for j in self.row_particles(z, yy.rem_euclid(cells) as usize + self.per_reach[1], x) {
                     f(j, shift);
                 }
             }
@@ -598,25 +607,44 @@ impl CellGrid {
     /// Calls `f(j)` for every particle binned in a cell that overlaps the box `[lo, hi]`
     /// (clamped to the grid), rows of cells in a fixed order.
     pub fn for_each_in_box(&self, lo: DVec3, hi: DVec3, mut f: impl FnMut(usize)) {
-        if self.cell.is_empty() || !lo.is_finite() || !hi.is_finite() {
-            return;
-        }
-        let m = self.per_reach;
-        let lo = ((lo - self.origin) / self.cell_size).floor();
-        let hi = ((hi - self.origin) / self.cell_size).floor();
-        let clamp = |v: f64, a: usize| (v + m[a] as f64).clamp(0.0, (self.dims[a] - 1) as f64) as usize;
-        let (x0, x1) = (clamp(lo.x, 0), clamp(hi.x, 0));
-        let (y0, y1) = (clamp(lo.y, 1), clamp(hi.y, 1));
-        let (z0, z1) = (clamp(lo.z, 2), clamp(hi.z, 2));
-        for z in z0..=z1 {
+        let Some(BoxCells { a, b, x, z }) = self.box_cells(lo, hi) else { return };
+        let (y0, y1) = (self.clamp_cell(a.y, 1), self.clamp_cell(b.y, 1));
+        for z in z.0..=z.1 {
             for y in y0..=y1 {
-                let row = (z * self.dims[1] + y) * self.dims[0];
-                let (a, b) = (self.start[row + x0] as usize, self.start[row + x1 + 1] as usize);
-                for j in a..b {
+                for j in self.row_particles(z, y, x) {
                     f(j);
                 }
             }
         }
+    }
+
+    /// The unpadded cell coordinates (floored) of a box's corners, and its padded cell ranges
+    /// along x and z clamped to the grid; None for an empty grid or a box that is not finite.
+    fn box_cells(&self, lo: DVec3, hi: DVec3) -> Option<BoxCells> {
+        if self.cell.is_empty() || !lo.is_finite() || !hi.is_finite() {
+            return None;
+        }
+        let a = ((lo - self.origin) / self.cell_size).floor();
+        let b = ((hi - self.origin) / self.cell_size).floor();
+        Some(BoxCells {
+            a,
+            b,
+            x: (self.clamp_cell(a.x, 0), self.clamp_cell(b.x, 0)),
+            z: (self.clamp_cell(a.z, 2), self.clamp_cell(b.z, 2)),
+        })
+    }
+
+    /// An unpadded cell coordinate along `axis` as a padded index, clamped to the grid.
+    #[inline]
+    fn clamp_cell(&self, v: f64, axis: usize) -> usize {
+        (v + self.per_reach[axis] as f64).clamp(0.0, (self.dims[axis] - 1) as f64) as usize
+    }
+
+    /// The particles binned in cells `x.0..=x.1` of the row at padded (y, z).
+    #[inline]
+    fn row_particles(&self, z: usize, y: usize, x: (usize, usize)) -> std::ops::Range<usize> {
+        let row = (z * self.dims[1] + y) * self.dims[0];
+        self.start[row + x.0] as usize..self.start[row + x.1 + 1] as usize
     }
 }
 

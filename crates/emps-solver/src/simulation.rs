@@ -291,7 +291,7 @@ impl Simulation {
             DVec3::new(x - reach, y - reach, lo.z - reach),
             DVec3::new(x + reach, y + reach, hi.z + reach),
             |j, shift| {
-                let d = if shift == 0.0 { pos[j] } else { pos[j] + DVec3::new(0.0, shift, 0.0) };
+                let d = crate::neighbours::shifted_y(pos[j], shift);
                 if (d.x - x) * (d.x - x) + (d.y - y) * (d.y - y) < radius * radius {
                     f(j, d);
                 }

@@ -708,8 +708,19 @@ impl Backend for Split {
                 // moved since), then those inside it; in particle order, each once.
                 let margin = DVec3::splat(cpu.drift.min(1e30));
                 let finite = |v: DVec3| v.clamp(DVec3::splat(-1e30), DVec3::splat(1e30));
+                // Across a periodic seam a box's particles lie at the other end (positions are
+                // wrapped into the period): the box is also taken shifted by a period there.
+                let mut wrapped: Vec<(DVec3, DVec3)> = boxes.to_vec();
+                if let Some(per) = cpu.grid.periodic_y() {
+                    let shift = DVec3::new(0.0, per.length, 0.0);
+                    for &(lo, hi) in boxes {
+                        if lo.y < per.min || hi.y >= per.min + per.length {
+                            wrapped.extend([(lo + shift, hi + shift), (lo - shift, hi - shift)]);
+                        }
+                    }
+                }
                 let mut picked = Vec::new();
-                for (lo, hi) in boxes {
+                for (lo, hi) in &wrapped {
                     cpu.grid.for_each_in_box(finite(*lo - margin), finite(*hi + margin), |i| {
                         if d.zone[i] != HALO && p.pos[i].cmpge(*lo).all() && p.pos[i].cmple(*hi).all() {
                             picked.push(i);
