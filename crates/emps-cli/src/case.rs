@@ -347,6 +347,8 @@ pub struct SimulationSection {
     pub wall_slip: emps_solver::WallSlip,
     #[serde(default)]
     pub artificial_viscosity: f64,
+    #[serde(default)]
+    pub density_diffusion: f64,
 }
 
 fn default_initial_state() -> InitialState {
@@ -964,6 +966,7 @@ impl Case {
         params.wall_pressure = s.wall_pressure;
         params.wall_slip = s.wall_slip;
         params.artificial_viscosity = s.artificial_viscosity;
+        params.density_diffusion = s.density_diffusion;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| {
             // Parameters that are not keys of [simulation] (the domain, the skin) point at the section.

@@ -538,6 +538,7 @@ fn header(sim: &Simulation, outputs: &Outputs) -> Header {
         bodies: sim.state.bodies.clone(),
         extra: outputs.state(),
         grid_drift: None,
+        density_offset: false,
     }
 }
 

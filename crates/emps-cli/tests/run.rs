@@ -114,6 +114,34 @@ fn results_are_bitwise_the_same_with_one_and_two_threads() {
     }
 }
 
+/// Density diffusion's offsets are part of the state: a run with it is the same on one and two
+/// threads and resumed from its checkpoint, it changes the run, and a split run refuses it.
+#[test]
+fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = small_case(dir.path(), "density_diffusion = 0.1");
+    let (t1, t2, part) = (dir.path().join("t1"), dir.path().join("t2"), dir.path().join("part"));
+    ok(emps(&["run", s(&case), "-o", s(&t1), "--threads", "1", "--quiet"]));
+    ok(emps(&["run", s(&case), "-o", s(&t2), "--threads", "2", "--quiet"]));
+    ok(emps(&["run", s(&case), "-o", s(&part), "--end-time", "0.03", "--quiet"]));
+    let (h, p, _) = emps_io::checkpoint::read_checkpoint(&part.join("checkpoint.bin")).unwrap();
+    assert!(h.density_offset && p.density_offset.iter().any(|&o| o != 0.0), "the checkpoint keeps the offsets");
+    ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
+    for f in ["checkpoint.bin", "log.csv", "snapshots/particles_00006.vtu"] {
+        let a = std::fs::read(t1.join(f)).unwrap();
+        assert!(a == std::fs::read(t2.join(f)).unwrap(), "{f} differs between 1 and 2 threads");
+        assert!(a == std::fs::read(part.join(f)).unwrap(), "{f} differs resumed");
+    }
+    let plain = dir.path().join("plain");
+    std::fs::create_dir(dir.path().join("p")).unwrap();
+    let plain_case = small_case(&dir.path().join("p"), "");
+    ok(emps(&["run", s(&plain_case), "-o", s(&plain), "--quiet"]));
+    assert!(std::fs::read(plain.join("log.csv")).unwrap() != std::fs::read(t1.join("log.csv")).unwrap());
+    let out = emps(&["run", s(&case), "-o", s(&dir.path().join("two")), "--ranks", "2", "--quiet"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("density_diffusion"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
 #[test]
 fn a_resumed_run_equals_the_uninterrupted_one() {
     let dir = tempfile::tempdir().unwrap();

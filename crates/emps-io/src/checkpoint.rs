@@ -3,8 +3,9 @@
 //!
 //! Layout: the 8 bytes `EMPSCKP1`, a little-endian u64 header length, a JSON header
 //! ([`Header`]), then the particle arrays in order, little-endian: positions and velocities
-//! (3 x f64 each), kinds (u8), groups (u16), ids (u32), and, where the header has a
-//! `grid_drift`, the neighbour-grid cell of each particle (u32).
+//! (3 x f64 each), kinds (u8), groups (u16), ids (u32), where the header has a
+//! `grid_drift` the neighbour-grid cell of each particle (u32), and where its
+//! `density_offset` is true each particle's density-diffusion offset (f64).
 
 use std::io::Write;
 use std::path::Path;
@@ -33,6 +34,10 @@ pub struct Header {
     /// checkpoints and last-good states have none: the grid is rebuilt on reading).
     #[serde(default)]
     pub grid_drift: Option<f64>,
+    /// Whether the particles' density-diffusion offsets follow (a case with
+    /// `density_diffusion`, after its first step; older checkpoints have none).
+    #[serde(default)]
+    pub density_offset: bool,
 }
 
 #[non_exhaustive]
@@ -53,6 +58,7 @@ pub enum CheckpointError {
 pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles, grid: Option<&GridState>) -> Result<(), CheckpointError> {
     let mut header = header.clone();
     header.grid_drift = grid.map(|g| g.drift);
+    header.density_offset = !p.density_offset.is_empty();
     let json =
         serde_json::to_vec(&header).map_err(|e| CheckpointError::Damaged { path: path.display().to_string(), what: e.to_string() })?;
     write_atomic(path, |w| {
@@ -76,6 +82,9 @@ pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles, grid: Optio
                 w.write_all(&c.to_le_bytes())?;
             }
         }
+        for o in &p.density_offset {
+            w.write_all(&o.to_le_bytes())?;
+        }
         Ok(())
     })?;
     Ok(())
@@ -97,7 +106,7 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles, Option<GridSta
         .map_err(|e| damaged(&format!("its header does not read as this version's (written by another version of emps?): {e}")))?;
     let n = header.particles;
     let body = &bytes[16 + hlen..];
-    let per = 24 + 24 + 1 + 2 + 4 + if header.grid_drift.is_some() { 4 } else { 0 };
+    let per = 24 + 24 + 1 + 2 + 4 + if header.grid_drift.is_some() { 4 } else { 0 } + if header.density_offset { 8 } else { 0 };
     if (body.len() as u128) != (n as u128) * per {
         return Err(damaged(&format!("{} bytes of particle data for {n} particles", body.len())));
     }
@@ -120,8 +129,10 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles, Option<GridSta
     let group = (0..n).map(|i| u16::from_le_bytes([body[g0 + 2 * i], body[g0 + 2 * i + 1]])).collect();
     let i0 = g0 + 2 * n;
     let id = (0..n).map(|i| u32::from_le_bytes(body[i0 + 4 * i..i0 + 4 * i + 4].try_into().unwrap())).collect();
-    let p = Particles { pos, vel, kind, group, id, pressure: vec![0.0; n], number_density: vec![0.0; n] };
     let c0 = i0 + 4 * n;
+    let o0 = c0 + if header.grid_drift.is_some() { 4 * n } else { 0 };
+    let density_offset = if header.density_offset { (0..n).map(|i| f(o0 + 8 * i)).collect() } else { Vec::new() };
+    let p = Particles { pos, vel, kind, group, id, pressure: vec![0.0; n], number_density: vec![0.0; n], density_offset };
     let grid = header.grid_drift.map(|drift| GridState {
         cells: (0..n).map(|i| u32::from_le_bytes(body[c0 + 4 * i..c0 + 4 * i + 4].try_into().unwrap())).collect(),
         drift,
@@ -149,20 +160,24 @@ mod tests {
             bodies: vec![],
             extra: serde_json::json!({ "a": 1 }),
             grid_drift: None,
+            density_offset: false,
         };
         (header, p)
     }
 
     #[test]
-    fn a_checkpoint_reads_back_what_was_written_with_or_without_the_grid() {
+    fn a_checkpoint_reads_back_what_was_written_with_or_without_the_grid_and_offsets() {
         let dir = tempfile::tempdir().unwrap();
-        let (header, p) = sample();
+        let (header, plain) = sample();
         let grid = GridState { cells: vec![3, 3, 9, 12], drift: 1.25e-4 };
-        for g in [None, Some(&grid)] {
+        let mut offsets = plain.clone();
+        offsets.density_offset = vec![0.25, -1.0 / 3.0, 0.0, f64::MIN_POSITIVE];
+        for (g, p) in [(None, &plain), (Some(&grid), &plain), (None, &offsets), (Some(&grid), &offsets)] {
             let path = dir.path().join("c.bin");
-            write_checkpoint(&path, &header, &p, g).unwrap();
+            write_checkpoint(&path, &header, p, g).unwrap();
             let (h, q, back) = read_checkpoint(&path).unwrap();
             assert_eq!(back.as_ref(), g);
+            assert_eq!(q.density_offset, p.density_offset);
             assert_eq!(h.grid_drift, g.map(|g| g.drift));
             assert_eq!((h.step, h.removed, h.particles, h.extra), (42, [1, 2, 3, 4], 4, header.extra.clone()));
             assert_eq!(

@@ -74,7 +74,11 @@ impl Cpu {
             }
             _ => self.sort(st),
         }
-        self.density_pressure(st, setup, true)
+        // The densities and pressures of the state as it is: density diffusion takes no step.
+        self.grid.refresh_positions(&st.particles.pos);
+        self.reset_status(st.particles.len(), setup.params.wall_pressure);
+        self.densities(st, setup, Zones::ALL, false);
+        self.extrapolate(st, setup, &mut OneRank)
     }
 
     /// Sorts the particles by cell (dropping those outside the domain) and rebuilds the grid.
@@ -123,6 +127,9 @@ impl Cpu {
         permute(&mut p.group, perm, &mut self.scratch.u16);
         permute(&mut p.id, perm, &mut self.scratch.u32);
         let kept = perm.len();
+        if !p.density_offset.is_empty() {
+            permute(&mut p.density_offset, perm, &mut Vec::new());
+        }
         p.pressure.resize(kept, 0.0);
         p.number_density.resize(kept, 0.0);
         self.next_vel.resize(kept, DVec3::ZERO);
@@ -240,8 +247,14 @@ impl Cpu {
         }
     }
 
-    /// Number densities and pressures of `zones`.
+    /// Number densities and pressures of `zones`, in a time step.
     pub(crate) fn density_pass(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>) {
+        self.densities(st, setup, zones, true);
+    }
+
+    /// Number densities and pressures of `zones`; `step`: density diffusion takes its step
+    /// (not at the start of a run, so that a resumed one continues as the uninterrupted one).
+    fn densities(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>, step: bool) {
         let (params, p) = (setup.params, &mut st.particles);
         number_density_and_pressure(
             &self.grid,
@@ -258,6 +271,28 @@ impl Cpu {
             &mut p.number_density,
             &mut p.pressure,
         );
+        if params.density_diffusion > 0.0 {
+            // The first step's summed densities set the offsets; a resumed run has its own.
+            let fresh = p.density_offset.is_empty();
+            p.density_offset.resize(p.len(), 0.0);
+            crate::number_density::diffuse_density(
+                &self.grid,
+                &p.pos,
+                &p.kind,
+                params.re(),
+                setup.reference.n0,
+                setup.reference.lambda0,
+                params.density,
+                params.sound_speed,
+                params.gravity,
+                params.density_diffusion,
+                if step { params.dt } else { 0.0 },
+                fresh,
+                &mut p.number_density,
+                &mut p.density_offset,
+                &mut p.pressure,
+            );
+        }
     }
 
     /// The walls', dummies' and bodies' extrapolated pressures (under `Extrapolated`); how many

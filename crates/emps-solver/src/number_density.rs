@@ -7,6 +7,25 @@
 //!                                                          under WallPressure::Density; dummies P = 0)
 //! ```
 //!
+//! With density diffusion (`Parameters::density_diffusion` = delta > 0, default 0: the study's
+//! summed density above), a fluid particle's density is its summed one plus an offset `o_i`
+//! that it carries with it, and the offsets diffuse the density's dynamic part (the
+//! difference from the hydrostatic one), as the delta-SPH family diffuses its density
+//! (Molteni and Colagrossi 2009; the hydrostatic term after Fourtakas et al. 2019), with the
+//! MPS Laplacian:
+//!
+//! ```text
+//! n_i = S_i + o_i            (S_i the sum above; o_i = max(n0 - S_i, 0) at the first step)
+//! o_i += dt delta re c 2 d / (lambda0 n0) sum_{j fluid} ((n_j - n_i) - n0 g . r_ij / c^2) w(r_ij)
+//! P_i = P(n_i)               (the equation of state above)
+//! ```
+//!
+//! The packing's disorder then no longer shows in the pressure as noise, while any compression
+//! still does (the sum S_i changes as particles close in, as the continuity equation would
+//! have it). At the first step the offsets lift particles whose neighbourhood is not full (a
+//! free surface, the gaps along a body) to n0, so still water's surface starts at zero
+//! pressure, not below it. Walls, dummies and bodies keep their own densities.
+//!
 //! Under [`WallPressure::Density`] wall particles with no freely moving particle within reach are
 //! skipped (n = P = 0): their pressure would reach no one. Under [`WallPressure::Extrapolated`]
 //! only fluid and rigid particles are summed here; each rigid particle marks the wall, dummy and
@@ -96,5 +115,84 @@ pub fn equation_of_state(n: f64, n0: f64, rho0: f64, c2: f64) -> f64 {
         c2 * (rho - rho0)
     } else {
         0.0
+    }
+}
+
+neighbour_pass! {
+    /// Density diffusion ([`Parameters::density_diffusion`](crate::Parameters) = delta > 0),
+    /// after the summed densities `n` of this step: each fluid particle's density is its summed
+    /// one plus its carried offset, and the offsets diffuse the density's part beyond the
+    /// hydrostatic (see the module's documentation). `fresh`: the offsets are set first, from
+    /// these summed densities; `dt` 0: no diffusion step (the start of a run). Updates the
+    /// fluid's `n`, offsets and pressures.
+    pub(crate) fn diffuse_density(
+        grid: &CellGrid,
+        pos: &[DVec3],
+        kind: &[Kind],
+        re: f64,
+        n0: f64,
+        lambda0: f64,
+        rho0: f64,
+        sound_speed: f64,
+        gravity: DVec3,
+        delta: f64,
+        dt: f64,
+        fresh: bool,
+        n: &mut [f64],
+        offset: &mut [f64],
+        pressure: &mut [f64],
+    ) {
+        let re2 = re * re;
+        let inv_re = 1.0 / re;
+        let c2 = sound_speed * sound_speed;
+        if fresh {
+            offset.par_iter_mut().zip(n.par_iter()).zip(kind.par_iter()).for_each(|((o, n), k)| {
+                *o = if *k == Kind::Fluid { (n0 - n).max(0.0) } else { 0.0 };
+            });
+        }
+        n.par_iter_mut().zip(offset.par_iter()).zip(kind.par_iter()).for_each(|((n, o), k)| {
+            if *k == Kind::Fluid {
+                *n += o;
+            }
+        });
+        // dt delta re c 2 d / (lambda0 n0), and the hydrostatic difference's factor n0 / c^2.
+        let coeff = dt * delta * re * sound_speed * 6.0 / (lambda0 * n0);
+        let hydrostatic = n0 / c2;
+        if dt == 0.0 {
+            // No step (the start of a run): the densities and pressures with the offsets as they are.
+            n.par_iter().zip(pressure.par_iter_mut()).zip(kind.par_iter()).for_each(|((n, p), k)| {
+                if *k == Kind::Fluid {
+                    *p = equation_of_state(*n, n0, rho0, c2);
+                }
+            });
+            return;
+        }
+        let total: &[f64] = n;
+        let change: Vec<f64> = (0..pos.len())
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .map(|i| {
+                if kind[i] != Kind::Fluid {
+                    return 0.0;
+                }
+                let mut sum = 0.0;
+                grid.for_each_pair(i, pos, re2, |&Pair { j, d, r, inv_r, .. }| {
+                    if kind[j] == Kind::Fluid {
+                        let w = weights(r, inv_r, re, inv_re).0;
+                        sum += ((total[j] - total[i]) - hydrostatic * gravity.dot(d)) * w;
+                    }
+                });
+                coeff * sum
+            })
+            .collect();
+        n.par_iter_mut().zip(offset.par_iter_mut()).zip(pressure.par_iter_mut()).zip(change.par_iter()).zip(kind.par_iter()).for_each(
+            |((((n, o), p), dn), k)| {
+                if *k == Kind::Fluid {
+                    *o += dn;
+                    *n += dn;
+                    *p = equation_of_state(*n, n0, rho0, c2);
+                }
+            },
+        );
     }
 }

@@ -92,6 +92,10 @@ pub struct Parameters {
     /// [`crate::viscosity`]). Checkpoints written before this field existed read as 0.
     #[serde(default)]
     pub artificial_viscosity: f64,
+    /// Density diffusion delta (dimensionless, default 0: none, the study's summed density).
+    /// See [`crate::number_density`].
+    #[serde(default)]
+    pub density_diffusion: f64,
 }
 
 /// The study's Mach number for the sound speed.
@@ -127,6 +131,7 @@ impl Parameters {
             periodic_y: false,
             wall_slip: crate::slip::WallSlip::Study,
             artificial_viscosity: 0.0,
+            density_diffusion: 0.0,
         };
         p.dt = p.auto_dt();
         p
@@ -150,6 +155,14 @@ impl Parameters {
     /// The largest dt within both Courant limits.
     pub fn auto_dt(&self) -> f64 {
         (ACOUSTIC_COURANT * self.spacing / self.sound_speed).min(VELOCITY_COURANT * self.spacing / self.max_speed)
+    }
+
+    /// Density diffusion's explicit step number `dt delta re c 2d / lambda0` (with lambda0 of
+    /// the cubic lattice): the share of its difference from its neighbours' that a particle's
+    /// density gives up in a step. Above 1 the diffusion is unstable.
+    pub fn diffusion_number(&self) -> f64 {
+        let lambda0 = crate::kernel::ReferenceValues::cubic_lattice(self.spacing, self.re()).lambda0;
+        self.dt * self.density_diffusion * self.re() * self.sound_speed * 6.0 / lambda0
     }
 
     /// c dt / l0.
@@ -210,6 +223,12 @@ impl Parameters {
         if !(0.0..=1.0).contains(&self.artificial_viscosity) {
             return Err(ParameterError::OutOfRange { name: "artificial_viscosity", value: self.artificial_viscosity, range: "0 to 1" });
         }
+        if !(0.0..=1.0).contains(&self.density_diffusion) {
+            return Err(ParameterError::OutOfRange { name: "density_diffusion", value: self.density_diffusion, range: "0 to 1" });
+        }
+        if self.density_diffusion > 0.0 && self.diffusion_number() > 1.0 {
+            return Err(ParameterError::DiffusionUnstable { value: self.diffusion_number(), delta: self.density_diffusion });
+        }
         if !(0.0..=1.0).contains(&self.restitution) {
             return Err(ParameterError::OutOfRange { name: "restitution", value: self.restitution, range: "0 to 1" });
         }
@@ -242,6 +261,8 @@ pub enum ParameterError {
     OutOfRange { name: &'static str, value: f64, range: &'static str },
     #[error("{name} must be finite (and the domain's min below its max)")]
     NotFinite { name: &'static str },
+    #[error("density_diffusion = {delta} is unstable at this dt: the diffusion number dt delta re c 2d / lambda0 is {value:.3}, above 1; lower density_diffusion or dt")]
+    DiffusionUnstable { value: f64, delta: f64 },
 }
 
 impl ParameterError {
@@ -249,6 +270,7 @@ impl ParameterError {
     pub fn name(&self) -> &'static str {
         match self {
             ParameterError::NotPositive { name, .. } | ParameterError::OutOfRange { name, .. } | ParameterError::NotFinite { name } => name,
+            ParameterError::DiffusionUnstable { .. } => "density_diffusion",
         }
     }
 }

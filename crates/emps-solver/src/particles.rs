@@ -59,6 +59,11 @@ pub struct Particles {
     pub pressure: Vec<f64>,
     /// Particle number density n (dimensionless) from the last step.
     pub number_density: Vec<f64>,
+    /// What density diffusion has added to each particle's summed number density so far
+    /// (`Parameters::density_diffusion`, see [`crate::number_density`]; non-zero for fluid
+    /// particles only). Empty when the case has none, and before its first step; a checkpoint
+    /// keeps it.
+    pub density_offset: Vec<f64>,
 }
 
 impl Particles {
@@ -84,6 +89,9 @@ impl Particles {
         self.group.push(group);
         self.pressure.push(0.0);
         self.number_density.push(0.0);
+        if !self.density_offset.is_empty() {
+            self.density_offset.push(0.0);
+        }
     }
 
     /// Keeps the particles that `order` lists (indices into the present arrays), in that
@@ -100,6 +108,9 @@ impl Particles {
         gather(&mut self.id, order);
         gather(&mut self.pressure, order);
         gather(&mut self.number_density, order);
+        if !self.density_offset.is_empty() {
+            gather(&mut self.density_offset, order);
+        }
     }
 
     /// Number of particles of each kind, indexed by `Kind as usize`.

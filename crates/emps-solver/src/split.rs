@@ -336,6 +336,9 @@ impl Split {
     /// Cuts `st`, the whole case (every rank builds it), down to this rank's slab and halo.
     /// Collective.
     pub(crate) fn new(mut cpu: Cpu, st: &mut State, params: &Parameters, comm: Arc<dyn Comm>) -> Result<Split, SetupError> {
+        if params.density_diffusion > 0.0 {
+            return Err(SetupError::SplitDiffusion);
+        }
         let size = comm.size();
         let axis = Simulation::slab_axis(params);
         let grid = &cpu.grid;

@@ -201,15 +201,16 @@ fn same_bits(a: &Particles, b: &Particles) -> bool {
 /// elsewhere both runs use SSE2 and the test says so).
 #[test]
 fn wide_and_narrow_filters_give_the_same_bits() {
-    for body in [false, true] {
-        wide_and_narrow_agree(body);
+    for (body, diffusion) in [(false, 0.0), (true, 0.0), (true, 0.1)] {
+        wide_and_narrow_agree(body, diffusion);
     }
 }
 
-fn wide_and_narrow_agree(body: bool) {
+fn wide_and_narrow_agree(body: bool, diffusion: f64) {
     // Each x86 filter forced in turn (those this CPU lacks fall back and are reported).
     let run = |filter: Filter| {
-        let (params, particles, gates, bodies) = small_dam_break(body);
+        let (mut params, particles, gates, bodies) = small_dam_break(body);
+        params.density_diffusion = diffusion;
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
         let used = sim.set_filter(filter);
         for _ in 0..150 {

@@ -243,3 +243,48 @@ fn the_consistent_gradient_settles_the_water_to_the_hydrostatic_slope() {
     assert!(slopes[0] < 0.985, "the corrected form's slope {} (it settles below rho0 g)", slopes[0]);
     assert!((0.995..1.025).contains(&slopes[1]), "the consistent form's slope {}", slopes[1]);
 }
+
+/// Density diffusion (`density_diffusion`, delta-SPH's remedy for the explicit method's
+/// pressure noise) in still water: the bulk's pressure stays hydrostatic under the gauge's
+/// level, the level stays where it is without it (the diffusion moves no water), and the
+/// particles' pressures scatter about the hydrostatic line much less.
+#[test]
+fn density_diffusion_keeps_still_water_hydrostatic_and_quiets_its_pressure() {
+    let (l0, depth, width) = (0.01, 0.15, 0.1);
+    let run = |delta: f64| {
+        let mut sim = still_water_from(l0, depth, width, GradientForm::Corrected, initial::InitialState::Hydrostatic);
+        sim.params.density_diffusion = delta;
+        let rho_g = sim.params.density * 9.81;
+        let (mut levels, mut scatter, mut pressure, mut hydrostatic, mut samples) = (Vec::new(), 0.0, 0.0, 0.0, 0usize);
+        while sim.time() < 0.6 {
+            sim.advance().unwrap();
+            if sim.time() > 0.2 && sim.state.step.is_multiple_of(10) {
+                let level = instruments::water_level(&sim, 0.5 * width, 0.5 * width, l0, 0.0).surface;
+                levels.push(level);
+                let p = &sim.state.particles;
+                for i in 0..p.len() {
+                    // Below the top two layers: the bulk, where P should be rho0 g (level - z).
+                    if p.kind[i] == Kind::Fluid && p.pos[i].z < level - 2.0 * l0 {
+                        let expected = rho_g * (level - p.pos[i].z);
+                        scatter += (p.pressure[i] - expected).powi(2);
+                        pressure += p.pressure[i];
+                        hydrostatic += expected;
+                        samples += 1;
+                    }
+                }
+            }
+        }
+        let level = levels.iter().sum::<f64>() / levels.len() as f64;
+        (pressure / hydrostatic, level, (scatter / samples as f64).sqrt() / (rho_g * depth))
+    };
+    let (plain_ratio, plain_level, plain_scatter) = run(0.0);
+    let (ratio, level, scatter) = run(0.1);
+    eprintln!(
+        "bulk pressure / rho0 g (level - z), gauge level, rms scatter about it / rho0 g h: \
+         without {plain_ratio:.4}, {plain_level:.4} m, {plain_scatter:.4}; with delta 0.1 {ratio:.4}, {level:.4} m, {scatter:.4}"
+    );
+    // Within issue 8's 3 % at 10 mm (it reads 0.973, against 0.981 without).
+    assert!((ratio - 1.0).abs() < 0.03, "{ratio}");
+    assert!((level - plain_level).abs() < 0.25 * l0, "{level} against {plain_level}");
+    assert!(scatter < 0.5 * plain_scatter, "{scatter} against {plain_scatter}");
+}
