@@ -15,14 +15,14 @@
 //! MPS Laplacian:
 //!
 //! ```text
-//! n_i = S_i + o_i            (S_i the sum above; o_i = max(n0 - S_i, 0) at the first step)
+//! n_i = S_i + o_i            (S_i the sum above; o_i = max(n0 - S_i, 0) when the run starts)
 //! o_i += dt delta re c 2 d / (lambda0 n0) sum_{j fluid} ((n_j - n_i) - n0 g . r_ij / c^2) w(r_ij)
 //! P_i = P(n_i)               (the equation of state above)
 //! ```
 //!
 //! The packing's disorder then no longer shows in the pressure as noise, while any compression
 //! still does (the sum S_i changes as particles close in, as the continuity equation would
-//! have it). At the first step the offsets lift particles whose neighbourhood is not full (a
+//! have it). When the run starts the offsets lift particles whose neighbourhood is not full (a
 //! free surface, the gaps along a body) to n0, so still water's surface starts at zero
 //! pressure, not below it. Walls, dummies and bodies keep their own densities.
 //!

@@ -61,7 +61,7 @@ pub struct Particles {
     pub number_density: Vec<f64>,
     /// What density diffusion has added to each particle's summed number density so far
     /// (`Parameters::density_diffusion`, see [`crate::number_density`]; non-zero for fluid
-    /// particles only). Empty when the case has none, and before its first step; a checkpoint
+    /// particles only). Empty when the case has none, and until the run starts; a checkpoint
     /// keeps it.
     pub density_offset: Vec<f64>,
 }
