@@ -10,10 +10,10 @@
 # and prints each run's mean fluid force over rho0 g V_cad from FROM s to the end, then the
 # ensemble's mean, standard deviation and standard error.
 #
-#   bench/resting_ensemble.sh [SPACING [RUNS [END [FROM [THREADS]]]]]
+#   bench/resting_ensemble.sh [SPACING [RUNS [END [FROM [THREADS [DELTA]]]]]]
 #
 # Defaults: 0.01 m, 6 runs, 4 s, from 1 s, 2 threads (about 2 min a run at 10 mm on 2 cores;
-# 0.005 m takes about ten times as long). Output in out/resting_ensemble_SPACING/.
+# 0.005 m takes about ten times as long). Output in out/resting_ensemble_SPACING_delta_DELTA/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 spacing=${1:-0.01}
@@ -21,14 +21,16 @@ runs=${2:-6}
 end=${3:-4.0}
 from=${4:-1.0}
 threads=${5:-2}
-dir=out/resting_ensemble_$spacing
+# DELTA: the case's density_diffusion (default 0, the shipped case's: none).
+delta=${6:-0}
+dir=out/resting_ensemble_${spacing}_delta_$delta
 mkdir -p "$dir"
 cargo build --release -q -p emps-cli
 for k in $(seq 0 $((runs - 1))); do
   density=$(python3 -c "print(2300 + $k * 1e-5)")
   case_file=$dir/run_$k.toml
   # The shipped case with this run's spacing and density.
-  sed -e "s/^spacing = .*/spacing = $spacing/" -e "s/^density = .*/density = $density/" cases/tetrapod_resting.toml > "$case_file"
+  sed -e "s/^spacing = .*/spacing = $spacing\ndensity_diffusion = $delta/" -e "s/^density = .*/density = $density/" cases/tetrapod_resting.toml > "$case_file"
   ./target/release/emps run "$case_file" -o "$dir/run_$k" --end-time "$end" --threads "$threads" --quiet --force
 done
 python3 - "$dir" "$runs" "$from" <<'PY'
