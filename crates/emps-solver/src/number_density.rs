@@ -123,7 +123,7 @@ neighbour_pass! {
     /// after the summed densities `n` of this step: each fluid particle's density is its summed
     /// one plus its carried offset, and the offsets diffuse the density's part beyond the
     /// hydrostatic (see the module's documentation). `fresh`: the offsets are set first, from
-    /// these summed densities; `dt` 0: no diffusion step (the start of a run). Updates the
+    /// these summed densities; `step` false: no diffusion step (the start of a run). Updates the
     /// fluid's `n`, offsets and pressures.
     pub(crate) fn diffuse_density(
         grid: &CellGrid,
@@ -138,6 +138,7 @@ neighbour_pass! {
         delta: f64,
         dt: f64,
         fresh: bool,
+        step: bool,
         n: &mut [f64],
         offset: &mut [f64],
         pressure: &mut [f64],
@@ -158,7 +159,7 @@ neighbour_pass! {
         // dt delta re c 2 d / (lambda0 n0), and the hydrostatic difference's factor n0 / c^2.
         let coeff = dt * delta * re * sound_speed * 6.0 / (lambda0 * n0);
         let hydrostatic = n0 / c2;
-        if dt == 0.0 {
+        if !step {
             // No step (the start of a run): the densities and pressures with the offsets as they are.
             n.par_iter().zip(pressure.par_iter_mut()).zip(kind.par_iter()).for_each(|((n, p), k)| {
                 if *k == Kind::Fluid {
