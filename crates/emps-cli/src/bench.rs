@@ -38,6 +38,10 @@ pub struct BenchArgs {
     /// does with the `mpi` build); reports each rank's exchange traffic and time.
     #[arg(long)]
     ranks: Option<usize>,
+    /// Density diffusion delta (the case file's `density_diffusion`, 0 to 1; default 0, none),
+    /// to time the option's cost on the benchmark.
+    #[arg(long, default_value_t = 0.0)]
+    density_diffusion: f64,
 }
 
 /// `count` point instruments spread over the benchmark's water and `loads` loads (see
@@ -70,8 +74,9 @@ fn bench_instruments(count: usize, loads: usize, l0: f64) -> Vec<emps_io::instru
 }
 
 /// The benchmark case: a water column 0.1 m long (x), 0.3 m across (y), 0.2 m high, at one end of
-/// a tank five columns long (0.5 x 0.3 x 0.22 m inside), 2 wall + 2 dummy layers, released at t = 0.
-pub fn dam_break(l0: f64) -> Result<Simulation> {
+/// a tank five columns long (0.5 x 0.3 x 0.22 m inside), 2 wall + 2 dummy layers, released at t = 0;
+/// `density_diffusion` as in the case file (0: none).
+pub fn dam_break(l0: f64, density_diffusion: f64) -> Result<Simulation> {
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.5, 0.3, 0.22) };
     let spec = SceneSpec {
         spacing: l0,
@@ -85,11 +90,15 @@ pub fn dam_break(l0: f64) -> Result<Simulation> {
     let (particles, gates, bodies, _) = build_scene(&spec)?;
     let u_max = (2.0 * 9.81 * 0.2f64).sqrt();
     let margin = DVec3::splat(6.0 * l0);
-    let params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
+    let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
+    params.density_diffusion = density_diffusion;
     Ok(Simulation::new(params, particles, gates, bodies)?)
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
+    if !(0.0..=1.0).contains(&a.density_diffusion) {
+        anyhow::bail!("--density-diffusion must lie in 0 to 1, got {}", a.density_diffusion);
+    }
     if let Some(t) = a.threads {
         rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
     }
@@ -102,7 +111,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         Some(n) if n > 1 => return crate::ranks::run_threads(n, |c| split(&a, c)),
         _ => {}
     }
-    let mut sim = dam_break(a.spacing)?;
+    let mut sim = dam_break(a.spacing, a.density_diffusion)?;
     set_filter(&mut sim, &a)?;
     for _ in 0..20 {
         sim.advance()?;
@@ -146,17 +155,19 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "instruments": a.instruments,
             "loads": a.loads,
             "instruments_ms_per_step": observing,
+            "density_diffusion": a.density_diffusion,
         });
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
         println!(
-            "3D dam break, l0 = {} m: {n} particles ({} fluid, {} wall, {} dummy), {} threads, {} neighbour filter",
+            "3D dam break, l0 = {} m: {n} particles ({} fluid, {} wall, {} dummy), {} threads, {} neighbour filter{}",
             a.spacing,
             counts[0],
             counts[1],
             counts[2],
             rayon::current_num_threads(),
-            sim.filter().name()
+            sim.filter().name(),
+            if a.density_diffusion > 0.0 { format!(", density diffusion {}", a.density_diffusion) } else { String::new() }
         );
         println!(
             "{} steps in {wall:.3} s: {:.3} million particle-steps/s ({:.3} million fluid particle-steps/s), {:.1} bytes per particle",
@@ -202,7 +213,7 @@ fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<(
     if a.instruments + a.loads > 0 {
         anyhow::bail!("--instruments and --loads time the instruments on one rank; leave them out of a split benchmark");
     }
-    let mut sim = dam_break(a.spacing)?;
+    let mut sim = dam_break(a.spacing, a.density_diffusion)?;
     set_filter(&mut sim, a)?;
     let n = sim.state.particles.len();
     Simulation::check_ranks(&sim.params, comm.size())?;

@@ -339,6 +339,7 @@ impl Simulation {
             + per(p.id.capacity(), 4)
             + per(p.pressure.capacity(), 8)
             + per(p.number_density.capacity(), 8)
+            + per(p.density_offset.capacity(), 8)
             + self.backend.work_bytes();
         arrays / n
     }

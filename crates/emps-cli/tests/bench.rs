@@ -1,0 +1,34 @@
+//! `emps bench` with density diffusion: the option is timed on the benchmark, its offsets are
+//! counted in the bytes per particle, and bad values are refused naming the flag.
+
+mod common;
+
+use common::{emps, ok};
+
+fn bench_json(extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["bench", "--steps", "3", "--spacing", "0.01", "--threads", "1", "--json"];
+    args.extend_from_slice(extra);
+    serde_json::from_slice(&ok(emps(&args)).stdout).unwrap()
+}
+
+#[test]
+fn the_benchmark_times_density_diffusion_and_counts_its_offsets() {
+    let (off, on) = (bench_json(&[]), bench_json(&["--density-diffusion", "0.1"]));
+    assert_eq!(off["density_diffusion"], 0.0);
+    assert_eq!(on["density_diffusion"], 0.1);
+    assert_eq!(off["particles"], on["particles"]);
+    // One f64 offset a particle.
+    let extra = on["bytes_per_particle"].as_f64().unwrap() - off["bytes_per_particle"].as_f64().unwrap();
+    assert!((8.0..8.5).contains(&extra), "offsets add {extra} bytes per particle");
+
+    for (value, says) in [("2", "--density-diffusion must lie in 0 to 1, got 2"), ("-0.1", "--density-diffusion must lie in 0 to 1")] {
+        let out = emps(&["bench", "--steps", "3", "--spacing", "0.01", &format!("--density-diffusion={value}")]);
+        assert_eq!(out.status.code(), Some(1), "{value}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says), "{value}: {err}");
+    }
+    // Split runs do not carry the offsets yet: refused, not run wrongly.
+    let out = emps(&["bench", "--steps", "3", "--spacing", "0.01", "--ranks", "2", "--density-diffusion", "0.1"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("density_diffusion is not supported on more than one rank"));
+}
