@@ -92,13 +92,12 @@ pub fn dam_break(l0: f64, density_diffusion: f64) -> Result<Simulation> {
     let margin = DVec3::splat(6.0 * l0);
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
     params.density_diffusion = density_diffusion;
+    // The case file's own checks (range, explicit stability); only this flag can fail them here.
+    params.validate().map_err(|e| anyhow::anyhow!("--density-diffusion: {e}"))?;
     Ok(Simulation::new(params, particles, gates, bodies)?)
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
-    if !(0.0..=1.0).contains(&a.density_diffusion) {
-        anyhow::bail!("--density-diffusion must lie in 0 to 1, got {}", a.density_diffusion);
-    }
     if let Some(t) = a.threads {
         rayon::ThreadPoolBuilder::new().num_threads(t).build_global()?;
     }

@@ -21,7 +21,10 @@ fn the_benchmark_times_density_diffusion_and_counts_its_offsets() {
     let extra = on["bytes_per_particle"].as_f64().unwrap() - off["bytes_per_particle"].as_f64().unwrap();
     assert!((8.0..8.5).contains(&extra), "offsets add {extra} bytes per particle");
 
-    for (value, says) in [("2", "--density-diffusion must lie in 0 to 1, got 2"), ("-0.1", "--density-diffusion must lie in 0 to 1")] {
+    for (value, says) in [
+        ("2", "--density-diffusion: density_diffusion must be within 0 to 1, got 2"),
+        ("-0.1", "--density-diffusion: density_diffusion must be within 0 to 1"),
+    ] {
         let out = emps(&["bench", "--steps", "3", "--spacing", "0.01", &format!("--density-diffusion={value}")]);
         assert_eq!(out.status.code(), Some(1), "{value}");
         let err = String::from_utf8_lossy(&out.stderr);
