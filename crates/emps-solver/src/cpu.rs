@@ -22,25 +22,12 @@ use crate::simulation::{CommStats, GridState, SetupError};
 use crate::viscosity::{predict_velocity, CHUNK};
 use crate::wall_pressure::{extrapolate, OneRank, Ranks, NOT_NEEDED};
 
-/// Work arrays of a rebuild.
-#[derive(Default)]
-pub(crate) struct Scratch {
-    /// The cell of each particle, before the sort.
-    pub cells: Vec<u32>,
-    /// New index -> old index.
-    pub permutation: Vec<u32>,
-    pub kind: Vec<Kind>,
-    pub u16: Vec<u16>,
-    pub u32: Vec<u32>,
-}
-
 /// The CPU machinery of one process (or of one rank, inside a split backend).
 #[derive(Default)]
 pub struct Cpu {
     pub(crate) grid: CellGrid,
     /// The velocities a pass computes (swapped in or applied by the next stage).
     pub(crate) next_vel: Vec<DVec3>,
-    pub(crate) scratch: Scratch,
     /// Upper bound of how far any particle has moved since the grid was built.
     pub(crate) drift: f64,
     /// Per particle, whether its extrapolated wall pressure is needed or set (see
@@ -98,8 +85,11 @@ impl Cpu {
         // those of the particles in their present order (after a sort, or a restored grid), a
         // fixed particle's cell is the one it had, and need not be computed again.
         let known = grid.cell.len() == n;
-        self.scratch.cells.resize(n, 0);
-        self.scratch.cells.par_chunks_mut(4096).enumerate().for_each(|(c, chunk)| {
+        // The rebuild's work arrays (the cells, the permutation, the scratch of the permuted
+        // arrays) are allocated here and freed when it ends: they would otherwise be held
+        // between rebuilds, 15 bytes per particle, for a pass every few steps.
+        let mut cells = vec![0u32; n];
+        cells.par_chunks_mut(4096).enumerate().for_each(|(c, chunk)| {
             for (k, cell) in chunk.iter_mut().enumerate() {
                 let i = c * 4096 + k;
                 let p = pos[i];
@@ -113,22 +103,23 @@ impl Cpu {
                 };
             }
         });
-        for i in 0..n {
-            if self.scratch.cells[i] == OUTSIDE {
-                st.removed[st.particles.kind[i] as usize] += 1;
+        for (c, k) in cells.iter().zip(&st.particles.kind) {
+            if *c == OUTSIDE {
+                st.removed[*k as usize] += 1;
             }
         }
-        self.grid.sort(&self.scratch.cells, &st.particles.id, &mut self.scratch.permutation);
-        let perm = &self.scratch.permutation;
+        let mut perm = Vec::new();
+        self.grid.sort(&cells, &st.particles.id, &mut perm);
+        drop(cells);
         let p = &mut st.particles;
-        permute(&mut p.pos, perm, &mut self.next_vel);
-        permute(&mut p.vel, perm, &mut self.next_vel);
-        permute(&mut p.kind, perm, &mut self.scratch.kind);
-        permute(&mut p.group, perm, &mut self.scratch.u16);
-        permute(&mut p.id, perm, &mut self.scratch.u32);
+        permute(&mut p.pos, &perm, &mut self.next_vel);
+        permute(&mut p.vel, &perm, &mut self.next_vel);
+        permute(&mut p.kind, &perm, &mut Vec::new());
+        permute(&mut p.group, &perm, &mut Vec::new());
+        permute(&mut p.id, &perm, &mut Vec::new());
         let kept = perm.len();
         if !p.density_offset.is_empty() {
-            permute(&mut p.density_offset, perm, &mut Vec::new());
+            permute(&mut p.density_offset, &perm, &mut Vec::new());
         }
         p.pressure.resize(kept, 0.0);
         p.number_density.resize(kept, 0.0);
@@ -350,14 +341,7 @@ impl Cpu {
     /// Bytes of the work arrays.
     pub(crate) fn work_bytes(&self) -> f64 {
         let per = |cap: usize, size: usize| (cap * size) as f64;
-        per(self.next_vel.capacity(), 24)
-            + per(self.scratch.cells.capacity(), 4)
-            + per(self.scratch.permutation.capacity(), 4)
-            + per(self.scratch.kind.capacity(), 1)
-            + per(self.scratch.u16.capacity(), 2)
-            + per(self.scratch.u32.capacity(), 4)
-            + per(self.status.capacity(), 1)
-            + self.grid.heap_bytes() as f64
+        per(self.next_vel.capacity(), 24) + per(self.status.capacity(), 1) + self.grid.heap_bytes() as f64
     }
 }
 

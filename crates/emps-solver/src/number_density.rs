@@ -168,13 +168,14 @@ neighbour_pass! {
             });
             return;
         }
+        // Each fluid particle's change of density, held in its pressure until the densities
+        // are updated (the pressure is set from the new density next; no array per step).
         let total: &[f64] = n;
-        let change: Vec<f64> = (0..pos.len())
-            .into_par_iter()
-            .with_min_len(CHUNK)
-            .map(|i| {
+        pressure.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+            for (k, change) in chunk.iter_mut().enumerate() {
+                let i = c * CHUNK + k;
                 if kind[i] != Kind::Fluid {
-                    return 0.0;
+                    continue;
                 }
                 let mut sum = 0.0;
                 grid.for_each_pair(i, pos, re2, |&Pair { j, d, r, inv_r, .. }| {
@@ -183,12 +184,13 @@ neighbour_pass! {
                         sum += ((total[j] - total[i]) - hydrostatic * gravity.dot(d)) * w;
                     }
                 });
-                coeff * sum
-            })
-            .collect();
-        n.par_iter_mut().zip(offset.par_iter_mut()).zip(pressure.par_iter_mut()).zip(change.par_iter()).zip(kind.par_iter()).for_each(
-            |((((n, o), p), dn), k)| {
+                *change = coeff * sum;
+            }
+        });
+        n.par_iter_mut().zip(offset.par_iter_mut()).zip(pressure.par_iter_mut()).zip(kind.par_iter()).for_each(
+            |(((n, o), p), k)| {
                 if *k == Kind::Fluid {
+                    let dn = *p;
                     *o += dn;
                     *n += dn;
                     *p = equation_of_state(*n, n0, rho0, c2);

@@ -560,13 +560,15 @@ impl Split {
         }
         let mut zone: Vec<u8> = (0..p.len()).map(|i| if i >= owned_count { HALO } else { INTERIOR }).collect();
         // Sort everything held by cell, then id.
-        cpu.grid.sort(&cells, &p.id, &mut cpu.scratch.permutation);
-        let perm = &cpu.scratch.permutation;
+        let mut permutation = Vec::new();
+        cpu.grid.sort(&cells, &p.id, &mut permutation);
+        drop(cells);
+        let perm = &permutation;
         permute(&mut p.pos, perm, &mut cpu.next_vel);
         permute(&mut p.vel, perm, &mut cpu.next_vel);
-        permute(&mut p.kind, perm, &mut cpu.scratch.kind);
-        permute(&mut p.group, perm, &mut cpu.scratch.u16);
-        permute(&mut p.id, perm, &mut cpu.scratch.u32);
+        permute(&mut p.kind, perm, &mut Vec::new());
+        permute(&mut p.group, perm, &mut Vec::new());
+        permute(&mut p.id, perm, &mut Vec::new());
         let mut scratch_f = Vec::new();
         permute(&mut p.pressure, perm, &mut scratch_f);
         permute(&mut p.number_density, perm, &mut scratch_f);
