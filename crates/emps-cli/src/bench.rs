@@ -4,7 +4,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use clap::Args;
-use emps_solver::{build_scene, Box3, Kind, Parameters, SceneSpec, Simulation, TankSpec};
+use emps_solver::{build_scene, Box3, Kind, Parameters, SceneSpec, SetupError, Simulation, TankSpec};
 use glam::DVec3;
 
 #[derive(Args)]
@@ -92,9 +92,12 @@ pub fn dam_break(l0: f64, density_diffusion: f64) -> Result<Simulation> {
     let margin = DVec3::splat(6.0 * l0);
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
     params.density_diffusion = density_diffusion;
-    // The case file's own checks (range, explicit stability); only this flag can fail them here.
-    params.validate().map_err(|e| anyhow::anyhow!("--density-diffusion: {e}"))?;
-    Ok(Simulation::new(params, particles, gates, bodies)?)
+    // The case file's own checks (range, explicit stability), which `Simulation::new` makes:
+    // of the bench's parameters only this flag can fail them.
+    Simulation::new(params, particles, gates, bodies).map_err(|e| match e {
+        SetupError::Parameters(e) => anyhow::anyhow!("--density-diffusion: {e}"),
+        e => e.into(),
+    })
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {

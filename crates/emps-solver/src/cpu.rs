@@ -15,7 +15,7 @@ use crate::domain::{Comm, Zones};
 use crate::neighbours::{CellGrid, Filter, OUTSIDE};
 use crate::number_density::number_density_and_pressure;
 use crate::params::{Parameters, WallPressure};
-use crate::particles::Kind;
+use crate::particles::{take_in_order, Kind};
 use crate::pressure_gradient::correct_velocity;
 use crate::rigid_body::TangentialSpring;
 use crate::simulation::{CommStats, GridState, SetupError};
@@ -114,12 +114,12 @@ impl Cpu {
         let p = &mut st.particles;
         permute(&mut p.pos, &perm, &mut self.next_vel);
         permute(&mut p.vel, &perm, &mut self.next_vel);
-        permute(&mut p.kind, &perm, &mut Vec::new());
-        permute(&mut p.group, &perm, &mut Vec::new());
-        permute(&mut p.id, &perm, &mut Vec::new());
+        take_in_order(&mut p.kind, &perm);
+        take_in_order(&mut p.group, &perm);
+        take_in_order(&mut p.id, &perm);
         let kept = perm.len();
         if !p.density_offset.is_empty() {
-            permute(&mut p.density_offset, &perm, &mut Vec::new());
+            take_in_order(&mut p.density_offset, &perm);
         }
         p.pressure.resize(kept, 0.0);
         p.number_density.resize(kept, 0.0);

@@ -97,19 +97,15 @@ impl Particles {
     /// Keeps the particles that `order` lists (indices into the present arrays), in that
     /// order: every field gathered alike.
     pub fn select(&mut self, order: &[u32]) {
-        fn gather<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
-            let picked: Vec<T> = order.par_iter().map(|&o| v[o as usize]).collect();
-            *v = picked;
-        }
-        gather(&mut self.pos, order);
-        gather(&mut self.vel, order);
-        gather(&mut self.kind, order);
-        gather(&mut self.group, order);
-        gather(&mut self.id, order);
-        gather(&mut self.pressure, order);
-        gather(&mut self.number_density, order);
+        take_in_order(&mut self.pos, order);
+        take_in_order(&mut self.vel, order);
+        take_in_order(&mut self.kind, order);
+        take_in_order(&mut self.group, order);
+        take_in_order(&mut self.id, order);
+        take_in_order(&mut self.pressure, order);
+        take_in_order(&mut self.number_density, order);
         if !self.density_offset.is_empty() {
-            gather(&mut self.density_offset, order);
+            take_in_order(&mut self.density_offset, order);
         }
     }
 
@@ -121,4 +117,11 @@ impl Particles {
         }
         c
     }
+}
+
+/// Keeps the entries of `v` that `order` lists (indices into `v`), in that order, in a new
+/// array (the old one is freed).
+pub(crate) fn take_in_order<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
+    let picked: Vec<T> = order.par_iter().map(|&o| v[o as usize]).collect();
+    *v = picked;
 }

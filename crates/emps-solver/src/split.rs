@@ -14,7 +14,7 @@ use crate::cpu::{permute, Cpu};
 use crate::domain::{all_any, all_max, all_sum, cuts, Comm, Reader, Writer, Zones, EDGE, HALO, INTERIOR, MOVING_COST};
 use crate::neighbours::{CellGrid, Filter, OUTSIDE};
 use crate::params::{Parameters, WallPressure};
-use crate::particles::{Kind, Particles};
+use crate::particles::{take_in_order, Kind, Particles};
 use crate::rigid_body::TangentialSpring;
 use crate::simulation::{GridState, SetupError, Simulation};
 
@@ -320,11 +320,6 @@ fn get_record(r: &mut Reader, p: &mut Particles, cells: &mut Vec<u32>) {
     p.number_density.push(r.f64());
 }
 
-/// Keeps entries `keep` (increasing) of `v`.
-fn select<T: Copy + Send + Sync>(v: &mut Vec<T>, keep: &[u32]) {
-    permute(v, keep, &mut Vec::new());
-}
-
 /// One rank of a split simulation: the CPU backend over this rank's slab and halo, and the
 /// decomposition.
 pub struct Split {
@@ -506,7 +501,7 @@ impl Split {
             }
         }
         p.select(&inside);
-        select(&mut cells, &inside);
+        take_in_order(&mut cells, &inside);
         // New cuts from the cost of every rank's particles.
         let (stride, dim, pad) = (d.stride, d.dim, d.pad);
         let column = |c: u32| (c as usize / stride) % dim - pad;
@@ -533,7 +528,7 @@ impl Split {
         }
         let got = d.exchange(out.into_iter().map(|w| w.0).collect());
         p.select(&stay);
-        select(&mut cells, &stay);
+        take_in_order(&mut cells, &stay);
         for bytes in &got {
             let mut r = Reader::new(bytes);
             while !r.done() {
@@ -566,9 +561,9 @@ impl Split {
         let perm = &permutation;
         permute(&mut p.pos, perm, &mut cpu.next_vel);
         permute(&mut p.vel, perm, &mut cpu.next_vel);
-        permute(&mut p.kind, perm, &mut Vec::new());
-        permute(&mut p.group, perm, &mut Vec::new());
-        permute(&mut p.id, perm, &mut Vec::new());
+        take_in_order(&mut p.kind, perm);
+        take_in_order(&mut p.group, perm);
+        take_in_order(&mut p.id, perm);
         let mut scratch_f = Vec::new();
         permute(&mut p.pressure, perm, &mut scratch_f);
         permute(&mut p.number_density, perm, &mut scratch_f);
@@ -761,7 +756,7 @@ impl Backend for Split {
         let mut order: Vec<u32> = (0..whole.len() as u32).collect();
         order.sort_unstable_by_key(|&i| (cells[i as usize], whole.id[i as usize]));
         whole.select(&order);
-        select(&mut cells, &order);
+        take_in_order(&mut cells, &order);
         // In (cell, id) order, so the cells fit.
         let mut grid = cpu.grid.over(&cells).unwrap_or_default();
         grid.refresh_positions(&whole.pos);
