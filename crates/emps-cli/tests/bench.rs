@@ -30,8 +30,4 @@ fn the_benchmark_times_density_diffusion_and_counts_its_offsets() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(says), "{value}: {err}");
     }
-    // Split runs do not carry the offsets yet: refused, not run wrongly.
-    let out = emps(&["bench", "--steps", "3", "--spacing", "0.01", "--ranks", "2", "--density-diffusion", "0.1"]);
-    assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("density_diffusion is not supported on more than one rank"));
 }

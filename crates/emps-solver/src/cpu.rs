@@ -246,6 +246,15 @@ impl Cpu {
     /// Number densities and pressures of `zones`; `step`: density diffusion takes its step
     /// (not at the start of a run, so that a resumed one continues as the uninterrupted one).
     fn densities(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>, step: bool) {
+        self.summed_densities(st, setup, zones);
+        if setup.params.density_diffusion > 0.0 {
+            self.add_density_offsets(st, setup, zones);
+            self.diffusion_step(st, setup, zones, step);
+        }
+    }
+
+    /// The summed number densities and their pressures of `zones` (no density diffusion).
+    pub(crate) fn summed_densities(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>) {
         let (params, p) = (setup.params, &mut st.particles);
         number_density_and_pressure(
             &self.grid,
@@ -262,29 +271,39 @@ impl Cpu {
             &mut p.number_density,
             &mut p.pressure,
         );
-        if params.density_diffusion > 0.0 {
-            // The first step's summed densities set the offsets; a resumed run has its own.
-            let fresh = p.density_offset.is_empty();
-            p.density_offset.resize(p.len(), 0.0);
-            crate::number_density::diffuse_density(
-                &self.grid,
-                &p.pos,
-                &p.kind,
-                params.re(),
-                setup.reference.n0,
-                setup.reference.lambda0,
-                params.density,
-                params.sound_speed,
-                params.gravity,
-                params.density_diffusion,
-                params.dt,
-                fresh,
-                step,
-                &mut p.number_density,
-                &mut p.density_offset,
-                &mut p.pressure,
-            );
-        }
+    }
+
+    /// Density diffusion's offsets added to the summed densities of the fluid of `zones`. The
+    /// first step's summed densities set the offsets; a resumed run has its own.
+    pub(crate) fn add_density_offsets(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>) {
+        let p = &mut st.particles;
+        let fresh = p.density_offset.is_empty();
+        p.density_offset.resize(p.len(), 0.0);
+        crate::number_density::add_density_offsets(&p.kind, setup.reference.n0, fresh, zones, &mut p.number_density, &mut p.density_offset);
+    }
+
+    /// Density diffusion's step for the fluid of `zones` (`step` false: the pressures of the
+    /// densities as they are), once every neighbour's density holds its offset.
+    pub(crate) fn diffusion_step(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>, step: bool) {
+        let (params, p) = (setup.params, &mut st.particles);
+        crate::number_density::diffusion_step(
+            &self.grid,
+            &p.pos,
+            &p.kind,
+            params.re(),
+            setup.reference.n0,
+            setup.reference.lambda0,
+            params.density,
+            params.sound_speed,
+            params.gravity,
+            params.density_diffusion,
+            params.dt,
+            step,
+            zones,
+            &mut p.number_density,
+            &mut p.density_offset,
+            &mut p.pressure,
+        );
     }
 
     /// The walls', dummies' and bodies' extrapolated pressures (under `Extrapolated`); how many

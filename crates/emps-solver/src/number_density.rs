@@ -118,14 +118,31 @@ pub fn equation_of_state(n: f64, n0: f64, rho0: f64, c2: f64) -> f64 {
     }
 }
 
+/// The first half of density diffusion ([`Parameters::density_diffusion`](crate::Parameters)
+/// = delta > 0), after the summed densities `n` of this step: each fluid particle that `zones`
+/// runs (not a halo copy) gets its carried offset added to its density. `fresh`: the offsets
+/// are set first, from these summed densities (see the module's documentation).
+pub(crate) fn add_density_offsets(kind: &[Kind], n0: f64, fresh: bool, zones: Zones<'_>, n: &mut [f64], offset: &mut [f64]) {
+    let mine = |i: usize| kind[i] == Kind::Fluid && zones.runs(i) && !zones.is_halo(i);
+    if fresh {
+        offset.par_iter_mut().zip(n.par_iter()).enumerate().for_each(|(i, (o, n))| {
+            *o = if mine(i) { (n0 - n).max(0.0) } else { 0.0 };
+        });
+    }
+    n.par_iter_mut().zip(offset.par_iter()).enumerate().for_each(|(i, (n, o))| {
+        if mine(i) {
+            *n += o;
+        }
+    });
+}
+
 neighbour_pass! {
-    /// Density diffusion ([`Parameters::density_diffusion`](crate::Parameters) = delta > 0),
-    /// after the summed densities `n` of this step: each fluid particle's density is its summed
-    /// one plus its carried offset, and the offsets diffuse the density's part beyond the
-    /// hydrostatic (see the module's documentation). `fresh`: the offsets are set first, from
-    /// these summed densities; `step` false: no diffusion step (the start of a run). Updates the
-    /// fluid's `n`, offsets and pressures.
-    pub(crate) fn diffuse_density(
+    /// The second half of density diffusion, after [`add_density_offsets`]: the offsets of the
+    /// fluid particles that `zones` runs (not halo copies) diffuse the density's part beyond
+    /// the hydrostatic, reading the densities `n` of their fluid neighbours (halo copies' too:
+    /// their owners' densities with offsets); `step` false: no diffusion step (the start of a
+    /// run), the pressures only. Updates those particles' `n`, offsets and pressures.
+    pub(crate) fn diffusion_step(
         grid: &CellGrid,
         pos: &[DVec3],
         kind: &[Kind],
@@ -137,8 +154,8 @@ neighbour_pass! {
         gravity: DVec3,
         delta: f64,
         dt: f64,
-        fresh: bool,
         step: bool,
+        zones: Zones<'_>,
         n: &mut [f64],
         offset: &mut [f64],
         pressure: &mut [f64],
@@ -146,23 +163,14 @@ neighbour_pass! {
         let re2 = re * re;
         let inv_re = 1.0 / re;
         let c2 = sound_speed * sound_speed;
-        if fresh {
-            offset.par_iter_mut().zip(n.par_iter()).zip(kind.par_iter()).for_each(|((o, n), k)| {
-                *o = if *k == Kind::Fluid { (n0 - n).max(0.0) } else { 0.0 };
-            });
-        }
-        n.par_iter_mut().zip(offset.par_iter()).zip(kind.par_iter()).for_each(|((n, o), k)| {
-            if *k == Kind::Fluid {
-                *n += o;
-            }
-        });
+        let mine = |i: usize| kind[i] == Kind::Fluid && zones.runs(i) && !zones.is_halo(i);
         // dt delta re c 2 d / (lambda0 n0), and the hydrostatic difference's factor n0 / c^2.
         let coeff = dt * delta * re * sound_speed * 6.0 / (lambda0 * n0);
         let hydrostatic = n0 / c2;
         if !step {
             // No step (the start of a run): the densities and pressures with the offsets as they are.
-            n.par_iter().zip(pressure.par_iter_mut()).zip(kind.par_iter()).for_each(|((n, p), k)| {
-                if *k == Kind::Fluid {
+            n.par_iter().zip(pressure.par_iter_mut()).enumerate().for_each(|(i, (n, p))| {
+                if mine(i) {
                     *p = equation_of_state(*n, n0, rho0, c2);
                 }
             });
@@ -174,7 +182,7 @@ neighbour_pass! {
         pressure.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
             for (k, change) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
-                if kind[i] != Kind::Fluid {
+                if !mine(i) {
                     continue;
                 }
                 let mut sum = 0.0;
@@ -187,9 +195,9 @@ neighbour_pass! {
                 *change = coeff * sum;
             }
         });
-        n.par_iter_mut().zip(offset.par_iter_mut()).zip(pressure.par_iter_mut()).zip(kind.par_iter()).for_each(
-            |(((n, o), p), k)| {
-                if *k == Kind::Fluid {
+        n.par_iter_mut().zip(offset.par_iter_mut()).zip(pressure.par_iter_mut()).enumerate().for_each(
+            |(i, ((n, o), p))| {
+                if mine(i) {
                     let dn = *p;
                     *o += dn;
                     *n += dn;

@@ -81,8 +81,6 @@ pub enum SetupError {
     PeriodicTooNarrow { width: f64, need: f64 },
     #[error("rigid bodies are not supported with a periodic axis yet")]
     PeriodicBodies,
-    #[error("density_diffusion is not supported on more than one rank yet; run on one process or set it to 0")]
-    SplitDiffusion,
     #[error("{ranks} ranks for a tank {columns} neighbour cells long (along its slab axis, the longer of x and y): every rank needs a slab of at least one cell; run on at most {columns} ranks")]
     TooManyRanks { ranks: usize, columns: usize },
 }

@@ -23,6 +23,7 @@ pub(crate) const POS: u8 = 1;
 pub(crate) const VEL: u8 = 2;
 pub(crate) const PRESSURE: u8 = 4;
 pub(crate) const STATUS: u8 = 8;
+pub(crate) const NUMBER_DENSITY: u8 = 16;
 
 /// The arrays a halo refresh overwrites (None: not carried).
 struct Parts<'a> {
@@ -30,6 +31,7 @@ struct Parts<'a> {
     vel: Option<&'a mut [DVec3]>,
     pressure: Option<&'a mut [f64]>,
     status: Option<&'a [AtomicU8]>,
+    number_density: Option<&'a mut [f64]>,
 }
 
 impl<'a> Parts<'a> {
@@ -41,6 +43,7 @@ impl<'a> Parts<'a> {
             vel: pick(VEL).then_some(&mut p.vel[..]),
             pressure: pick(PRESSURE).then_some(&mut p.pressure[..]),
             status: pick(STATUS).then_some(status),
+            number_density: pick(NUMBER_DENSITY).then_some(&mut p.number_density[..]),
         }
     }
 }
@@ -162,7 +165,7 @@ impl Dist {
     /// Bytes per particle of a refresh of `fields`.
     fn record_bytes(fields: u8) -> usize {
         let pick = |f: u8, b: usize| if fields & f != 0 { b } else { 0 };
-        pick(POS, 24) + pick(VEL, 24) + pick(PRESSURE, 8) + pick(STATUS, 1)
+        pick(POS, 24) + pick(VEL, 24) + pick(PRESSURE, 8) + pick(STATUS, 1) + pick(NUMBER_DENSITY, 8)
     }
 
     /// What each rank gets of a refresh (empty for ranks not in `to`).
@@ -184,6 +187,9 @@ impl Dist {
                 }
                 if let Some(v) = f.status {
                     w.u8(v.get(i).map_or(0, |s| s.load(Ordering::Relaxed)));
+                }
+                if let Some(v) = &f.number_density {
+                    w.f64(v[i]);
                 }
             }
             out.push(w.0);
@@ -211,6 +217,9 @@ impl Dist {
                     if let Some(st) = v.get(i) {
                         st.store(m, Ordering::Relaxed);
                     }
+                }
+                if let Some(v) = &mut f.number_density {
+                    v[i] = r.f64();
                 }
             }
         }
@@ -284,7 +293,7 @@ impl crate::wall_pressure::Ranks for Dist {
     }
 
     fn sync(&mut self, pressure: &mut [f64], status: &[AtomicU8]) {
-        self.refresh_parts(Parts { pos: None, vel: None, pressure: Some(pressure), status: Some(status) });
+        self.refresh_parts(Parts { pos: None, vel: None, pressure: Some(pressure), status: Some(status), number_density: None });
     }
 
     fn sum(&mut self, x: usize) -> usize {
@@ -292,7 +301,9 @@ impl crate::wall_pressure::Ranks for Dist {
     }
 }
 
-/// A particle's whole record, for migration, halos and the gather.
+/// A particle's whole record, for migration, halos and the gather. Its density-diffusion
+/// offset follows a flag (every rank has its offsets or none: they are set by the first
+/// densities of a run, on every rank).
 fn put_record(w: &mut Writer, p: &Particles, i: usize, cell: u32) {
     w.u32(cell);
     w.vec3(p.pos[i]);
@@ -302,6 +313,13 @@ fn put_record(w: &mut Writer, p: &Particles, i: usize, cell: u32) {
     w.u32(p.id[i]);
     w.f64(p.pressure[i]);
     w.f64(p.number_density[i]);
+    match p.density_offset.get(i) {
+        Some(&o) => {
+            w.u8(1);
+            w.f64(o);
+        }
+        None => w.u8(0),
+    }
 }
 
 fn get_record(r: &mut Reader, p: &mut Particles, cells: &mut Vec<u32>) {
@@ -318,6 +336,10 @@ fn get_record(r: &mut Reader, p: &mut Particles, cells: &mut Vec<u32>) {
     p.id.push(r.u32());
     p.pressure.push(r.f64());
     p.number_density.push(r.f64());
+    if r.u8() == 1 {
+        p.density_offset.push(r.f64());
+    }
+    debug_assert!(p.density_offset.is_empty() || p.density_offset.len() == p.len(), "a record without a density offset among ones with");
 }
 
 /// One rank of a split simulation: the CPU backend over this rank's slab and halo, and the
@@ -331,9 +353,6 @@ impl Split {
     /// Cuts `st`, the whole case (every rank builds it), down to this rank's slab and halo.
     /// Collective.
     pub(crate) fn new(mut cpu: Cpu, st: &mut State, params: &Parameters, comm: Arc<dyn Comm>) -> Result<Split, SetupError> {
-        if params.density_diffusion > 0.0 {
-            return Err(SetupError::SplitDiffusion);
-        }
         let size = comm.size();
         let axis = Simulation::slab_axis(params);
         let grid = &cpu.grid;
@@ -567,6 +586,9 @@ impl Split {
         let mut scratch_f = Vec::new();
         permute(&mut p.pressure, perm, &mut scratch_f);
         permute(&mut p.number_density, perm, &mut scratch_f);
+        if !p.density_offset.is_empty() {
+            permute(&mut p.density_offset, perm, &mut scratch_f);
+        }
         let mut scratch_b = Vec::new();
         permute(&mut zone, perm, &mut scratch_b);
         d.zone = zone;
@@ -611,7 +633,19 @@ impl Backend for Split {
         self.cpu.grid.refresh_positions(&st.particles.pos);
         let mode = setup.params.wall_pressure;
         self.cpu.reset_status(st.particles.len(), mode);
-        self.refresh_during(st, if fresh { 0 } else { POS }, |cpu, st, zones| cpu.density_pass(st, setup, zones));
+        if setup.params.density_diffusion == 0.0 {
+            self.refresh_during(st, if fresh { 0 } else { POS }, |cpu, st, zones| cpu.density_pass(st, setup, zones));
+        } else {
+            // Density diffusion reads its fluid neighbours' densities with their offsets: the
+            // owned particles' sums and offsets first, then the halo gets its owners' densities,
+            // then the owned fluid takes its diffusion step.
+            self.refresh_during(st, if fresh { 0 } else { POS }, |cpu, st, zones| cpu.summed_densities(st, setup, zones));
+            let owned = Zones { zone: &self.dist.zone, run: INTERIOR | EDGE };
+            self.cpu.add_density_offsets(st, setup, owned);
+            self.dist.refresh(&mut st.particles, &self.cpu.status, NUMBER_DENSITY);
+            let owned = Zones { zone: &self.dist.zone, run: INTERIOR | EDGE };
+            self.cpu.diffusion_step(st, setup, owned, true);
+        }
         // Marks made here on other ranks' walls go home; then the halo gets the owners' values.
         if mode == WallPressure::Extrapolated {
             self.dist.return_marks(&self.cpu.status);
