@@ -115,7 +115,7 @@ fn results_are_bitwise_the_same_with_one_and_two_threads() {
 }
 
 /// Density diffusion's offsets are part of the state: a run with it is the same on one and two
-/// threads and resumed from its checkpoint, it changes the run, and a split run refuses it.
+/// threads, resumed from its checkpoint and on two ranks, and it changes the run.
 #[test]
 fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() {
     let dir = tempfile::tempdir().unwrap();
@@ -137,9 +137,11 @@ fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() 
     let plain_case = small_case(&dir.path().join("p"), "");
     ok(emps(&["run", s(&plain_case), "-o", s(&plain), "--quiet"]));
     assert!(std::fs::read(plain.join("log.csv")).unwrap() != std::fs::read(t1.join("log.csv")).unwrap());
-    let out = emps(&["run", s(&case), "-o", s(&dir.path().join("two")), "--ranks", "2", "--quiet"]);
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("density_diffusion"), "{}", String::from_utf8_lossy(&out.stderr));
+    let two = dir.path().join("two");
+    ok(emps(&["run", s(&case), "-o", s(&two), "--ranks", "2", "--quiet"]));
+    for f in ["checkpoint.bin", "log.csv", "snapshots/particles_00006.vtu"] {
+        assert!(std::fs::read(t1.join(f)).unwrap() == std::fs::read(two.join(f)).unwrap(), "{f} differs on 2 ranks");
+    }
 }
 
 #[test]
