@@ -87,25 +87,6 @@ fn the_study_case_on_two_ranks_writes_the_same_bytes_and_checkpoints_change_rank
     }
 }
 
-/// With density diffusion the offsets cross the slabs' seams and travel in the checkpoint: a
-/// 2-rank run to 0.05 s resumed on 3 ranks writes the bytes of one process to 0.1 s.
-#[test]
-fn density_diffusion_on_two_then_three_ranks_writes_the_same_bytes_as_one_process() {
-    let dir = tempfile::tempdir().unwrap();
-    let plain = study_case(dir.path(), 0.1);
-    let case = dir.path().join("diffusion.toml");
-    let text = std::fs::read_to_string(&plain).unwrap();
-    assert_eq!(text.matches("[simulation]").count(), 1);
-    let text = text.replace("[simulation]", "[simulation]\ndensity_diffusion = 0.1");
-    std::fs::write(&case, text.replace("checkpoint_interval = 0.1", "checkpoint_interval = 0.05")).unwrap();
-    let one = dir.path().join("one");
-    ok(emps(&["run", s(&case), "-o", s(&one), "--quiet"]));
-    let part = dir.path().join("part");
-    ok(emps(&["run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.05", "--ranks", "2"]));
-    ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet", "--ranks", "3"]));
-    same_outputs(&one, &part);
-}
-
 #[test]
 fn more_ranks_than_the_tank_has_cells_along_x_are_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();

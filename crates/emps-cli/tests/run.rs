@@ -137,10 +137,17 @@ fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() 
     let plain_case = small_case(&dir.path().join("p"), "");
     ok(emps(&["run", s(&plain_case), "-o", s(&plain), "--quiet"]));
     assert!(std::fs::read(plain.join("log.csv")).unwrap() != std::fs::read(t1.join("log.csv")).unwrap());
+    // On ranks: the same bytes, and a 2-rank checkpoint (the offsets gathered from the slabs)
+    // resumed on 3 ranks continues as the uninterrupted run.
     let two = dir.path().join("two");
     ok(emps(&["run", s(&case), "-o", s(&two), "--ranks", "2", "--quiet"]));
+    let split_part = dir.path().join("split_part");
+    ok(emps(&["run", s(&case), "-o", s(&split_part), "--end-time", "0.03", "--ranks", "2", "--quiet"]));
+    ok(emps(&["run", s(&case), "--resume", s(&split_part), "--ranks", "3", "--quiet"]));
     for f in ["checkpoint.bin", "log.csv", "snapshots/particles_00006.vtu"] {
-        assert!(std::fs::read(t1.join(f)).unwrap() == std::fs::read(two.join(f)).unwrap(), "{f} differs on 2 ranks");
+        let a = std::fs::read(t1.join(f)).unwrap();
+        assert!(a == std::fs::read(two.join(f)).unwrap(), "{f} differs on 2 ranks");
+        assert!(a == std::fs::read(split_part.join(f)).unwrap(), "{f} differs resumed from 2 ranks on 3");
     }
 }
 
