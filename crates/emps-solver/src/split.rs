@@ -101,6 +101,11 @@ impl Dist {
         self.comm.rank()
     }
 
+    /// The owned particles (not halo copies).
+    fn owned(&self) -> Zones<'_> {
+        Zones { zone: &self.zone, run: INTERIOR | EDGE }
+    }
+
     /// Unpadded column (along the slab axis) of grid cell `c`.
     #[inline]
     fn column(&self, c: u32) -> usize {
@@ -583,16 +588,17 @@ impl Split {
         take_in_order(&mut p.kind, perm);
         take_in_order(&mut p.group, perm);
         take_in_order(&mut p.id, perm);
-        let mut scratch_f = Vec::new();
-        permute(&mut p.pressure, perm, &mut scratch_f);
-        permute(&mut p.number_density, perm, &mut scratch_f);
         if !p.density_offset.is_empty() {
-            permute(&mut p.density_offset, perm, &mut scratch_f);
+            take_in_order(&mut p.density_offset, perm);
         }
-        let mut scratch_b = Vec::new();
-        permute(&mut zone, perm, &mut scratch_b);
+        take_in_order(&mut zone, perm);
         d.zone = zone;
-        cpu.next_vel.resize(p.len(), DVec3::ZERO);
+        // As in the CPU rebuild: the densities and pressures are computed afresh for every
+        // particle before anything reads them, so they are not reordered.
+        let kept = p.len();
+        p.pressure.resize(kept, 0.0);
+        p.number_density.resize(kept, 0.0);
+        cpu.next_vel.resize(kept, DVec3::ZERO);
         self.index_halo();
         self.mark_blocks_everywhere(st);
         self.cpu.drift = 0.0;
@@ -640,11 +646,9 @@ impl Backend for Split {
             // owned particles' sums and offsets first, then the halo gets its owners' densities,
             // then the owned fluid takes its diffusion step.
             self.refresh_during(st, if fresh { 0 } else { POS }, |cpu, st, zones| cpu.summed_densities(st, setup, zones));
-            let owned = Zones { zone: &self.dist.zone, run: INTERIOR | EDGE };
-            self.cpu.add_density_offsets(st, setup, owned);
+            self.cpu.add_density_offsets(st, setup, self.dist.owned());
             self.dist.refresh(&mut st.particles, &self.cpu.status, NUMBER_DENSITY);
-            let owned = Zones { zone: &self.dist.zone, run: INTERIOR | EDGE };
-            self.cpu.diffusion_step(st, setup, owned, true);
+            self.cpu.diffusion_step(st, setup, self.dist.owned(), true);
         }
         // Marks made here on other ranks' walls go home; then the halo gets the owners' values.
         if mode == WallPressure::Extrapolated {
