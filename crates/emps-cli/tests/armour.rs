@@ -143,7 +143,7 @@ fn the_shipped_armour_case_runs_short() {
         t.replace("end_time = 10.0", "end_time = 0.02")
             .replace("count = 100 ", "count = 8 ")
             .replace("max = [2.1, 0.3, 2.3]", "max = [2.1, 0.3, 0.7]")
-            .replace("max_time = 6.0", "max_time = 0.3")
+            .replace("max_time = 6.0", "max_time = 0.1")
     });
     assert!(std::fs::read_to_string(&case).unwrap().contains("count = 8 "));
     let out = dir.path().join("out");

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use common::{emps, ok, s, shipped_case};
 
 /// The study's case at 10 mm with the gate lifted at 0.02 s instead of 1 s, so the surge has
-/// pushed the block 5 cm by t = 0.25 s; a gauge, a pressure sensor and the block's load sampled too.
+/// pushed the block 2.4 cm by t = 0.2 s and 5 cm by t = 0.25 s; a gauge, a pressure sensor and the block's load sampled too.
 fn study_case(dir: &Path, end_time: f64) -> PathBuf {
     shipped_case(dir, "tetrapod_dam_break_10mm.toml", |shipped| {
         shipped
@@ -61,30 +61,57 @@ fn same_outputs(a: &Path, b: &Path) {
     }
 }
 
-#[test]
-fn the_study_case_on_two_ranks_writes_the_same_bytes_and_checkpoints_change_rank_count() {
+/// The study's case run on one process; then, if `whole_on_two`, on 2 ranks, which must write the
+/// same bytes; then for each (first, then) a run on `first` ranks stopped at its checkpoint at
+/// 0.1 s and resumed on `then` ranks, which must end as the uninterrupted run.
+fn study_case_on_ranks(end_time: f64, whole_on_two: bool, rank_changes: &[(&str, &str)]) {
     let dir = tempfile::tempdir().unwrap();
-    let case = study_case(dir.path(), 0.25);
+    let case = study_case(dir.path(), end_time);
     let one = dir.path().join("one");
     ok(emps(&["run", s(&case), "-o", s(&one), "--quiet"]));
-    // The surge has moved the block (so the bodies' columns carry the coupling).
+    // The surge has moved the block (so the bodies' columns carry the coupling): 2.4 cm by
+    // t = 0.2 s.
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(one.join("summary.json")).unwrap()).unwrap();
     let moved = summary["bodies"][0]["displacement"].as_array().unwrap()[0].as_f64().unwrap();
     assert!(moved > 0.01, "the block moved {moved} m");
-    let two = dir.path().join("two");
-    ok(emps(&["run", s(&case), "-o", s(&two), "--quiet", "--ranks", "2"]));
-    same_outputs(&one, &two);
-    let split: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(two.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(split["ranks"], 2);
-    assert!(split["rank0_exchange"]["bytes_sent"].as_u64().unwrap() > 0);
-    // A checkpoint of a 2-rank run at 0.1 s resumed on one rank, and one of a single process
-    // resumed on 3 ranks, end as the uninterrupted run.
-    for (first, then) in [("2", "1"), ("1", "3")] {
+    let split_summary = |dir: &Path, ranks: u64| {
+        let split: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(split["ranks"], ranks);
+        assert!(split["rank0_exchange"]["bytes_sent"].as_u64().unwrap() > 0);
+    };
+    if whole_on_two {
+        let two = dir.path().join("two");
+        ok(emps(&["run", s(&case), "-o", s(&two), "--quiet", "--ranks", "2"]));
+        same_outputs(&one, &two);
+        split_summary(&two, 2);
+    }
+    for (first, then) in rank_changes {
         let part = dir.path().join(format!("part{first}{then}"));
         ok(emps(&["run", s(&case), "-o", s(&part), "--quiet", "--end-time", "0.1", "--ranks", first]));
         ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet", "--ranks", then]));
         same_outputs(&one, &part);
+        if *then != "1" {
+            split_summary(&part, then.parse().unwrap());
+        }
     }
+}
+
+/// The default suite's version: to 0.2 s, a 2-rank run stopped at its checkpoint at 0.1 s and
+/// resumed on 3 ranks writes every byte that one process does (log, bodies, instruments,
+/// snapshots, checkpoint). (A split checkpoint resumed on one process is checked over mpirun in
+/// `.ci/run` and by the solver's rank tests; the long version below checks it here too.)
+#[test]
+fn the_study_case_on_two_ranks_writes_the_same_bytes_and_checkpoints_change_rank_count() {
+    study_case_on_ranks(0.2, false, &[("2", "3")]);
+}
+
+/// Opt-in (about 2.5 minutes on 2 cores): to 0.25 s, the whole run on 2 ranks, a 2-rank
+/// checkpoint resumed on one process and a one-process checkpoint resumed on 3 ranks.
+/// `cargo test --release -p emps-cli --test ranks -- --ignored`
+#[test]
+#[ignore = "long run (minutes); the default suite runs a shorter version"]
+fn the_study_case_moves_its_checkpoints_between_one_two_and_three_ranks() {
+    study_case_on_ranks(0.25, true, &[("2", "1"), ("1", "3")]);
 }
 
 #[test]

@@ -55,16 +55,61 @@ fn hydrostatic_ratios(acc: &[(f64, f64, usize)], rho_g: f64, skip: usize) -> Vec
     acc.iter().skip(skip).filter(|s| s.2 > 0).map(|s| s.0 / (rho_g * s.1)).collect()
 }
 
+/// Slope of the time-averaged pressure against height, from 3 cm above the floor to 3 cm below
+/// the surface, in units of rho0 g; `pressure`, `height`, `samples` are sums by layer of l0.
+fn pressure_slope(sim: &Simulation, pressure: &[f64], height: &[f64], samples: &[usize]) -> (f64, usize) {
+    let p = &sim.state.particles;
+    let top = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.pos[i].z).fold(f64::MIN, f64::max);
+    let points: Vec<(f64, f64)> = (0..samples.len())
+        .filter(|&k| samples[k] > 0)
+        .map(|k| (height[k] / samples[k] as f64, pressure[k] / samples[k] as f64))
+        .filter(|&(z, _)| z > 0.03 && z < top - 0.03)
+        .collect();
+    (-Fit::of(points.iter().copied()).slope() / (1000.0 * 9.81), points.len())
+}
+
+/// A column of still water 0.2 m deep from the lattice start, with each gradient form: 1.5 s
+/// to settle, then 0.5 s of pressures averaged by depth.
+///
+/// - The corrected gradient (the default) settles every two-layer bin within 5 % of rho0 g h; the
+///   study's normalisation pushes harder, so its pressures settle lower.
+/// - The plain symmetric gradient reads the water's density gradient under its own weight as a
+///   pressure gradient (`2 P grad n / n`), so the corrected form's pressures rise more slowly
+///   than the hydrostatic slope; [`GradientForm::Consistent`] weights each pressure by the
+///   particle's volume squared and settles at rho g (rho0 g plus the model water's compression,
+///   under 1 % here). Slopes from the second half of the settling time.
+/// - The water stays at rest, in the tank, with every particle.
+///
+/// (One test for the three forms: the corrected form's run serves both comparisons.)
 #[test]
 fn still_water_settles_to_hydrostatic_pressure() {
     let (l0, depth) = (0.01, 0.2);
-    let mut means = Vec::new();
-    for form in [GradientForm::Corrected, GradientForm::Study] {
+    let (mut means, mut slopes) = (Vec::new(), Vec::new());
+    for form in [GradientForm::Corrected, GradientForm::Study, GradientForm::Consistent] {
         let mut sim = still_water(l0, depth, 0.1, form);
         let fluid0 = sim.state.particles.counts()[0];
         let settle = (1.5 / sim.params.dt).round() as u64;
-        for _ in 0..settle {
+        let (mut pressure, mut height, mut samples) = (vec![0.0; 40], vec![0.0; 40], vec![0usize; 40]);
+        for s in 0..settle {
             sim.advance().unwrap();
+            if s * 2 < settle {
+                continue;
+            }
+            let p = &sim.state.particles;
+            for i in (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid) {
+                let k = (p.pos[i].z / l0).floor() as usize;
+                if k < 40 {
+                    pressure[k] += p.pressure[i];
+                    height[k] += p.pos[i].z;
+                    samples[k] += 1;
+                }
+            }
+        }
+        let (slope, layers) = pressure_slope(&sim, &pressure, &height, &samples);
+        eprintln!("{form:?}: dP/dz over {layers} layers = {slope:.4} rho0 g");
+        slopes.push(slope);
+        if form == GradientForm::Consistent {
+            continue;
         }
         // Average over the next 0.5 s.
         let mut acc = Vec::new();
@@ -103,6 +148,8 @@ fn still_water_settles_to_hydrostatic_pressure() {
     }
     // The study's normalisation pushes harder than the corrected one: its pressure settles lower.
     assert!(means[1] < means[0], "study {} vs corrected {}", means[1], means[0]);
+    assert!(slopes[0] < 0.985, "the corrected form's slope {} (it settles below rho0 g)", slopes[0]);
+    assert!((0.995..1.025).contains(&slopes[2]), "the consistent form's slope {}", slopes[2]);
 }
 
 /// The gauge's water level on a sloping surface and under a splash (no stepping: the particles
@@ -198,50 +245,6 @@ fn the_hydrostatic_squeeze_does_not_depend_on_the_thread_count() {
     };
     let (one, two) = (squeezed(1), squeezed(2));
     assert!(one.iter().zip(&two).all(|(a, b)| a.to_array().map(f64::to_bits) == b.to_array().map(f64::to_bits)));
-}
-
-/// The plain symmetric gradient reads the water's density gradient under its own weight as a
-/// pressure gradient (`2 P grad n / n`), so the water's pressures settle below the hydrostatic
-/// slope; [`GradientForm::Consistent`] weights each pressure by the particle's volume squared and
-/// settles at rho g (rho0 g plus the model water's compression, under 1 % here). Slope of the
-/// time-averaged pressure against height, from 3 cm above the floor to 3 cm below the surface.
-#[test]
-fn the_consistent_gradient_settles_the_water_to_the_hydrostatic_slope() {
-    let (l0, depth) = (0.01, 0.2);
-    let mut slopes = Vec::new();
-    for form in [GradientForm::Corrected, GradientForm::Consistent] {
-        let mut sim = still_water(l0, depth, 0.1, form);
-        let (mut pressure, mut height, mut samples) = (vec![0.0; 40], vec![0.0; 40], vec![0usize; 40]);
-        let steps = (1.5 / sim.params.dt).round() as u64;
-        for s in 0..steps {
-            sim.advance().unwrap();
-            if s * 2 < steps {
-                continue;
-            }
-            let p = &sim.state.particles;
-            for i in (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid) {
-                let k = (p.pos[i].z / l0).floor() as usize;
-                if k < 40 {
-                    pressure[k] += p.pressure[i];
-                    height[k] += p.pos[i].z;
-                    samples[k] += 1;
-                }
-            }
-        }
-        let p = &sim.state.particles;
-        let top = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).map(|i| p.pos[i].z).fold(f64::MIN, f64::max);
-        let points: Vec<(f64, f64)> = (0..40)
-            .filter(|&k| samples[k] > 0)
-            .map(|k| (height[k] / samples[k] as f64, pressure[k] / samples[k] as f64))
-            .filter(|&(z, _)| z > 0.03 && z < top - 0.03)
-            .collect();
-        let slope = Fit::of(points.iter().copied()).slope();
-        let ratio = -slope / (1000.0 * 9.81);
-        eprintln!("{form:?}: dP/dz over {} layers = {ratio:.4} rho0 g", points.len());
-        slopes.push(ratio);
-    }
-    assert!(slopes[0] < 0.985, "the corrected form's slope {} (it settles below rho0 g)", slopes[0]);
-    assert!((0.995..1.025).contains(&slopes[1]), "the consistent form's slope {}", slopes[1]);
 }
 
 /// Density diffusion (`density_diffusion`, delta-SPH's remedy for the explicit method's
