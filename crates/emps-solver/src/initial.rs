@@ -22,6 +22,8 @@
 
 use std::collections::HashMap;
 
+use rustc_hash::FxHashMap;
+
 use glam::DVec3;
 use thiserror::Error;
 
@@ -128,7 +130,7 @@ fn squeeze(
     let l0 = params.spacing;
     let rho_g = params.density * -g.z;
     // Lattice cell of every fluid particle.
-    let mut cell_of: HashMap<[i64; 3], usize> = HashMap::new();
+    let mut cell_of: FxHashMap<[i64; 3], usize> = FxHashMap::default();
     let mut cells: Vec<[i64; 3]> = Vec::new();
     for i in 0..particles.len() {
         if particles.kind[i] != Kind::Fluid {
@@ -151,7 +153,8 @@ fn squeeze(
     let wrap_y = |j: i64| period.map_or(j, |n| first + (j - first).rem_euclid(n));
 
     // Connected bodies of water and their levels (the top of the highest cell).
-    let mut component: HashMap<[i64; 3], usize> = HashMap::with_capacity(cells.len());
+    let mut component: FxHashMap<[i64; 3], usize> = FxHashMap::default();
+    component.reserve(cells.len());
     let mut levels: Vec<i64> = Vec::new();
     for &start in &cells {
         if component.contains_key(&start) {
@@ -199,8 +202,10 @@ fn squeeze(
         depth.push(d);
         report.max_pressure = report.max_pressure.max(p);
     }
-    let original: Vec<f64> = cells.iter().map(|c| particles.pos[cell_of[c]].z).collect();
-    place(particles, &cells, &cell_of, &eps, origin.z, l0);
+    // Each cell's particle, in the cells' order.
+    let ids: Vec<usize> = cells.iter().map(|c| cell_of[c]).collect();
+    let original: Vec<f64> = ids.iter().map(|&i| particles.pos[i].z).collect();
+    place(particles, &cells, &ids, &eps, origin.z, l0);
 
     // Then the strains are corrected against the number density the particles really have
     // (walls, dummies and bodies beside them are not squeezed, so water beside a wall must
@@ -219,7 +224,6 @@ fn squeeze(
     };
     let deep = (params.effective_radius).ceil() as i64;
     let re = params.re();
-    let ids: Vec<usize> = cells.iter().map(|c| cell_of[c]).collect();
     let period = params.periodic_y.then_some((params.domain_min.y, params.domain_max.y - params.domain_min.y));
     for _ in 0..iterations {
         let n = number_densities(particles, &ids, re, period);
@@ -230,10 +234,9 @@ fn squeeze(
             let p = c2rho * (n[k] / n0 - 1.0).max(0.0);
             eps[k] = (eps[k] + 0.7 * (target[k] - p) / stiffness).clamp(0.0, 0.5);
         }
-        place(particles, &cells, &cell_of, &eps, origin.z, l0);
+        place(particles, &cells, &ids, &eps, origin.z, l0);
     }
-    for (k, c) in cells.iter().enumerate() {
-        let i = cell_of[c];
+    for (k, &i) in ids.iter().enumerate() {
         particles.pressure[i] = target[k];
         report.max_shift = report.max_shift.max(original[k] - particles.pos[i].z);
     }
@@ -243,7 +246,8 @@ fn squeeze(
 /// Puts the fluid cells' particles at the heights their strains give: each vertical run of cells
 /// stands on the face under its lowest cell, every cell's height shrunk by its own `1 - eps`.
 /// `cells` is sorted by (x, y, z), so each column's cells come in rising z.
-fn place(particles: &mut Particles, cells: &[[i64; 3]], cell_of: &HashMap<[i64; 3], usize>, eps: &[f64], origin_z: f64, l0: f64) {
+/// `ids[k]` is the particle of cell `cells[k]`.
+fn place(particles: &mut Particles, cells: &[[i64; 3]], ids: &[usize], eps: &[f64], origin_z: f64, l0: f64) {
     let mut k = 0;
     while k < cells.len() {
         let mut end = k + 1;
@@ -253,7 +257,7 @@ fn place(particles: &mut Particles, cells: &[[i64; 3]], cell_of: &HashMap<[i64; 
         let mut z = origin_z + l0 * cells[k][2] as f64;
         for m in k..end {
             let h = l0 * (1.0 - eps[m]);
-            particles.pos[cell_of[&cells[m]]].z = z + 0.5 * h;
+            particles.pos[ids[m]].z = z + 0.5 * h;
             z += h;
         }
         k = end;
@@ -261,16 +265,113 @@ fn place(particles: &mut Particles, cells: &[[i64; 3]], cell_of: &HashMap<[i64; 
 }
 
 /// Number density (METHOD.md section 4, all kinds) of the particles `ids`, by a cell list of
-/// edge re; each sum runs over the cells and their particles in a fixed order. With a periodic
-/// y axis (`period`: its lower end and length) the particles within re of either side are also
-/// listed at their image one period across.
+/// edge re; each sum runs over the cells (z, then y, then x from low to high) and their particles
+/// in a fixed order. With a periodic y axis (`period`: its lower end and length) the particles
+/// within re of either side are also listed at their image one period across.
+///
+/// The cells cover the box of the particles `ids` and one cell around it (no point outside can
+/// be within re of them), numbered x fastest, so that the three cells of a row around a particle
+/// hold one contiguous run of the points sorted by cell (a counting sort, which keeps each
+/// cell's points in their order). A candidate farther than re is passed over before its
+/// distance's square root (its weight is zero, so the sums are those of taking every candidate).
+/// Where that box has far more cells than there are points (water bodies far apart), the cells
+/// are found through a hash map instead, with the same sums.
 fn number_densities(particles: &Particles, ids: &[usize], re: f64, period: Option<(f64, f64)>) -> Vec<f64> {
     use rayon::prelude::*;
     let key = |x: DVec3| {
         let c = (x / re).floor();
         [c.x as i64, c.y as i64, c.z as i64]
     };
-    // Every particle, then the images (index into `points`, particle it is an image of).
+    if ids.is_empty() {
+        return Vec::new();
+    }
+    let points = with_images(particles, re, period);
+    let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
+    for &i in ids {
+        let c = key(particles.pos[i]);
+        for a in 0..3 {
+            lo[a] = lo[a].min(c[a] - 1);
+            hi[a] = hi[a].max(c[a] + 1);
+        }
+    }
+    let dims = [0, 1, 2].map(|a| (hi[a] - lo[a] + 1) as u64);
+    let cells = dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]);
+    // Far apart: the hash map's cells (the same points in the same order).
+    if cells > 16 * points.len() as u64 + (1 << 20) {
+        return number_densities_hashed(particles, ids, re, &points);
+    }
+    let dims = dims.map(|d| d as usize);
+    let index = |c: [i64; 3]| -> Option<usize> {
+        let u = [0, 1, 2].map(|a| c[a] - lo[a]);
+        if (0..3).all(|a| u[a] >= 0 && (u[a] as usize) < dims[a]) {
+            Some((u[2] as usize * dims[1] + u[1] as usize) * dims[0] + u[0] as usize)
+        } else {
+            None
+        }
+    };
+    let cell: Vec<u32> = points.par_iter().map(|(x, _)| index(key(*x)).map_or(u32::MAX, |c| c as u32)).collect();
+    let mut start = vec![0u32; dims[0] * dims[1] * dims[2] + 1];
+    for &c in cell.iter().filter(|&&c| c != u32::MAX) {
+        start[c as usize + 1] += 1;
+    }
+    for c in 1..start.len() {
+        start[c] += start[c - 1];
+    }
+    let mut fill = start.clone();
+    let mut sorted = vec![(DVec3::ZERO, 0usize); start[start.len() - 1] as usize];
+    for (k, &c) in cell.iter().enumerate() {
+        if c != u32::MAX {
+            sorted[fill[c as usize] as usize] = points[k];
+            fill[c as usize] += 1;
+        }
+    }
+    // Beyond this squared distance the distance is beyond re (with room for rounding).
+    let far = re * re * (1.0 + 1e-12);
+    // A cell is passed over where it lies clearly farther than re (its points' weights are
+    // zero): the distances to the own cell's faces are taken a millionth of re short.
+    let clear = re * re * (1.0 + 1e-9);
+    ids.par_iter()
+        .map(|&i| {
+            let x = particles.pos[i];
+            let c = key(x);
+            // Distances to the own cell's lower and upper faces along each axis.
+            let face = [x.x, x.y, x.z].map(|v| v / re).map(|v| v - v.floor());
+            let gap = |a: usize, d: i64| -> f64 {
+                let g = match d {
+                    -1 => face[a],
+                    1 => 1.0 - face[a],
+                    _ => return 0.0,
+                };
+                ((g - 1e-6) * re).max(0.0)
+            };
+            let mut n = 0.0;
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    let across = gap(2, dz).powi(2) + gap(1, dy).powi(2);
+                    if across >= clear {
+                        continue;
+                    }
+                    // The particle's own cell is at least one cell inside the box; of the row's
+                    // three cells, those within reach.
+                    let row = index([c[0] - 1, c[1] + dy, c[2] + dz]).unwrap();
+                    let first = if across + gap(0, -1).powi(2) < clear { row } else { row + 1 };
+                    let last = if across + gap(0, 1).powi(2) < clear { row + 3 } else { row + 2 };
+                    for &(y, j) in &sorted[start[first] as usize..start[last] as usize] {
+                        let d = y - x;
+                        if j != i && d.length_squared() < far {
+                            n += weight(d.length(), re);
+                        }
+                    }
+                }
+            }
+            n
+        })
+        .collect()
+}
+
+/// Every particle (position, index), then with a periodic y axis (`period`: its lower end and
+/// length) the images one period across of those within re of either side.
+fn with_images(particles: &Particles, re: f64, period: Option<(f64, f64)>) -> Vec<(DVec3, usize)> {
     let mut points: Vec<(DVec3, usize)> = particles.pos.iter().enumerate().map(|(j, x)| (*x, j)).collect();
     if let Some((low, length)) = period {
         for (j, x) in particles.pos.iter().enumerate() {
@@ -282,10 +383,21 @@ fn number_densities(particles: &Particles, ids: &[usize], re: f64, period: Optio
             }
         }
     }
+    points
+}
+
+/// [`number_densities`] with its cells in a hash map (of the points, sorted by cell).
+fn number_densities_hashed(particles: &Particles, ids: &[usize], re: f64, points: &[(DVec3, usize)]) -> Vec<f64> {
+    use rayon::prelude::*;
+    let key = |x: DVec3| {
+        let c = (x / re).floor();
+        [c.x as i64, c.y as i64, c.z as i64]
+    };
     let mut grid: HashMap<[i64; 3], Vec<usize>> = HashMap::new();
     for (k, (x, _)) in points.iter().enumerate() {
         grid.entry(key(*x)).or_default().push(k);
     }
+    let far = re * re * (1.0 + 1e-12);
     ids.par_iter()
         .map(|&i| {
             let x = particles.pos[i];
@@ -297,8 +409,9 @@ fn number_densities(particles: &Particles, ids: &[usize], re: f64, period: Optio
                         if let Some(list) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
                             for &k in list {
                                 let (y, j) = points[k];
-                                if j != i {
-                                    n += weight((y - x).length(), re);
+                                let d = y - x;
+                                if j != i && d.length_squared() < far {
+                                    n += weight(d.length(), re);
                                 }
                             }
                         }
@@ -313,6 +426,59 @@ fn number_densities(particles: &Particles, ids: &[usize], re: f64, period: Optio
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The cell grid's number densities are bitwise those of the hash map's cells (the same
+    /// candidates in the same order, those beyond re passed over), and both are the definition's
+    /// (every other particle's weight) to rounding: on a jittered lattice with points on cell
+    /// faces, a periodic y axis, and two water bodies far apart (the hash map's case).
+    #[test]
+    fn number_densities_are_the_definitions_on_a_grid_and_in_a_hash_map() {
+        let (l0, re) = (0.01, 0.021);
+        let mut seed = 7u64;
+        let mut rnd = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut p = Particles::default();
+        for k in 0..8 {
+            for j in 0..6 {
+                for i in 0..9 {
+                    let jitter = if (i + j + k) % 5 == 0 { DVec3::ZERO } else { DVec3::new(rnd(), rnd(), rnd()) * 0.3 * l0 };
+                    let kind = if k == 0 { Kind::Wall } else { Kind::Fluid };
+                    p.push(DVec3::new(i as f64, j as f64, k as f64) * l0 + jitter, kind, 0);
+                }
+            }
+        }
+        // Points exactly on cell faces and re apart.
+        p.push(DVec3::new(2.0 * re, 2.0 * re, 2.0 * re), Kind::Fluid, 0);
+        p.push(DVec3::new(3.0 * re, 2.0 * re, 2.0 * re), Kind::Fluid, 0);
+        let ids: Vec<usize> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).collect();
+        for period in [None, Some((-0.5 * l0, 6.0 * l0))] {
+            let images = with_images(&p, re, period);
+            let grid = number_densities(&p, &ids, re, period);
+            let hashed = number_densities_hashed(&p, &ids, re, &images);
+            assert!(grid.iter().zip(&hashed).all(|(a, b)| a.to_bits() == b.to_bits()), "{period:?}");
+            for (k, &i) in ids.iter().enumerate() {
+                let exact: f64 = images.iter().filter(|(_, j)| *j != i).map(|(y, _)| weight((*y - p.pos[i]).length(), re)).sum();
+                assert!((grid[k] - exact).abs() < 1e-12 * exact.max(1.0), "{i}: {} against {exact}", grid[k]);
+            }
+            assert!(grid.iter().any(|&n| n > 5.0), "{grid:?}");
+        }
+        // A second body of water 10 km away: too many cells for the grid (some 17 million for 437
+        // points), so the hash map's.
+        let near = number_densities(&p, &ids, re, None);
+        let first = p.len();
+        for i in 0..3 {
+            p.push(DVec3::new(10_000.0 + i as f64 * l0, 0.0, 0.0), Kind::Fluid, 0);
+        }
+        let mut far_ids = ids.clone();
+        far_ids.extend(first..p.len());
+        let both = number_densities(&p, &far_ids, re, None);
+        assert!(both[..ids.len()].iter().zip(&near).all(|(a, b)| a.to_bits() == b.to_bits()));
+        let two = weight(l0, re) + weight(2.0 * l0, re);
+        // (At 10 km the positions carry about 2e-12 m of rounding, hence the looser bound.)
+        assert!((both[ids.len()] - two).abs() < 1e-9, "{}", both[ids.len()]);
+    }
 
     #[test]
     fn the_squeezed_lattice_has_the_pressure_asked_for() {
