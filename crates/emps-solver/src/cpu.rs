@@ -15,7 +15,7 @@ use crate::domain::{Comm, Zones};
 use crate::neighbours::{CellGrid, Filter, OUTSIDE};
 use crate::number_density::number_density_and_pressure;
 use crate::params::{Parameters, WallPressure};
-use crate::particles::{take_in_order, Kind};
+use crate::particles::{take_in_order, take_in_order_through, Kind};
 use crate::pressure_gradient::correct_velocity;
 use crate::rigid_body::TangentialSpring;
 use crate::simulation::{CommStats, GridState, SetupError};
@@ -112,8 +112,8 @@ impl Cpu {
         self.grid.sort(&cells, &st.particles.id, &mut perm);
         drop(cells);
         let p = &mut st.particles;
-        permute(&mut p.pos, &perm, &mut self.next_vel);
-        permute(&mut p.vel, &perm, &mut self.next_vel);
+        take_in_order_through(&mut p.pos, &perm, &mut self.next_vel);
+        take_in_order_through(&mut p.vel, &perm, &mut self.next_vel);
         take_in_order(&mut p.kind, &perm);
         take_in_order(&mut p.group, &perm);
         take_in_order(&mut p.id, &perm);
@@ -466,11 +466,4 @@ impl Backend for Cpu {
         }
         Ok(Box::new(crate::split::Split::new(*self, st, params, comm)?))
     }
-}
-
-/// Reorders `v` by `perm` (new index -> old index) through `scratch`, dropping unlisted entries.
-pub(crate) fn permute<T: Copy + Send + Sync>(v: &mut Vec<T>, perm: &[u32], scratch: &mut Vec<T>) {
-    scratch.clear();
-    scratch.par_extend(perm.par_iter().map(|&o| v[o as usize]));
-    std::mem::swap(v, scratch);
 }

@@ -122,6 +122,13 @@ impl Particles {
 /// Keeps the entries of `v` that `order` lists (indices into `v`), in that order, in a new
 /// array (the old one is freed).
 pub(crate) fn take_in_order<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
-    let picked: Vec<T> = order.par_iter().map(|&o| v[o as usize]).collect();
-    *v = picked;
+    take_in_order_through(v, order, &mut Vec::new());
+}
+
+/// [`take_in_order`] gathering into `scratch`, which is left holding `v`'s old buffer (for a
+/// caller that has an array of the same type to spare, so that no new one is allocated).
+pub(crate) fn take_in_order_through<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32], scratch: &mut Vec<T>) {
+    scratch.clear();
+    scratch.par_extend(order.par_iter().map(|&o| v[o as usize]));
+    std::mem::swap(v, scratch);
 }

@@ -10,11 +10,11 @@ use std::time::{Duration, Instant};
 use glam::DVec3;
 
 use crate::backend::{Backend, BodyTerm, Gathered, Setup, State};
-use crate::cpu::{permute, Cpu};
+use crate::cpu::Cpu;
 use crate::domain::{all_any, all_max, all_sum, cuts, Comm, Reader, Writer, Zones, EDGE, HALO, INTERIOR, MOVING_COST};
 use crate::neighbours::{CellGrid, Filter, OUTSIDE};
 use crate::params::{Parameters, WallPressure};
-use crate::particles::{take_in_order, Kind, Particles};
+use crate::particles::{take_in_order, take_in_order_through, Kind, Particles};
 use crate::rigid_body::TangentialSpring;
 use crate::simulation::{GridState, SetupError, Simulation};
 
@@ -583,8 +583,8 @@ impl Split {
         cpu.grid.sort(&cells, &p.id, &mut permutation);
         drop(cells);
         let perm = &permutation;
-        permute(&mut p.pos, perm, &mut cpu.next_vel);
-        permute(&mut p.vel, perm, &mut cpu.next_vel);
+        take_in_order_through(&mut p.pos, perm, &mut cpu.next_vel);
+        take_in_order_through(&mut p.vel, perm, &mut cpu.next_vel);
         take_in_order(&mut p.kind, perm);
         take_in_order(&mut p.group, perm);
         take_in_order(&mut p.id, perm);
