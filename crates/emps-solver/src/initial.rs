@@ -225,13 +225,13 @@ fn squeeze(
     let deep = (params.effective_radius).ceil() as i64;
     let re = params.re();
     let period = params.periodic_y.then_some((params.domain_min.y, params.domain_max.y - params.domain_min.y));
+    // Only the deep cells' number densities are read.
+    let corrected: Vec<usize> = (0..cells.len()).filter(|&k| depth[k] >= deep).collect();
+    let corrected_ids: Vec<usize> = corrected.iter().map(|&k| ids[k]).collect();
     for _ in 0..iterations {
-        let n = number_densities(particles, &ids, re, period);
-        for k in 0..cells.len() {
-            if depth[k] < deep {
-                continue;
-            }
-            let p = c2rho * (n[k] / n0 - 1.0).max(0.0);
+        let n = number_densities(particles, &corrected_ids, re, period);
+        for (&k, &n) in corrected.iter().zip(&n) {
+            let p = c2rho * (n / n0 - 1.0).max(0.0);
             eps[k] = (eps[k] + 0.7 * (target[k] - p) / stiffness).clamp(0.0, 0.5);
         }
         place(particles, &cells, &ids, &eps, origin.z, l0);
@@ -278,10 +278,7 @@ fn place(particles: &mut Particles, cells: &[[i64; 3]], ids: &[usize], eps: &[f6
 /// are found through a hash map instead, with the same sums.
 fn number_densities(particles: &Particles, ids: &[usize], re: f64, period: Option<(f64, f64)>) -> Vec<f64> {
     use rayon::prelude::*;
-    let key = |x: DVec3| {
-        let c = (x / re).floor();
-        [c.x as i64, c.y as i64, c.z as i64]
-    };
+    let key = |x: DVec3| cell_key(x, re);
     if ids.is_empty() {
         return Vec::new();
     }
@@ -325,8 +322,6 @@ fn number_densities(particles: &Particles, ids: &[usize], re: f64, period: Optio
             fill[c as usize] += 1;
         }
     }
-    // Beyond this squared distance the distance is beyond re (with room for rounding).
-    let far = re * re * (1.0 + 1e-12);
     // A cell is passed over where it lies clearly farther than re (its points' weights are
     // zero): the distances to the own cell's faces are taken a millionth of re short.
     let clear = re * re * (1.0 + 1e-9);
@@ -356,12 +351,7 @@ fn number_densities(particles: &Particles, ids: &[usize], re: f64, period: Optio
                     let row = index([c[0] - 1, c[1] + dy, c[2] + dz]).unwrap();
                     let first = if across + gap(0, -1).powi(2) < clear { row } else { row + 1 };
                     let last = if across + gap(0, 1).powi(2) < clear { row + 3 } else { row + 2 };
-                    for &(y, j) in &sorted[start[first] as usize..start[last] as usize] {
-                        let d = y - x;
-                        if j != i && d.length_squared() < far {
-                            n += weight(d.length(), re);
-                        }
-                    }
+                    add_weights(&mut n, x, i, &sorted[start[first] as usize..start[last] as usize], re);
                 }
             }
             n
@@ -386,34 +376,24 @@ fn with_images(particles: &Particles, re: f64, period: Option<(f64, f64)>) -> Ve
     points
 }
 
-/// [`number_densities`] with its cells in a hash map (of the points, sorted by cell).
+/// [`number_densities`] with its cells in a hash map (a list of points per cell, in the points'
+/// order).
 fn number_densities_hashed(particles: &Particles, ids: &[usize], re: f64, points: &[(DVec3, usize)]) -> Vec<f64> {
     use rayon::prelude::*;
-    let key = |x: DVec3| {
-        let c = (x / re).floor();
-        [c.x as i64, c.y as i64, c.z as i64]
-    };
-    let mut grid: HashMap<[i64; 3], Vec<usize>> = HashMap::new();
-    for (k, (x, _)) in points.iter().enumerate() {
-        grid.entry(key(*x)).or_default().push(k);
+    let mut grid: FxHashMap<[i64; 3], Vec<(DVec3, usize)>> = FxHashMap::default();
+    for p in points {
+        grid.entry(cell_key(p.0, re)).or_default().push(*p);
     }
-    let far = re * re * (1.0 + 1e-12);
     ids.par_iter()
         .map(|&i| {
             let x = particles.pos[i];
-            let c = key(x);
+            let c = cell_key(x, re);
             let mut n = 0.0;
             for dz in -1..=1 {
                 for dy in -1..=1 {
                     for dx in -1..=1 {
                         if let Some(list) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
-                            for &k in list {
-                                let (y, j) = points[k];
-                                let d = y - x;
-                                if j != i && d.length_squared() < far {
-                                    n += weight(d.length(), re);
-                                }
-                            }
+                            add_weights(&mut n, x, i, list, re);
                         }
                     }
                 }
@@ -421,6 +401,26 @@ fn number_densities_hashed(particles: &Particles, ids: &[usize], re: f64, points
             n
         })
         .collect()
+}
+
+/// The cell of edge re that holds `x` (cells from the origin).
+fn cell_key(x: DVec3, re: f64) -> [i64; 3] {
+    let c = (x / re).floor();
+    [c.x as i64, c.y as i64, c.z as i64]
+}
+
+/// Adds to `n` the weights of the candidates (position, particle) other than particle `i`, in
+/// their order, for particle `i` at `x`. A candidate farther than re (with room for rounding) is
+/// passed over before its distance's square root: its weight is zero.
+#[inline]
+fn add_weights(n: &mut f64, x: DVec3, i: usize, candidates: &[(DVec3, usize)], re: f64) {
+    let far = re * re * (1.0 + 1e-12);
+    for &(y, j) in candidates {
+        let d = y - x;
+        if j != i && d.length_squared() < far {
+            *n += weight(d.length(), re);
+        }
+    }
 }
 
 #[cfg(test)]
