@@ -243,10 +243,41 @@ fn edge_sign(p: (f64, f64), q: (f64, f64), s: (f64, f64)) -> i8 {
     }
 }
 
+/// The first index `i` in `0..=n` whose sample coordinate `of(i)` is at least `v` (above `v` when
+/// `strictly`), with `n` where none is. `of` is non-decreasing (a lattice axis) and `guess` an
+/// estimate of the answer; the walk from it compares the very coordinates the tests use, so the
+/// answer does not depend on the estimate's rounding.
+#[inline]
+fn first_index(v: f64, strictly: bool, guess: f64, n: i64, of: impl Fn(i64) -> f64) -> i64 {
+    let reached = |i: i64| if strictly { of(i) > v } else { of(i) >= v };
+    // A saturating cast (NaN to 0); the walk corrects the truncation.
+    let mut i = (guess as i64).clamp(0, n);
+    while i > 0 && reached(i - 1) {
+        i -= 1;
+    }
+    while i < n && !reached(i) {
+        i += 1;
+    }
+    i
+}
+
+/// The rows (y, z) of sample points are tested against each triangle whose bounding box, widened
+/// by a millionth of a spacing, holds them (a point outside a triangle's box is outside the
+/// triangle; the margin keeps the edge functions' rounding from deciding otherwise). A row's
+/// crossings, sorted along x, then give its runs of inside cells directly: cell i counts the
+/// crossings at x <= its sample's x, so each crossing switches the state from the first cell at or
+/// past it, found by [`first_index`] on the lattice's own coordinates.
 fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usize; 3], parity: bool) -> Vec<[i64; 3]> {
     let l0 = lattice.spacing;
     let p0 = lattice.point(grid_min);
-    let (ny, nz) = (dims[1] as i64, dims[2] as i64);
+    let (nx, ny, nz) = (dims[0] as i64, dims[1] as i64, dims[2] as i64);
+    // The sample coordinates along each axis, as `Lattice::point` computes them (componentwise).
+    let o = lattice.offset();
+    let axis = |a: usize| move |i: i64| lattice.origin[a] + l0 * ((i + grid_min[a]) as f64 + o);
+    let (x_of, y_of, z_of) = (axis(0), axis(1), axis(2));
+    let margin = 1e-6 * l0;
+    // Estimates only: a product rather than a division.
+    let inv = 1.0 / l0;
     let chunk = 4096;
     let mut crossings: Vec<Crossing> = (0..mesh.triangles.len())
         .into_par_iter()
@@ -256,23 +287,23 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
             for t in tris {
                 let [a, b, c] = mesh.corners(t);
                 let (ya, yb, yc) = ((a.y, a.z), (b.y, b.z), (c.y, c.z));
-                let ymin = a.y.min(b.y).min(c.y);
-                let ymax = a.y.max(b.y).max(c.y);
-                let zmin = a.z.min(b.z).min(c.z);
-                let zmax = a.z.max(b.z).max(c.z);
-                let j0 = (((ymin - p0.y) / l0).ceil() as i64 - 1).max(0);
-                let j1 = (((ymax - p0.y) / l0).floor() as i64 + 1).min(ny - 1);
-                let k0 = (((zmin - p0.z) / l0).ceil() as i64 - 1).max(0);
-                let k1 = (((zmax - p0.z) / l0).floor() as i64 + 1).min(nz - 1);
-                if j0 > j1 || k0 > k1 {
+                let ymin = a.y.min(b.y).min(c.y) - margin;
+                let ymax = a.y.max(b.y).max(c.y) + margin;
+                let zmin = a.z.min(b.z).min(c.z) - margin;
+                let zmax = a.z.max(b.z).max(c.z) + margin;
+                let j0 = first_index(ymin, false, (ymin - p0.y) * inv, ny, y_of);
+                let j1 = first_index(ymax, true, (ymax - p0.y) * inv, ny, y_of);
+                let k0 = first_index(zmin, false, (zmin - p0.z) * inv, nz, z_of);
+                let k1 = first_index(zmax, true, (zmax - p0.z) * inv, nz, z_of);
+                if j0 >= j1 || k0 >= k1 {
                     continue;
                 }
                 let n = (b - a).cross(c - a);
                 let (xmin, xmax) = (a.x.min(b.x).min(c.x), a.x.max(b.x).max(c.x));
-                for k in k0..=k1 {
-                    let z = lattice.point([0, 0, k + grid_min[2]]).z;
-                    for j in j0..=j1 {
-                        let y = lattice.point([0, j + grid_min[1], 0]).y;
+                for k in k0..k1 {
+                    let z = z_of(k);
+                    for j in j0..j1 {
+                        let y = y_of(j);
                         let s = (y, z);
                         let e0 = edge_sign(ya, yb, s);
                         let e1 = edge_sign(yb, yc, s);
@@ -298,7 +329,6 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
         }
     }
     starts.push(crossings.len());
-    let x_of = |i: i64| lattice.point([i + grid_min[0], 0, 0]).x;
     // Per row, the runs of inside cells (first, past the last); then each row's cells written
     // straight into its place of one array (no per-row vectors to gather).
     let runs: Vec<Vec<(i64, i64)>> = starts
@@ -306,11 +336,17 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
         .map(|w| {
             let group = &crossings[w[0]..w[1]];
             let mut out: Vec<(i64, i64)> = Vec::new();
-            let (mut next, mut winding, mut count) = (0usize, 0i32, 0u32);
+            let (mut winding, mut count) = (0i32, 0u32);
             let mut open: Option<i64> = None;
-            for i in 0..dims[0] as i64 {
-                let x = x_of(i);
-                while next < group.len() && group[next].x <= x {
+            let mut next = 0;
+            while next < group.len() {
+                // The first cell that counts this crossing; the ones it shares with the next
+                // crossings switch the state together.
+                let i = first_index(group[next].x, false, (group[next].x - x_of(0)) * inv, nx, x_of);
+                if i == nx {
+                    break;
+                }
+                while next < group.len() && group[next].x <= x_of(i) {
                     winding += group[next].weight as i32;
                     count += 1;
                     next += 1;
@@ -324,12 +360,9 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
                     }
                     _ => {}
                 }
-                if next == group.len() && !inside {
-                    break;
-                }
             }
             if let Some(a) = open {
-                out.push((a, dims[0] as i64));
+                out.push((a, nx));
             }
             out
         })
@@ -355,4 +388,168 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
         }
     });
     cells
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::{repair, RepairOptions};
+    use crate::shapes::{torus, uv_sphere};
+    use crate::tetrapod::{tetrapod_mesh, TetrapodParameters};
+
+    /// The scanline test as it was first written, the oracle of the fast one: every triangle
+    /// tested against the rows of its bounding box and one more on each side, and each row walked
+    /// cell by cell, counting the crossings at or before the cell's sample point.
+    #[allow(clippy::all)]
+    fn scanline_cells_per_cell(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usize; 3], parity: bool) -> Vec<[i64; 3]> {
+        let l0 = lattice.spacing;
+        let p0 = lattice.point(grid_min);
+        let (ny, nz) = (dims[1] as i64, dims[2] as i64);
+        let chunk = 4096;
+        let mut crossings: Vec<Crossing> = (0..mesh.triangles.len())
+            .into_par_iter()
+            .chunks(chunk)
+            .flat_map_iter(|tris| {
+                let mut out = Vec::new();
+                for t in tris {
+                    let [a, b, c] = mesh.corners(t);
+                    let (ya, yb, yc) = ((a.y, a.z), (b.y, b.z), (c.y, c.z));
+                    let ymin = a.y.min(b.y).min(c.y);
+                    let ymax = a.y.max(b.y).max(c.y);
+                    let zmin = a.z.min(b.z).min(c.z);
+                    let zmax = a.z.max(b.z).max(c.z);
+                    let j0 = (((ymin - p0.y) / l0).ceil() as i64 - 1).max(0);
+                    let j1 = (((ymax - p0.y) / l0).floor() as i64 + 1).min(ny - 1);
+                    let k0 = (((zmin - p0.z) / l0).ceil() as i64 - 1).max(0);
+                    let k1 = (((zmax - p0.z) / l0).floor() as i64 + 1).min(nz - 1);
+                    if j0 > j1 || k0 > k1 {
+                        continue;
+                    }
+                    let n = (b - a).cross(c - a);
+                    let (xmin, xmax) = (a.x.min(b.x).min(c.x), a.x.max(b.x).max(c.x));
+                    for k in k0..=k1 {
+                        let z = lattice.point([0, 0, k + grid_min[2]]).z;
+                        for j in j0..=j1 {
+                            let y = lattice.point([0, j + grid_min[1], 0]).y;
+                            let s = (y, z);
+                            let e0 = edge_sign(ya, yb, s);
+                            let e1 = edge_sign(yb, yc, s);
+                            let e2 = edge_sign(yc, ya, s);
+                            if e0 != e1 || e1 != e2 {
+                                continue;
+                            }
+                            let x = if n.x != 0.0 { a.x - (n.y * (y - a.y) + n.z * (z - a.z)) / n.x } else { a.x };
+                            out.push(Crossing { row: (k * ny + j) as u64, x: x.clamp(xmin, xmax), weight: -e0 });
+                        }
+                    }
+                }
+                out
+            })
+            .collect();
+        crossings.par_sort_unstable_by(|p, q| p.row.cmp(&q.row).then(p.x.total_cmp(&q.x)));
+
+        // Row groups, walked in parallel; the order of the result is fixed by the row order.
+        let mut starts = Vec::new();
+        for (i, c) in crossings.iter().enumerate() {
+            if i == 0 || crossings[i - 1].row != c.row {
+                starts.push(i);
+            }
+        }
+        starts.push(crossings.len());
+        let x_of = |i: i64| lattice.point([i + grid_min[0], 0, 0]).x;
+        // Per row, the runs of inside cells (first, past the last); then each row's cells written
+        // straight into its place of one array (no per-row vectors to gather).
+        let runs: Vec<Vec<(i64, i64)>> = starts
+            .par_windows(2)
+            .map(|w| {
+                let group = &crossings[w[0]..w[1]];
+                let mut out: Vec<(i64, i64)> = Vec::new();
+                let (mut next, mut winding, mut count) = (0usize, 0i32, 0u32);
+                let mut open: Option<i64> = None;
+                for i in 0..dims[0] as i64 {
+                    let x = x_of(i);
+                    while next < group.len() && group[next].x <= x {
+                        winding += group[next].weight as i32;
+                        count += 1;
+                        next += 1;
+                    }
+                    let inside = if parity { count % 2 == 1 } else { winding != 0 };
+                    match (inside, open) {
+                        (true, None) => open = Some(i),
+                        (false, Some(a)) => {
+                            out.push((a, i));
+                            open = None;
+                        }
+                        _ => {}
+                    }
+                    if next == group.len() && !inside {
+                        break;
+                    }
+                }
+                if let Some(a) = open {
+                    out.push((a, dims[0] as i64));
+                }
+                out
+            })
+            .collect();
+        let lens: Vec<usize> = runs.iter().map(|r| r.iter().map(|&(a, b)| (b - a) as usize).sum()).collect();
+        let mut cells = vec![[0i64; 3]; lens.iter().sum()];
+        let mut slices: Vec<&mut [[i64; 3]]> = Vec::with_capacity(runs.len());
+        let mut rest: &mut [[i64; 3]] = &mut cells;
+        for &len in &lens {
+            let (part, tail) = std::mem::take(&mut rest).split_at_mut(len);
+            slices.push(part);
+            rest = tail;
+        }
+        slices.into_par_iter().zip(runs.par_iter().zip(starts.par_windows(2))).for_each(|(part, (r, w))| {
+            let row = crossings[w[0]].row as i64;
+            let (j, k) = (row % ny + grid_min[1], row / ny + grid_min[2]);
+            let mut at = 0;
+            for &(a, b) in r {
+                for i in a..b {
+                    part[at] = [i + grid_min[0], j, k];
+                    at += 1;
+                }
+            }
+        });
+        cells
+    }
+
+    #[test]
+    fn scanline_runs_match_the_cell_by_cell_walk() {
+        let turn = |soup: Vec<crate::Triangle>, angles: DVec3| -> Vec<crate::Triangle> {
+            let r = glam::DMat3::from_euler(glam::EulerRot::XYZ, angles.x, angles.y, angles.z);
+            soup.into_iter().map(|t| t.map(|p| r * p)).collect()
+        };
+        let tetrapod = tetrapod_mesh(&TetrapodParameters::default()).unwrap();
+        let meshes: Vec<(&str, Mesh)> = vec![
+            ("sphere", repair(&turn(uv_sphere(DVec3::new(0.013, -0.02, 0.4), 0.1, 48), DVec3::new(0.3, 1.1, -0.7)), RepairOptions::default()).0),
+            ("torus", repair(&turn(torus(DVec3::ZERO, 0.08, 0.03, 40, 20), DVec3::new(1.0, 0.2, 0.5)), RepairOptions::default()).0),
+            ("tetrapod", tetrapod),
+            ("cube", repair(&crate::shapes::box_soup(DVec3::splat(0.05)), RepairOptions::default()).0),
+        ];
+        let mut compared = 0;
+        for (name, mesh) in &meshes {
+            let bounds = mesh.bounds();
+            for (spacing, placement, origin) in [
+                (0.004, Placement::Centre, None),
+                (0.0037, Placement::Node, Some(DVec3::new(0.0011, -0.0023, 0.0007))),
+                // The cube's faces on sample planes: crossings exactly at sample points.
+                (0.005, Placement::Node, Some(bounds.min)),
+                (0.01, Placement::Centre, Some(bounds.min - DVec3::splat(0.005))),
+            ] {
+                let lattice = Lattice { spacing, origin: origin.unwrap_or(bounds.min), placement };
+                let (lo, hi) = lattice.index_range(&bounds);
+                let dims = [(hi[0] - lo[0] + 1) as usize, (hi[1] - lo[1] + 1) as usize, (hi[2] - lo[2] + 1) as usize];
+                for parity in [false, true] {
+                    let fast = scanline_cells(mesh, &lattice, lo, dims, parity);
+                    let walk = scanline_cells_per_cell(mesh, &lattice, lo, dims, parity);
+                    assert!(!walk.is_empty(), "{name}: no cells at spacing {spacing}");
+                    assert_eq!(fast, walk, "{name}, spacing {spacing}, {placement:?}, parity {parity}");
+                    compared += 1;
+                }
+            }
+        }
+        assert_eq!(compared, 32);
+    }
 }
