@@ -10,6 +10,7 @@ use emps_geometry::{
     RepairOptions, Stl, VoxelizeOptions,
 };
 use glam::{DMat3, DQuat};
+use rayon::prelude::*;
 use serde_json::json;
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -127,7 +128,7 @@ pub fn prepare_mesh(
     };
     let r = rotation(rotate);
     let tr = DVec3::from_array(translate);
-    let soup: Vec<_> = triangles.iter().map(|t| t.map(|p| r * (p * factor * scale) + tr)).collect();
+    let soup: Vec<_> = triangles.par_iter().map(|t| t.map(|p| r * (p * factor * scale) + tr)).collect();
     Ok(repair(&soup, RepairOptions::default()))
 }
 
@@ -164,8 +165,13 @@ pub fn run(a: VoxelizeArgs) -> Result<()> {
     let s = a.unit.metres() * a.scale;
     let r = rotation(a.rotate.unwrap_or([0.0; 3]));
     let tr = DVec3::from_array(a.translate.unwrap_or([0.0; 3]));
-    // Placed in the file's own buffer (a collect over the same element type reuses it).
-    let soup: Vec<_> = std::mem::take(&mut stl.triangles).into_iter().map(|t| t.map(|p| r * (p * s) + tr)).collect();
+    // Placed in the file's own buffer, in parallel. Without a rotation, scale or translation
+    // (bits of +0, so that the sum below is the same) a finite corner p comes out as p + 0: every
+    // product 0 * y of the identity's zeros is a zero, adding zeros leaves a non-zero coordinate
+    // as it is, and the translation's +0 turns either zero into +0.
+    let identity = r == DMat3::IDENTITY && s == 1.0 && tr.to_array().iter().all(|c| c.to_bits() == 0);
+    let mut soup = std::mem::take(&mut stl.triangles);
+    soup.par_iter_mut().flatten().for_each(|p| *p = if identity && p.is_finite() { *p + DVec3::ZERO } else { r * (*p * s) + tr });
 
     let t1 = Instant::now();
     let (mesh, report) = repair(&soup, RepairOptions { weld_tolerance: a.weld_tolerance });
@@ -199,9 +205,12 @@ pub fn run(a: VoxelizeArgs) -> Result<()> {
         emps_io::write_points(out, &emps_io::PointCloud { points: &points, fields: &[] })?;
     }
 
-    let mesh_props = mesh_mass_properties(&mesh);
-    // From the lattice indices as they come (millions of positions need not be gathered first).
-    let particle_props = particle_mass_properties_of(voxels.indices.iter().map(|&i| voxels.lattice.point(i)), a.spacing);
+    // Both sums in their own order, side by side. The particles' from the lattice indices as
+    // they come (millions of positions need not be gathered first).
+    let (mesh_props, particle_props) = rayon::join(
+        || mesh_mass_properties(&mesh),
+        || particle_mass_properties_of(voxels.indices.iter().map(|&i| voxels.lattice.point(i)), a.spacing),
+    );
     let volume_error = if mesh_props.volume != 0.0 { (voxels.particle_volume() - mesh_props.volume) / mesh_props.volume } else { f64::NAN };
     let bounds = mesh.bounds();
     let summary = json!({

@@ -230,12 +230,12 @@ fn weld(soup: &[Triangle], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
 /// among them.
 ///
 /// The corners are split between rayon's threads by a mix of their bits; each shard scans all
-/// corners in order and keeps, per point, the first corner that has it, so every corner learns
-/// the same first whatever the number of shards. A pass in corner order then numbers the firsts.
+/// corners in order and lists, for each of its corners, the first corner that has its point, so
+/// every corner learns the same first whatever the number of shards. A pass in corner order then
+/// numbers the firsts, taking each corner's first from its shard's list in turn. (The shards
+/// write only their own lists: writing each corner's first into one shared array had the threads
+/// contend for its cache lines.)
 fn merge_exact(corners: &[DVec3]) -> (Vec<DVec3>, Vec<u32>) {
-    use std::sync::atomic::{AtomicU32, Ordering::Relaxed};
-
-    use rustc_hash::FxHashMap;
     let n = corners.len();
     assert!(n < u32::MAX as usize, "more corners than u32 indices");
     let bits = |p: &DVec3| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
@@ -244,27 +244,37 @@ fn merge_exact(corners: &[DVec3]) -> (Vec<DVec3>, Vec<u32>) {
         (h ^ b[2]).wrapping_mul(0x1656_67b1_9e37_79f9)
     };
     let shards = rayon::current_num_threads().clamp(1, 64) as u64;
-    let first: Vec<AtomicU32> = (0..n).into_par_iter().map(|_| AtomicU32::new(0)).collect();
-    (0..shards).into_par_iter().for_each(|shard| {
-        // About six corners share a point in a closed mesh.
-        let mut map: FxHashMap<[u64; 3], u32> = FxHashMap::default();
-        map.reserve(n / 5 / shards as usize + 16);
-        for (i, p) in corners.iter().enumerate() {
-            let key = bits(p);
-            // The shard from the mix's top 32 bits, by a multiply rather than a division.
-            if ((mix(key) >> 32) * shards) >> 32 != shard {
-                continue;
+    // The shard from the mix's top 32 bits, by a multiply rather than a division.
+    let shard_of = |h: u64| (((h >> 32) * shards) >> 32) as usize;
+    let firsts: Vec<Vec<u32>> = (0..shards as usize)
+        .into_par_iter()
+        .map(|shard| {
+            // Each point's first corner, looked up by the point's bits (4 bytes an entry, so
+            // that the table stays in cache; its hash from the mix's low bits). About six
+            // corners share a point in a closed mesh.
+            let mut table: hashbrown::HashTable<u32> = hashbrown::HashTable::with_capacity(n / 5 / shards as usize + 16);
+            let mut out = Vec::with_capacity(n / shards as usize + 16);
+            for (i, p) in corners.iter().enumerate() {
+                let key = bits(p);
+                let h = mix(key);
+                if shard_of(h) != shard {
+                    continue;
+                }
+                let rehash = |&f: &u32| mix(bits(&corners[f as usize])).rotate_left(32);
+                out.push(*table.entry(h.rotate_left(32), |&f| bits(&corners[f as usize]) == key, rehash).or_insert(i as u32).get());
             }
-            let f = *map.entry(key).or_insert(i as u32);
-            first[i].store(f, Relaxed);
-        }
-    });
+            out
+        })
+        .collect();
+    let mut taken = vec![0usize; firsts.len()];
     let mut points = Vec::with_capacity(n / 5 + 3);
     let mut ids = vec![0u32; n];
-    for i in 0..n {
-        let f = first[i].load(Relaxed) as usize;
+    for (i, p) in corners.iter().enumerate() {
+        let shard = shard_of(mix(bits(p)));
+        let f = firsts[shard][taken[shard]] as usize;
+        taken[shard] += 1;
         ids[i] = if f == i {
-            points.push(corners[i]);
+            points.push(*p);
             (points.len() - 1) as u32
         } else {
             ids[f]
