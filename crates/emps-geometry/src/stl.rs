@@ -7,7 +7,6 @@
 //! `solid` blocks, CRLF line ends, keywords in any case, and `endsolid` with or without a name.
 
 use glam::DVec3;
-use rayon::prelude::*;
 use thiserror::Error;
 
 /// A triangle as three corner positions (file units).
@@ -118,26 +117,23 @@ fn parse_binary(bytes: &[u8]) -> Result<Stl, StlParseError> {
     let header_end = bytes[..80].iter().position(|&b| b == 0).unwrap_or(80);
     let name = String::from_utf8_lossy(&bytes[..header_end]).trim().to_string();
     // `promised` is bounded by the file size here, so this allocation is what the file holds.
-    // Records decoded in parallel (each on its own); the first with a value that is not finite,
-    // if any, is then found in order.
-    let corner = |rec: &[u8], c: usize| {
-        let value = |k: usize| {
-            let o = 12 + 12 * c + 4 * k;
-            f32::from_le_bytes([rec[o], rec[o + 1], rec[o + 2], rec[o + 3]])
-        };
-        [value(0), value(1), value(2)]
-    };
-    let records = &bytes[84..needed as usize];
-    let triangles: Vec<[DVec3; 3]> = records
-        .par_chunks_exact(50)
-        .map(|rec| [0, 1, 2].map(|c| DVec3::from_array(corner(rec, c).map(f64::from))))
-        .collect();
-    if !triangles.par_iter().flatten().all(|p| p.is_finite()) {
-        for (index, rec) in records.chunks_exact(50).enumerate() {
-            if let Some(&f) = (0..3).flat_map(|c| corner(rec, c)).collect::<Vec<f32>>().iter().find(|f| !f.is_finite()) {
-                return Err(StlParseError::NonFiniteBinary { index, value: f });
+    let mut triangles = Vec::with_capacity(promised as usize);
+    for index in 0..promised as usize {
+        let rec = &bytes[84 + 50 * index..84 + 50 * index + 50];
+        let mut v = [DVec3::ZERO; 3];
+        for (c, corner) in v.iter_mut().enumerate() {
+            let mut xyz = [0.0f64; 3];
+            for (k, value) in xyz.iter_mut().enumerate() {
+                let o = 12 + 12 * c + 4 * k;
+                let f = f32::from_le_bytes([rec[o], rec[o + 1], rec[o + 2], rec[o + 3]]);
+                if !f.is_finite() {
+                    return Err(StlParseError::NonFiniteBinary { index, value: f });
+                }
+                *value = f as f64;
             }
+            *corner = DVec3::from_array(xyz);
         }
+        triangles.push(v);
     }
     if triangles.is_empty() {
         return Err(StlParseError::NoTriangles);
