@@ -165,10 +165,10 @@ pub fn run(a: VoxelizeArgs) -> Result<()> {
     let s = a.unit.metres() * a.scale;
     let r = rotation(a.rotate.unwrap_or([0.0; 3]));
     let tr = DVec3::from_array(a.translate.unwrap_or([0.0; 3]));
-    // Placed in the file's own buffer, in parallel. Without a rotation, scale or translation
-    // (bits of +0, so that the sum below is the same) a finite corner p comes out as p + 0: every
-    // product 0 * y of the identity's zeros is a zero, adding zeros leaves a non-zero coordinate
-    // as it is, and the translation's +0 turns either zero into +0.
+    // Placed in the file's own buffer, in parallel. Without a rotation, scale or translation (a
+    // translation of +0 exactly: -0 would keep a corner's -0), the transform gives a finite corner
+    // p as p + 0: each product of the identity's zeros is a zero, adding zeros leaves a non-zero
+    // coordinate as it is, and the translation's +0 turns a zero of either sign into +0.
     let identity = r == DMat3::IDENTITY && s == 1.0 && tr.to_array().iter().all(|c| c.to_bits() == 0);
     let mut soup = std::mem::take(&mut stl.triangles);
     soup.par_iter_mut().flatten().for_each(|p| *p = if identity && p.is_finite() { *p + DVec3::ZERO } else { r * (*p * s) + tr });

@@ -232,9 +232,7 @@ fn weld(soup: &[Triangle], distance: f64) -> (Vec<DVec3>, Vec<u32>) {
 /// The corners are split between rayon's threads by a mix of their bits; each shard scans all
 /// corners in order and lists, for each of its corners, the first corner that has its point, so
 /// every corner learns the same first whatever the number of shards. A pass in corner order then
-/// numbers the firsts, taking each corner's first from its shard's list in turn. (The shards
-/// write only their own lists: writing each corner's first into one shared array had the threads
-/// contend for its cache lines.)
+/// numbers the firsts, taking each corner's first from its shard's list in turn.
 fn merge_exact(corners: &[DVec3]) -> (Vec<DVec3>, Vec<u32>) {
     let n = corners.len();
     assert!(n < u32::MAX as usize, "more corners than u32 indices");
