@@ -243,6 +243,55 @@ fn edge_sign(p: (f64, f64), q: (f64, f64), s: (f64, f64)) -> i8 {
     }
 }
 
+/// Where the ray along +x through the sample point `s` = (y, z) meets triangle `t` (normal `n`,
+/// x extent `x_range`), with +1 entering the solid and -1 leaving, or `None` if it misses (by
+/// the edge functions' signs, so a shared edge is counted once).
+#[inline]
+fn crossing(t: &[DVec3; 3], n: DVec3, x_range: (f64, f64), s: (f64, f64)) -> Option<(f64, i8)> {
+    let [a, b, c] = *t;
+    let (ya, yb, yc) = ((a.y, a.z), (b.y, b.z), (c.y, c.z));
+    let e0 = edge_sign(ya, yb, s);
+    if e0 != edge_sign(yb, yc, s) || e0 != edge_sign(yc, ya, s) {
+        return None;
+    }
+    let (y, z) = s;
+    let x = if n.x != 0.0 { a.x - (n.y * (y - a.y) + n.z * (z - a.z)) / n.x } else { a.x };
+    Some((x.clamp(x_range.0, x_range.1), -e0))
+}
+
+/// The start of each row's run of sorted crossings, and their end.
+fn row_starts(crossings: &[Crossing]) -> Vec<usize> {
+    let mut starts: Vec<usize> = (0..crossings.len()).filter(|&i| i == 0 || crossings[i - 1].row != crossings[i].row).collect();
+    starts.push(crossings.len());
+    starts
+}
+
+/// The lattice indices of every row's runs of inside cells (first, past the last), each row's
+/// written straight into its place of one array, in parallel.
+fn cells_of_runs(runs: &[Vec<(i64, i64)>], starts: &[usize], crossings: &[Crossing], ny: i64, grid_min: [i64; 3]) -> Vec<[i64; 3]> {
+    let lens: Vec<usize> = runs.iter().map(|r| r.iter().map(|&(a, b)| (b - a) as usize).sum()).collect();
+    let mut cells = vec![[0i64; 3]; lens.iter().sum()];
+    let mut slices: Vec<&mut [[i64; 3]]> = Vec::with_capacity(runs.len());
+    let mut rest: &mut [[i64; 3]] = &mut cells;
+    for &len in &lens {
+        let (part, tail) = std::mem::take(&mut rest).split_at_mut(len);
+        slices.push(part);
+        rest = tail;
+    }
+    slices.into_par_iter().zip(runs.par_iter().zip(starts.par_windows(2))).for_each(|(part, (r, w))| {
+        let row = crossings[w[0]].row as i64;
+        let (j, k) = (row % ny + grid_min[1], row / ny + grid_min[2]);
+        let mut at = 0;
+        for &(a, b) in r {
+            for i in a..b {
+                part[at] = [i + grid_min[0], j, k];
+                at += 1;
+            }
+        }
+    });
+    cells
+}
+
 /// The first index `i` in `0..=n` whose sample coordinate `of(i)` is at least `v` (above `v` when
 /// `strictly`), with `n` where none is. `of` is non-decreasing (a lattice axis) and `guess` an
 /// estimate of the answer; the walk from it compares the very coordinates the tests use, so the
@@ -286,7 +335,6 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
             let mut out = Vec::new();
             for t in tris {
                 let [a, b, c] = mesh.corners(t);
-                let (ya, yb, yc) = ((a.y, a.z), (b.y, b.z), (c.y, c.z));
                 let ymin = a.y.min(b.y).min(c.y) - margin;
                 let ymax = a.y.max(b.y).max(c.y) + margin;
                 let zmin = a.z.min(b.z).min(c.z) - margin;
@@ -304,15 +352,9 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
                     let z = z_of(k);
                     for j in j0..j1 {
                         let y = y_of(j);
-                        let s = (y, z);
-                        let e0 = edge_sign(ya, yb, s);
-                        let e1 = edge_sign(yb, yc, s);
-                        let e2 = edge_sign(yc, ya, s);
-                        if e0 != e1 || e1 != e2 {
-                            continue;
+                        if let Some((x, weight)) = crossing(&[a, b, c], n, (xmin, xmax), (y, z)) {
+                            out.push(Crossing { row: (k * ny + j) as u64, x, weight });
                         }
-                        let x = if n.x != 0.0 { a.x - (n.y * (y - a.y) + n.z * (z - a.z)) / n.x } else { a.x };
-                        out.push(Crossing { row: (k * ny + j) as u64, x: x.clamp(xmin, xmax), weight: -e0 });
                     }
                 }
             }
@@ -322,13 +364,7 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
     crossings.par_sort_unstable_by(|p, q| p.row.cmp(&q.row).then(p.x.total_cmp(&q.x)));
 
     // Row groups, walked in parallel; the order of the result is fixed by the row order.
-    let mut starts = Vec::new();
-    for (i, c) in crossings.iter().enumerate() {
-        if i == 0 || crossings[i - 1].row != c.row {
-            starts.push(i);
-        }
-    }
-    starts.push(crossings.len());
+    let starts = row_starts(&crossings);
     // Per row, the runs of inside cells (first, past the last); then each row's cells written
     // straight into its place of one array (no per-row vectors to gather).
     let runs: Vec<Vec<(i64, i64)>> = starts
@@ -367,27 +403,7 @@ fn scanline_cells(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usi
             out
         })
         .collect();
-    let lens: Vec<usize> = runs.iter().map(|r| r.iter().map(|&(a, b)| (b - a) as usize).sum()).collect();
-    let mut cells = vec![[0i64; 3]; lens.iter().sum()];
-    let mut slices: Vec<&mut [[i64; 3]]> = Vec::with_capacity(runs.len());
-    let mut rest: &mut [[i64; 3]] = &mut cells;
-    for &len in &lens {
-        let (part, tail) = std::mem::take(&mut rest).split_at_mut(len);
-        slices.push(part);
-        rest = tail;
-    }
-    slices.into_par_iter().zip(runs.par_iter().zip(starts.par_windows(2))).for_each(|(part, (r, w))| {
-        let row = crossings[w[0]].row as i64;
-        let (j, k) = (row % ny + grid_min[1], row / ny + grid_min[2]);
-        let mut at = 0;
-        for &(a, b) in r {
-            for i in a..b {
-                part[at] = [i + grid_min[0], j, k];
-                at += 1;
-            }
-        }
-    });
-    cells
+    cells_of_runs(&runs, &starts, &crossings, ny, grid_min)
 }
 
 #[cfg(test)]
@@ -397,9 +413,10 @@ mod tests {
     use crate::shapes::{torus, uv_sphere};
     use crate::tetrapod::{tetrapod_mesh, TetrapodParameters};
 
-    /// The scanline test as it was first written, the oracle of the fast one: every triangle
-    /// tested against the rows of its bounding box and one more on each side, and each row walked
-    /// cell by cell, counting the crossings at or before the cell's sample point.
+    /// The scanline test as it was first written, the oracle of the fast one's row ranges and
+    /// runs: every triangle tested (by the same [`crossing`]) against the rows of its bounding
+    /// box and one more on each side, and each row walked cell by cell, counting the crossings at
+    /// or before the cell's sample point.
     #[allow(clippy::all)]
     fn scanline_cells_per_cell(mesh: &Mesh, lattice: &Lattice, grid_min: [i64; 3], dims: [usize; 3], parity: bool) -> Vec<[i64; 3]> {
         let l0 = lattice.spacing;
@@ -413,7 +430,6 @@ mod tests {
                 let mut out = Vec::new();
                 for t in tris {
                     let [a, b, c] = mesh.corners(t);
-                    let (ya, yb, yc) = ((a.y, a.z), (b.y, b.z), (c.y, c.z));
                     let ymin = a.y.min(b.y).min(c.y);
                     let ymax = a.y.max(b.y).max(c.y);
                     let zmin = a.z.min(b.z).min(c.z);
@@ -431,15 +447,9 @@ mod tests {
                         let z = lattice.point([0, 0, k + grid_min[2]]).z;
                         for j in j0..=j1 {
                             let y = lattice.point([0, j + grid_min[1], 0]).y;
-                            let s = (y, z);
-                            let e0 = edge_sign(ya, yb, s);
-                            let e1 = edge_sign(yb, yc, s);
-                            let e2 = edge_sign(yc, ya, s);
-                            if e0 != e1 || e1 != e2 {
-                                continue;
+                            if let Some((x, weight)) = crossing(&[a, b, c], n, (xmin, xmax), (y, z)) {
+                                out.push(Crossing { row: (k * ny + j) as u64, x, weight });
                             }
-                            let x = if n.x != 0.0 { a.x - (n.y * (y - a.y) + n.z * (z - a.z)) / n.x } else { a.x };
-                            out.push(Crossing { row: (k * ny + j) as u64, x: x.clamp(xmin, xmax), weight: -e0 });
                         }
                     }
                 }
@@ -449,13 +459,7 @@ mod tests {
         crossings.par_sort_unstable_by(|p, q| p.row.cmp(&q.row).then(p.x.total_cmp(&q.x)));
 
         // Row groups, walked in parallel; the order of the result is fixed by the row order.
-        let mut starts = Vec::new();
-        for (i, c) in crossings.iter().enumerate() {
-            if i == 0 || crossings[i - 1].row != c.row {
-                starts.push(i);
-            }
-        }
-        starts.push(crossings.len());
+        let starts = row_starts(&crossings);
         let x_of = |i: i64| lattice.point([i + grid_min[0], 0, 0]).x;
         // Per row, the runs of inside cells (first, past the last); then each row's cells written
         // straight into its place of one array (no per-row vectors to gather).
@@ -492,27 +496,7 @@ mod tests {
                 out
             })
             .collect();
-        let lens: Vec<usize> = runs.iter().map(|r| r.iter().map(|&(a, b)| (b - a) as usize).sum()).collect();
-        let mut cells = vec![[0i64; 3]; lens.iter().sum()];
-        let mut slices: Vec<&mut [[i64; 3]]> = Vec::with_capacity(runs.len());
-        let mut rest: &mut [[i64; 3]] = &mut cells;
-        for &len in &lens {
-            let (part, tail) = std::mem::take(&mut rest).split_at_mut(len);
-            slices.push(part);
-            rest = tail;
-        }
-        slices.into_par_iter().zip(runs.par_iter().zip(starts.par_windows(2))).for_each(|(part, (r, w))| {
-            let row = crossings[w[0]].row as i64;
-            let (j, k) = (row % ny + grid_min[1], row / ny + grid_min[2]);
-            let mut at = 0;
-            for &(a, b) in r {
-                for i in a..b {
-                    part[at] = [i + grid_min[0], j, k];
-                    at += 1;
-                }
-            }
-        });
-        cells
+        cells_of_runs(&runs, &starts, &crossings, ny, grid_min)
     }
 
     #[test]
@@ -523,7 +507,10 @@ mod tests {
         };
         let tetrapod = tetrapod_mesh(&TetrapodParameters::default()).unwrap();
         let meshes: Vec<(&str, Mesh)> = vec![
-            ("sphere", repair(&turn(uv_sphere(DVec3::new(0.013, -0.02, 0.4), 0.1, 48), DVec3::new(0.3, 1.1, -0.7)), RepairOptions::default()).0),
+            (
+                "sphere",
+                repair(&turn(uv_sphere(DVec3::new(0.013, -0.02, 0.4), 0.1, 48), DVec3::new(0.3, 1.1, -0.7)), RepairOptions::default()).0,
+            ),
             ("torus", repair(&turn(torus(DVec3::ZERO, 0.08, 0.03, 40, 20), DVec3::new(1.0, 0.2, 0.5)), RepairOptions::default()).0),
             ("tetrapod", tetrapod),
             ("cube", repair(&crate::shapes::box_soup(DVec3::splat(0.05)), RepairOptions::default()).0),
