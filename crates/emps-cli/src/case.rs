@@ -349,6 +349,8 @@ pub struct SimulationSection {
     pub artificial_viscosity: f64,
     #[serde(default)]
     pub density_diffusion: f64,
+    #[serde(default)]
+    pub packing_correction: f64,
 }
 
 fn default_initial_state() -> InitialState {
@@ -967,6 +969,7 @@ impl Case {
         params.wall_slip = s.wall_slip;
         params.artificial_viscosity = s.artificial_viscosity;
         params.density_diffusion = s.density_diffusion;
+        params.packing_correction = s.packing_correction;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| {
             // Parameters that are not keys of [simulation] (the domain, the skin) point at the section.

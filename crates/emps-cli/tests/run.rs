@@ -118,8 +118,22 @@ fn results_are_bitwise_the_same_with_one_and_two_threads() {
 /// threads, resumed from its checkpoint and on two ranks, and it changes the run.
 #[test]
 fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() {
+    same_resumed_on_threads_and_ranks("density_diffusion = 0.1", "");
+}
+
+/// The packing correction (with density diffusion, as it is meant to run) reads its
+/// neighbours' sums across the slabs' seams; with it a run is the same on one and two
+/// threads, resumed, and on two and three ranks, and it changes the run.
+#[test]
+fn a_run_with_the_packing_correction_is_the_same_resumed_and_on_one_or_two_threads() {
+    same_resumed_on_threads_and_ranks("density_diffusion = 0.1\npacking_correction = 0.08", "density_diffusion = 0.1");
+}
+
+/// A run of the small case with `extra` in [simulation] is the same on one and two threads,
+/// resumed, and on two ranks resumed on three; and it differs from the run with `other`.
+fn same_resumed_on_threads_and_ranks(extra: &str, other: &str) {
     let dir = tempfile::tempdir().unwrap();
-    let case = small_case(dir.path(), "density_diffusion = 0.1");
+    let case = small_case(dir.path(), extra);
     let (t1, t2, part) = (dir.path().join("t1"), dir.path().join("t2"), dir.path().join("part"));
     ok(emps(&["run", s(&case), "-o", s(&t1), "--threads", "1", "--quiet"]));
     ok(emps(&["run", s(&case), "-o", s(&t2), "--threads", "2", "--quiet"]));
@@ -134,7 +148,7 @@ fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() 
     }
     let plain = dir.path().join("plain");
     std::fs::create_dir(dir.path().join("p")).unwrap();
-    let plain_case = small_case(&dir.path().join("p"), "");
+    let plain_case = small_case(&dir.path().join("p"), other);
     ok(emps(&["run", s(&plain_case), "-o", s(&plain), "--quiet"]));
     assert!(std::fs::read(plain.join("log.csv")).unwrap() != std::fs::read(t1.join("log.csv")).unwrap());
     // On ranks: the same bytes, and a 2-rank checkpoint (the offsets gathered from the slabs)

@@ -36,6 +36,9 @@ pub struct Cpu {
     /// Wall normals for free-slip walls (fixed walls do not move, so a resumed run makes the
     /// same ones).
     pub(crate) slip: Option<crate::slip::Slip>,
+    /// The packing correction's sums S of each fluid particle (empty when the correction is
+    /// off; see [`crate::pressure_gradient`]).
+    pub(crate) packing: Vec<DVec3>,
 }
 
 impl Cpu {
@@ -256,6 +259,17 @@ impl Cpu {
     /// The summed number densities and their pressures of `zones` (no density diffusion).
     pub(crate) fn summed_densities(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>) {
         let (params, p) = (setup.params, &mut st.particles);
+        let packing = if params.packing_correction > 0.0 {
+            self.packing.resize(p.len(), DVec3::ZERO);
+            Some(crate::number_density::Packing {
+                sums: &mut self.packing,
+                limit: params.packing_correction * setup.reference.n0_grad / (3.0 * params.spacing),
+                id: &p.id,
+                slip: self.slip.as_ref(),
+            })
+        } else {
+            None
+        };
         number_density_and_pressure(
             &self.grid,
             &p.pos,
@@ -268,6 +282,7 @@ impl Cpu {
             params.wall_pressure,
             &self.status,
             zones,
+            packing,
             &mut p.number_density,
             &mut p.pressure,
         );
@@ -353,6 +368,7 @@ impl Cpu {
             &self.status,
             params.dt,
             zones,
+            (params.packing_correction > 0.0).then_some(&self.packing[..]),
             &mut self.next_vel,
         );
     }
@@ -360,7 +376,10 @@ impl Cpu {
     /// Bytes of the work arrays.
     pub(crate) fn work_bytes(&self) -> f64 {
         let per = |cap: usize, size: usize| (cap * size) as f64;
-        per(self.next_vel.capacity(), 24) + per(self.status.capacity(), 1) + self.grid.heap_bytes() as f64
+        per(self.next_vel.capacity(), 24)
+            + per(self.status.capacity(), 1)
+            + per(self.packing.capacity(), 24)
+            + self.grid.heap_bytes() as f64
     }
 }
 

@@ -61,6 +61,7 @@ neighbour_pass! {
         mode: WallPressure,
         status: &[AtomicU8],
         zones: Zones<'_>,
+        packing: Option<Packing<'_>>,
         n: &mut [f64],
         pressure: &mut [f64],
     ) {
@@ -68,7 +69,12 @@ neighbour_pass! {
         let inv_re = 1.0 / re;
         let c2 = sound_speed * sound_speed;
         let extrapolated = mode == WallPressure::Extrapolated;
-        n.par_chunks_mut(CHUNK).zip(pressure.par_chunks_mut(CHUNK)).enumerate().for_each(|(c, (nc, pc))| {
+        // The packing sums' chunks beside the densities' (None for each chunk when off).
+        let (mut sums, limit, id, slip) = match packing {
+            Some(Packing { sums, limit, id, slip }) => (sums.chunks_mut(CHUNK).map(Some).collect::<Vec<_>>(), limit, id, slip),
+            None => ((0..n.len().div_ceil(CHUNK)).map(|_| None).collect(), 0.0, &[][..], None),
+        };
+        n.par_chunks_mut(CHUNK).zip(pressure.par_chunks_mut(CHUNK)).zip(sums.par_iter_mut()).enumerate().for_each(|(c, ((nc, pc), sc))| {
             for k in 0..nc.len() {
                 let i = c * CHUNK + k;
                 if !zones.runs(i) {
@@ -81,6 +87,9 @@ neighbour_pass! {
                     Kind::Dummy => true,
                     Kind::Wall => extrapolated || !grid.near_busy(i),
                 };
+                if let Some(sc) = sc.as_deref_mut() {
+                    sc[k] = DVec3::ZERO;
+                }
                 if skip || zones.is_halo(i) {
                     nc[k] = 0.0;
                     pc[k] = 0.0;
@@ -95,6 +104,20 @@ neighbour_pass! {
                             status[j].store(NEEDED, Ordering::Relaxed);
                         }
                     });
+                } else if let (Some(sc), Kind::Fluid) = (sc.as_deref_mut(), kind[i]) {
+                    let mut packing = DVec3::ZERO;
+                    grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
+                        let (w, w_grad) = weights(r, inv_r, re, inv_re);
+                        sum += w;
+                        if r2 > 0.0 {
+                            let term = (inv_r * inv_r * w_grad) * d;
+                            packing += match slip {
+                                Some(s) if matches!(kind[j], Kind::Wall | Kind::Dummy) => s.project(id[j], term),
+                                _ => term,
+                            };
+                        }
+                    });
+                    sc[k] = if packing.length_squared() > limit * limit { DVec3::NAN } else { packing };
                 } else {
                     grid.for_each_pair(i, pos, re2, |&Pair { r, inv_r, .. }| {
                         sum += weights(r, inv_r, re, inv_re).0;
@@ -105,6 +128,20 @@ neighbour_pass! {
             }
         });
     }
+}
+
+/// What the density pass needs to sum the packing correction's `S_i = sum_j r_ij / r^2
+/// w_grad(r_ij)` of each fluid particle (see [`crate::pressure_gradient`]).
+pub(crate) struct Packing<'a> {
+    /// Per particle: `S_i` for fluid (NaN where `|S_i|` is above `limit`: at the free surface),
+    /// zero for other kinds.
+    pub sums: &'a mut [DVec3],
+    /// The cut-off on `|S_i|` (1 / m).
+    pub limit: f64,
+    pub id: &'a [u32],
+    /// Free-slip walls' normals: a wall or dummy particle's term keeps its part along its
+    /// wall's normal, as the gradient takes it.
+    pub slip: Option<&'a crate::slip::Slip>,
 }
 
 /// `P = c^2 (rho - rho0)` for `rho = rho0 n / n0 > rho0`, else 0.

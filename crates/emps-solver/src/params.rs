@@ -96,6 +96,14 @@ pub struct Parameters {
     /// See [`crate::number_density`].
     #[serde(default)]
     pub density_diffusion: f64,
+    /// The packing correction's surface cut-off (dimensionless, default 0: none, the symmetric
+    /// gradient as it is). Above 0, each fluid particle's pressure gradient loses the
+    /// neighbourhood mean of its zeroth-order term `2 P_i (d / N_i) sum r_ij / r^2 w_grad`, except
+    /// near the free surface: where the particle or a fluid neighbour has `|sum r_ij / r^2 w_grad|
+    /// d l0 / n0_grad` above this value (the bulk reads under 0.05, the surface 0.6 to 1). See
+    /// [`crate::pressure_gradient`]. Checkpoints written before this field existed read as 0.
+    #[serde(default)]
+    pub packing_correction: f64,
 }
 
 /// The study's Mach number for the sound speed.
@@ -132,6 +140,7 @@ impl Parameters {
             wall_slip: crate::slip::WallSlip::Study,
             artificial_viscosity: 0.0,
             density_diffusion: 0.0,
+            packing_correction: 0.0,
         };
         p.dt = p.auto_dt();
         p
@@ -225,6 +234,9 @@ impl Parameters {
         }
         if !(0.0..=1.0).contains(&self.density_diffusion) {
             return Err(ParameterError::OutOfRange { name: "density_diffusion", value: self.density_diffusion, range: "0 to 1" });
+        }
+        if !(0.0..=1.0).contains(&self.packing_correction) {
+            return Err(ParameterError::OutOfRange { name: "packing_correction", value: self.packing_correction, range: "0 to 1" });
         }
         if self.density_diffusion > 0.0 && self.diffusion_number() > 1.0 {
             return Err(ParameterError::DiffusionUnstable { value: self.diffusion_number(), delta: self.density_diffusion });

@@ -27,6 +27,29 @@
 //! particles' centre. Where `C_i` is near singular (a particle with neighbours on too few sides)
 //! the symmetric form above is used. The fluid keeps the symmetric form, so fluid and body no
 //! longer exchange exactly opposite forces (the study's `Density` model does).
+//!
+//! The packing correction (`Parameters::packing_correction` = cut-off > 0; default 0, none).
+//! The symmetric sum splits into the pressure field's own gradient and a zeroth-order term,
+//! `2 P_i (d / N_i) S_i` with `S_i = sum_j r_ij / r^2 w_grad(r_ij)` (every neighbour, free-slip
+//! walls projected as above): the particle's concentration gradient times its pressure, zero on
+//! the lattice. Its scatter from particle to particle is what keeps particles apart; its mean
+//! over a neighbourhood is a force that a packing uneven at the particles' own scale (each
+//! particle nearer its neighbours below than above, as water that a surge laid down rests) uses
+//! to carry part of the water's weight, so that the pressure rises by less than rho0 g with
+//! depth and a body there feels less than its buoyancy (docs/validation.md, issue 8). With the
+//! correction each fluid particle's gradient loses that mean:
+//!
+//! ```text
+//! <grad P>_i = d / N_i * (sum_j (P_j + P_i) r_ij / r^2 w_grad - 2 P_i S_mean,i)
+//! S_mean,i = (S_i + sum_{j fluid} w(r_ij) S_j) / (1 + sum_{j fluid} w(r_ij))
+//! S_mean,i = 0 where i or a fluid neighbour j has |S| d l0 / n0_grad above the cut-off
+//! ```
+//!
+//! The last line leaves the free surface (where `|S| d l0 / n0_grad` reads 0.6 to 1, and the
+//! bulk under 0.05) and the particles next to it as they were. The density pass sums `S`
+//! beside the number density (marking the surface's with NaN) and the gradient pass takes the
+//! mean in its own neighbour loop, so the correction costs no extra pass; a split run's halo
+//! carries `S` with the pressures. Fluid pairs no longer exchange exactly opposite forces.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -62,6 +85,7 @@ neighbour_pass! {
         status: &[AtomicU8],
         dt: f64,
         zones: Zones<'_>,
+        packing: Option<&[DVec3]>,
         out: &mut [DVec3],
     ) {
         let re2 = re * re;
@@ -91,22 +115,55 @@ neighbour_pass! {
                 let slip = slip.filter(|_| kind[i] == Kind::Fluid);
                 let mut sum = DVec3::ZERO;
                 let mut weight_sum = 0.0;
-                grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
-                    if r2 > 0.0 && !(own != 0 && kind[j] == Kind::Rigid && group[j] == own) {
-                        let (_, w) = weights(r, inv_r, re, inv_re);
-                        let term = (weighted_pressure(pressure[j], stiffness, form) + weighted_i) * (inv_r * inv_r * w) * d;
-                        sum += match slip {
-                            Some(s) if matches!(kind[j], Kind::Wall | Kind::Dummy) => s.project(id[j], term),
-                            _ => term,
-                        };
-                        weight_sum += w;
+                let term = |j: usize, d: DVec3, r: f64, inv_r: f64| {
+                    let (w_n, w) = weights(r, inv_r, re, inv_re);
+                    let term = (weighted_pressure(pressure[j], stiffness, form) + weighted_i) * (inv_r * inv_r * w) * d;
+                    let term = match slip {
+                        Some(s) if matches!(kind[j], Kind::Wall | Kind::Dummy) => s.project(id[j], term),
+                        _ => term,
+                    };
+                    (term, w, w_n)
+                };
+                let skip = |j: usize, r2: f64| r2 == 0.0 || (own != 0 && kind[j] == Kind::Rigid && group[j] == own);
+                let packing = packing.filter(|_| kind[i] == Kind::Fluid);
+                let mut mean = DVec3::ZERO;
+                if let Some(s) = packing {
+                    // The w-weighted mean of S over the particle and its fluid neighbours; NaN
+                    // (S's mark of the free surface) anywhere in it makes it NaN.
+                    let (mut s_sum, mut s_weight) = (s[i], 1.0);
+                    grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
+                        if !skip(j, r2) {
+                            let (t, w, w_n) = term(j, d, r, inv_r);
+                            sum += t;
+                            weight_sum += w;
+                            if kind[j] == Kind::Fluid {
+                                s_sum += w_n * s[j];
+                                s_weight += w_n;
+                            }
+                        }
+                    });
+                    mean = s_sum / s_weight;
+                    if mean.is_nan() {
+                        mean = DVec3::ZERO;
                     }
-                });
+                } else {
+                    grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
+                        if !skip(j, r2) {
+                            let (t, w, _) = term(j, d, r, inv_r);
+                            sum += t;
+                            weight_sum += w;
+                        }
+                    });
+                }
                 let norm = match form {
                     GradientForm::Study | GradientForm::Consistent => n0_grad,
                     GradientForm::Corrected => weight_sum.max(n0_grad),
                 };
-                let grad = D / norm * sum;
+                let grad = match packing {
+                    // The packing correction takes the mean of the zeroth-order term out.
+                    Some(_) => D / norm * (sum - 2.0 * weighted_i * mean),
+                    None => D / norm * sum,
+                };
                 *o = vel[i] - grad / density(i) * dt;
             }
         });
@@ -163,4 +220,147 @@ fn corrected_gradient(
         return None;
     }
     Some(c.inverse() * sum)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernel::{weight_gradient, ReferenceValues};
+    use crate::number_density::{number_density_and_pressure, Packing};
+
+    /// The gradient of a linear pressure field `rho0 g (h - z)` over fluid on a lattice whose
+    /// layers spread apart upwards (spacing l0 (1 + a k) at layer k), the symmetric form's
+    /// zeroth-order term `2 P grad C` at its plainest. Returns, as the mean of `-grad_z P / (rho0
+    /// g)` over the particles at least `3 l0` inside the block: the solver's gradient without and
+    /// with the packing correction (cut-off 0.08), and a brute-force oracle of the operator's
+    /// first-order part alone, `d / N_i sum_j (P_j - P_i) r_ij / r^2 w_grad` (N_i as `Corrected`).
+    fn gradients(a: f64) -> (f64, f64, f64) {
+        let (plain, corrected, first, _) = gradients_and_surface(a);
+        (plain, corrected, first)
+    }
+
+    /// [`gradients`], and whether the particles in the top layer read the same with the
+    /// correction as without (the surface's mark turns it off there).
+    fn gradients_and_surface(a: f64) -> (f64, f64, f64, bool) {
+        let (l0, re) = (0.01, 0.021);
+        let (nx, nz) = (14usize, 20usize);
+        let layer = |k: usize| l0 * (k as f64 + 0.5 * a * (k * k) as f64);
+        let mut pts = Vec::new();
+        for k in 0..nz {
+            for j in 0..nx {
+                for i in 0..nx {
+                    pts.push(DVec3::new(i as f64 * l0, j as f64 * l0, layer(k)));
+                }
+            }
+        }
+        let top = layer(nz - 1);
+        let (min, max) = (DVec3::splat(-0.05), DVec3::new(0.2, 0.2, top + 0.05));
+        let mut grid = CellGrid::new(min, max, re + 0.002, 0.001, [3, 1, 1]);
+        let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
+        let ids: Vec<u32> = (0..pts.len() as u32).collect();
+        let mut perm = Vec::new();
+        grid.sort(&cells, &ids, &mut perm);
+        let pos: Vec<DVec3> = perm.iter().map(|&o| pts[o as usize]).collect();
+        let id: Vec<u32> = perm.iter().map(|&o| ids[o as usize]).collect();
+        grid.mark_blocks(|_| true);
+        grid.refresh_positions(&pos);
+        let n = pos.len();
+        let kind = vec![Kind::Fluid; n];
+        let group = vec![0u16; n];
+        let reference = ReferenceValues::cubic_lattice(l0, re);
+        let (rho0, g) = (1000.0, 9.81);
+        // Half a metre of water above the block's top: the pressure, and so the term, is large.
+        let pressure: Vec<f64> = pos.iter().map(|p| rho0 * g * (top + 0.5 - p.z)).collect();
+        let (mut nd, mut scratch, mut sums) = (vec![0.0; n], vec![0.0; n], vec![DVec3::ZERO; n]);
+        let limit = 0.08 * reference.n0_grad / (3.0 * l0);
+        let packing = Packing { sums: &mut sums, limit, id: &id, slip: None };
+        let status: Vec<AtomicU8> = Vec::new();
+        number_density_and_pressure(
+            &grid,
+            &pos,
+            &kind,
+            &group,
+            re,
+            reference.n0,
+            rho0,
+            20.0,
+            WallPressure::Extrapolated,
+            &status,
+            Zones::ALL,
+            Some(packing),
+            &mut nd,
+            &mut scratch,
+        );
+        let vel = vec![DVec3::ZERO; n];
+        let inside = |p: DVec3| {
+            let m = 3.0 * l0;
+            p.x > m && p.y > m && p.z > m && p.x < (nx - 1) as f64 * l0 - m && p.y < (nx - 1) as f64 * l0 - m && p.z < top - m
+        };
+        let picked: Vec<usize> = (0..n).filter(|&i| inside(pos[i])).collect();
+        assert!(picked.len() > 100, "{} particles inside", picked.len());
+        let mean = |packing: Option<&[DVec3]>| {
+            let mut out = vec![DVec3::ZERO; n];
+            correct_velocity(
+                &grid,
+                &pos,
+                &vel,
+                &kind,
+                &group,
+                &id,
+                None,
+                &pressure,
+                &|_| rho0,
+                re,
+                reference.n0_grad,
+                rho0 * 400.0,
+                GradientForm::Corrected,
+                WallPressure::Extrapolated,
+                &status,
+                1.0,
+                Zones::ALL,
+                packing,
+                &mut out,
+            );
+            // u = -grad P / rho0 dt with dt = 1: -grad_z P / (rho0 g) = u_z / g.
+            (picked.iter().map(|&i| out[i].z / g).sum::<f64>() / picked.len() as f64, out)
+        };
+        let first_order = picked
+            .iter()
+            .map(|&i| {
+                let (mut sum, mut weights) = (0.0, 0.0);
+                for j in 0..n {
+                    let d = pos[j] - pos[i];
+                    let r = d.length();
+                    if j != i && r < re {
+                        let w = weight_gradient(r, re);
+                        sum += (pressure[j] - pressure[i]) * d.z / (r * r) * w;
+                        weights += w;
+                    }
+                }
+                -3.0 / f64::max(weights, reference.n0_grad) * sum / (rho0 * g)
+            })
+            .sum::<f64>()
+            / picked.len() as f64;
+        let ((plain, plain_out), (corrected, corrected_out)) = (mean(None), mean(Some(&sums)));
+        let top_same = (0..n).filter(|&i| pos[i].z > top - 0.5 * l0).all(|i| plain_out[i] == corrected_out[i]);
+        (plain, corrected, first_order, top_same)
+    }
+
+    #[test]
+    fn the_packing_correction_removes_the_concentration_gradients_share_of_the_weight() {
+        // On the regular lattice all three read the field's gradient.
+        let (plain, corrected, first) = gradients(0.0);
+        eprintln!("lattice: plain {plain:.4}, corrected {corrected:.4}, first-order part {first:.4}");
+        for v in [plain, corrected, first] {
+            assert!((v - 1.0).abs() < 1e-3, "{plain} {corrected} {first}");
+        }
+        // Layers 0.2 % farther apart at each step up: the plain gradient is off by the
+        // zeroth-order term (a quarter of the weight), the corrected one reads the first-order
+        // part alone.
+        let (plain, corrected, first) = gradients(0.002);
+        eprintln!("spread layers: plain {plain:.4}, corrected {corrected:.4}, first-order part {first:.4}");
+        assert!((plain - first).abs() > 0.1, "plain {plain}, first-order part {first}");
+        assert!((corrected - first).abs() < 0.005, "corrected {corrected}, first-order part {first}");
+        assert!(gradients_and_surface(0.002).3, "the top layer, the free surface, is left as it is");
+    }
 }

@@ -32,6 +32,8 @@ struct Parts<'a> {
     pressure: Option<&'a mut [f64]>,
     status: Option<&'a [AtomicU8]>,
     number_density: Option<&'a mut [f64]>,
+    /// The packing correction's sums (see [`crate::pressure_gradient`]).
+    packing: Option<&'a mut [DVec3]>,
 }
 
 impl<'a> Parts<'a> {
@@ -44,6 +46,7 @@ impl<'a> Parts<'a> {
             pressure: pick(PRESSURE).then_some(&mut p.pressure[..]),
             status: pick(STATUS).then_some(status),
             number_density: pick(NUMBER_DENSITY).then_some(&mut p.number_density[..]),
+            packing: None,
         }
     }
 }
@@ -160,6 +163,12 @@ impl Dist {
         self.refresh_parts(Parts::of(p, status, fields));
     }
 
+    /// [`refresh`](Self::refresh), with the packing correction's sums in the same exchange
+    /// where `packing` is given.
+    pub fn refresh_with(&mut self, p: &mut Particles, status: &[AtomicU8], fields: u8, packing: Option<&mut [DVec3]>) {
+        self.refresh_parts(Parts { packing, ..Parts::of(p, status, fields) });
+    }
+
     fn refresh_parts(&mut self, mut f: Parts) {
         let out = self.pack(&f);
         let (to, from) = (self.to.clone(), self.from.clone());
@@ -196,6 +205,9 @@ impl Dist {
                 if let Some(v) = &f.number_density {
                     w.f64(v[i]);
                 }
+                if let Some(v) = &f.packing {
+                    w.vec3(v[i]);
+                }
             }
             out.push(w.0);
         }
@@ -225,6 +237,9 @@ impl Dist {
                 }
                 if let Some(v) = &mut f.number_density {
                     v[i] = r.f64();
+                }
+                if let Some(v) = &mut f.packing {
+                    v[i] = r.vec3();
                 }
             }
         }
@@ -298,7 +313,14 @@ impl crate::wall_pressure::Ranks for Dist {
     }
 
     fn sync(&mut self, pressure: &mut [f64], status: &[AtomicU8]) {
-        self.refresh_parts(Parts { pos: None, vel: None, pressure: Some(pressure), status: Some(status), number_density: None });
+        self.refresh_parts(Parts {
+            pos: None,
+            vel: None,
+            pressure: Some(pressure),
+            status: Some(status),
+            number_density: None,
+            packing: None,
+        });
     }
 
     fn sum(&mut self, x: usize) -> usize {
@@ -654,7 +676,9 @@ impl Backend for Split {
         if mode == WallPressure::Extrapolated {
             self.dist.return_marks(&self.cpu.status);
         }
-        self.dist.refresh(&mut st.particles, &self.cpu.status, PRESSURE | STATUS);
+        // The packing correction's mean reads its fluid neighbours' sums.
+        let packing = (setup.params.packing_correction > 0.0).then_some(&mut self.cpu.packing[..]);
+        self.dist.refresh_with(&mut st.particles, &self.cpu.status, PRESSURE | STATUS, packing);
         self.cpu.extrapolate(st, setup, &mut self.dist)
     }
 

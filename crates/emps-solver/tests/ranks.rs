@@ -9,7 +9,12 @@ use glam::DVec3;
 
 /// A dam break released by a gate into a tank holding a heavy block: gate, body, contact, wall
 /// extrapolation and migration between slabs all take part.
-fn dam_break(slip: WallSlip, periodic: bool, along_y: bool, delta: f64) -> (Parameters, Particles, Vec<Motion>, Vec<RigidBody>, Box3) {
+fn dam_break(
+    slip: WallSlip,
+    periodic: bool,
+    along_y: bool,
+    (delta, packing): (f64, f64),
+) -> (Parameters, Particles, Vec<Motion>, Vec<RigidBody>, Box3) {
     let l0 = 0.01;
     // With `along_y` the same tank with x and y swapped (so the slabs are cut along y).
     let sw = |v: DVec3| if along_y { DVec3::new(v.y, v.x, v.z) } else { v };
@@ -50,6 +55,7 @@ fn dam_break(slip: WallSlip, periodic: bool, along_y: bool, delta: f64) -> (Para
     }
     params.wall_slip = slip;
     params.density_diffusion = delta;
+    params.packing_correction = packing;
     (params, particles, gates, bodies, interior)
 }
 
@@ -60,10 +66,10 @@ fn run(
     slip: WallSlip,
     periodic: bool,
     along_y: bool,
-    delta: f64,
+    method: (f64, f64),
 ) -> (Particles, Vec<RigidBody>, u64, Vec<CommStats>) {
     let make = || {
-        let (params, particles, gates, bodies, interior) = dam_break(slip, periodic, along_y, delta);
+        let (params, particles, gates, bodies, interior) = dam_break(slip, periodic, along_y, method);
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
         sim.tank = Some(interior);
         sim
@@ -128,11 +134,11 @@ fn same_bits(a: &Particles, b: &Particles) {
 #[test]
 fn a_dam_break_with_a_gate_and_a_block_gives_the_same_bits_on_two_and_three_ranks() {
     let steps = 500;
-    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, 0.0);
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.0, 0.0));
     // The surge has reached the block and the grid was rebuilt along the way.
     assert!(b1[0].fluid_force.length() > 0.0 && sorts > 3, "sorts {sorts}");
     for ranks in [2, 3] {
-        let (p, b, s, stats) = run(ranks, steps, WallSlip::Study, false, false, 0.0);
+        let (p, b, s, stats) = run(ranks, steps, WallSlip::Study, false, false, (0.0, 0.0));
         same_bits(&p1, &p);
         assert_eq!(b1, b, "bodies on {ranks} ranks");
         assert_eq!(s, sorts);
@@ -147,35 +153,56 @@ fn a_dam_break_with_a_gate_and_a_block_gives_the_same_bits_on_two_and_three_rank
 #[test]
 fn density_diffusion_gives_the_same_bits_on_two_and_three_ranks() {
     let steps = 400;
-    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, 0.1);
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.0));
     assert!(sorts > 3, "sorts {sorts}");
     // The offsets have grown from the start's (which only lift the surface to n0) and differ in
     // sign: the diffusion took steps.
     let (neg, pos) = (p1.density_offset.iter().any(|&o| o < -1e-6), p1.density_offset.iter().any(|&o| o > 1e-6));
     assert!(neg && pos, "offsets {:?}", &p1.density_offset[..10]);
-    let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, 0.0);
+    let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.0, 0.0));
     assert_ne!(p0.pos, p1.pos, "the option changes the flow");
     for ranks in [2, 3] {
-        let (p, b, s, _) = run(ranks, steps, WallSlip::Study, false, false, 0.1);
+        let (p, b, s, _) = run(ranks, steps, WallSlip::Study, false, false, (0.1, 0.0));
         same_bits(&p1, &p);
         assert_eq!(b1, b, "bodies on {ranks} ranks");
         assert_eq!(s, sorts);
     }
 }
 
+/// The packing correction's mean reads the fluid neighbours' sums across the slabs' seams, the
+/// block's and the gate's neighbours among them.
+#[test]
+fn the_packing_correction_gives_the_same_bits_on_two_and_three_ranks() {
+    let steps = 400;
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.08));
+    assert!(sorts > 3, "sorts {sorts}");
+    let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.0));
+    assert_ne!(p0.pos, p1.pos, "the option changes the flow");
+    for ranks in [2, 3] {
+        let (p, b, s, _) = run(ranks, steps, WallSlip::Study, false, false, (0.1, 0.08));
+        same_bits(&p1, &p);
+        assert_eq!(b1, b, "bodies on {ranks} ranks");
+        assert_eq!(s, sorts);
+    }
+    // Free-slip walls' terms enter the sums projected on their normals.
+    let (f1, _, _, _) = run(1, 300, WallSlip::Free, true, false, (0.1, 0.08));
+    let (f2, _, _, _) = run(2, 300, WallSlip::Free, true, false, (0.1, 0.08));
+    same_bits(&f1, &f2);
+}
+
 #[test]
 fn free_slip_in_a_periodic_tank_gives_the_same_bits_on_two_ranks() {
     let steps = 300;
-    let (p1, _, _, _) = run(1, steps, WallSlip::Free, true, false, 0.0);
-    let (p2, _, _, _) = run(2, steps, WallSlip::Free, true, false, 0.0);
+    let (p1, _, _, _) = run(1, steps, WallSlip::Free, true, false, (0.0, 0.0));
+    let (p2, _, _, _) = run(2, steps, WallSlip::Free, true, false, (0.0, 0.0));
     same_bits(&p1, &p2);
 }
 
 #[test]
 fn a_tank_longer_in_y_is_cut_along_y_with_the_same_bits() {
     let steps = 300;
-    let (p1, b1, _, _) = run(1, steps, WallSlip::Study, false, true, 0.0);
-    let (p2, b2, _, stats) = run(2, steps, WallSlip::Study, false, true, 0.0);
+    let (p1, b1, _, _) = run(1, steps, WallSlip::Study, false, true, (0.0, 0.0));
+    let (p2, b2, _, stats) = run(2, steps, WallSlip::Study, false, true, (0.0, 0.0));
     assert!(stats.iter().all(|s| s.slab_axis == 1 && s.halo > 0), "{stats:?}");
     same_bits(&p1, &p2);
     assert_eq!(b1, b2);
@@ -183,7 +210,7 @@ fn a_tank_longer_in_y_is_cut_along_y_with_the_same_bits() {
 
 #[test]
 fn more_ranks_than_cells_along_x_is_refused() {
-    let (params, particles, gates, bodies, _) = dam_break(WallSlip::Study, false, false, 0.0);
+    let (params, particles, gates, bodies, _) = dam_break(WallSlip::Study, false, false, (0.0, 0.0));
     let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
     let comm = LocalComm::ranks(1000).into_iter().next().unwrap();
     // A lone rank of a thousand: the refusal comes before any exchange.
