@@ -10,10 +10,12 @@
 # and prints each run's mean fluid force over rho0 g V_cad from FROM s to the end, then the
 # ensemble's mean, standard deviation and standard error.
 #
-#   bench/resting_ensemble.sh [SPACING [RUNS [END [FROM [THREADS [DELTA]]]]]]
+#   bench/resting_ensemble.sh [SPACING [RUNS [END [FROM [THREADS [DELTA [PACKING]]]]]]]
 #
 # Defaults: 0.01 m, 6 runs, 4 s, from 1 s, 2 threads (about 2 min a run at 10 mm on 2 cores;
-# 0.005 m takes about ten times as long). Output in out/resting_ensemble_SPACING_delta_DELTA/.
+# 0.005 m takes about ten times as long). DELTA and PACKING are the case's density_diffusion
+# and packing_correction (default 0 each, the shipped case's: none). Output in
+# out/resting_ensemble_SPACING_delta_DELTA/ (with _packing_PACKING where PACKING is not 0).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 spacing=${1:-0.01}
@@ -21,16 +23,17 @@ runs=${2:-6}
 end=${3:-4.0}
 from=${4:-1.0}
 threads=${5:-2}
-# DELTA: the case's density_diffusion (default 0, the shipped case's: none).
 delta=${6:-0}
+packing=${7:-0}
 dir=out/resting_ensemble_${spacing}_delta_$delta
+if [ "$packing" != 0 ]; then dir=${dir}_packing_$packing; fi
 mkdir -p "$dir"
 cargo build --release -q -p emps-cli
 for k in $(seq 0 $((runs - 1))); do
   density=$(python3 -c "print(2300 + $k * 1e-5)")
   case_file=$dir/run_$k.toml
   # The shipped case with this run's spacing and density.
-  sed -e "s/^spacing = .*/spacing = $spacing\ndensity_diffusion = $delta/" -e "s/^density = .*/density = $density/" cases/tetrapod_resting.toml > "$case_file"
+  sed -e "s/^spacing = .*/spacing = $spacing\ndensity_diffusion = $delta\npacking_correction = $packing/" -e "s/^density = .*/density = $density/" cases/tetrapod_resting.toml > "$case_file"
   ./target/release/emps run "$case_file" -o "$dir/run_$k" --end-time "$end" --threads "$threads" --quiet --force
 done
 python3 - "$dir" "$runs" "$from" <<'PY'

@@ -42,6 +42,10 @@ pub struct BenchArgs {
     /// to time the option's cost on the benchmark.
     #[arg(long, default_value_t = 0.0)]
     density_diffusion: f64,
+    /// The packing correction's surface cut-off (the case file's `packing_correction`, 0 to 1;
+    /// default 0, none), to time the option's cost on the benchmark.
+    #[arg(long, default_value_t = 0.0)]
+    packing_correction: f64,
 }
 
 /// `count` point instruments spread over the benchmark's water and `loads` loads (see
@@ -75,8 +79,8 @@ fn bench_instruments(count: usize, loads: usize, l0: f64) -> Vec<emps_io::instru
 
 /// The benchmark case: a water column 0.1 m long (x), 0.3 m across (y), 0.2 m high, at one end of
 /// a tank five columns long (0.5 x 0.3 x 0.22 m inside), 2 wall + 2 dummy layers, released at t = 0;
-/// `density_diffusion` as in the case file (0: none).
-pub fn dam_break(l0: f64, density_diffusion: f64) -> Result<Simulation> {
+/// `density_diffusion` and `packing_correction` as in the case file (0: none).
+pub fn dam_break(l0: f64, density_diffusion: f64, packing_correction: f64) -> Result<Simulation> {
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.5, 0.3, 0.22) };
     let spec = SceneSpec {
         spacing: l0,
@@ -92,10 +96,11 @@ pub fn dam_break(l0: f64, density_diffusion: f64) -> Result<Simulation> {
     let margin = DVec3::splat(6.0 * l0);
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
     params.density_diffusion = density_diffusion;
+    params.packing_correction = packing_correction;
     // The case file's own checks (range, explicit stability), which `Simulation::new` makes:
-    // of the bench's parameters only this flag can fail them.
+    // of the bench's parameters only these flags can fail them.
     Simulation::new(params, particles, gates, bodies).map_err(|e| match e {
-        SetupError::Parameters(e) => anyhow::anyhow!("--density-diffusion: {e}"),
+        SetupError::Parameters(e) => anyhow::anyhow!("--{}: {e}", e.name().replace('_', "-")),
         e => e.into(),
     })
 }
@@ -113,7 +118,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         Some(n) if n > 1 => return crate::ranks::run_threads(n, |c| split(&a, c)),
         _ => {}
     }
-    let mut sim = dam_break(a.spacing, a.density_diffusion)?;
+    let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction)?;
     set_filter(&mut sim, &a)?;
     for _ in 0..20 {
         sim.advance()?;
@@ -158,6 +163,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "loads": a.loads,
             "instruments_ms_per_step": observing,
             "density_diffusion": a.density_diffusion,
+            "packing_correction": a.packing_correction,
         });
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
@@ -170,6 +176,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             rayon::current_num_threads(),
             sim.filter().name(),
             if a.density_diffusion > 0.0 { format!(", density diffusion {}", a.density_diffusion) } else { String::new() }
+                + &if a.packing_correction > 0.0 { format!(", packing correction {}", a.packing_correction) } else { String::new() }
         );
         println!(
             "{} steps in {wall:.3} s: {:.3} million particle-steps/s ({:.3} million fluid particle-steps/s), {:.1} bytes per particle",
@@ -215,7 +222,7 @@ fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<(
     if a.instruments + a.loads > 0 {
         anyhow::bail!("--instruments and --loads time the instruments on one rank; leave them out of a split benchmark");
     }
-    let mut sim = dam_break(a.spacing, a.density_diffusion)?;
+    let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction)?;
     set_filter(&mut sim, a)?;
     let n = sim.state.particles.len();
     Simulation::check_ranks(&sim.params, comm.size())?;

@@ -572,6 +572,12 @@ pub fn check(a: CheckArgs) -> Result<()> {
     if let Some(r) = &report.settle {
         println!("  {}", settle_line(r));
     }
+    if p.packing_correction > 0.0 {
+        println!(
+            "  packing correction: on, surface cut-off {} (the mean of the gradient's zeroth-order term taken out of the fluid's pressure gradient)",
+            p.packing_correction
+        );
+    }
     println!(
         "  walls: {}",
         match p.wall_slip {
