@@ -38,9 +38,9 @@ fn the_benchmark_times_the_packing_correction_and_counts_its_sums() {
     let (off, on) = (bench_json(&[]), bench_json(&["--packing-correction", "0.08"]));
     assert_eq!(on["packing_correction"], 0.08);
     assert_eq!(off["particles"], on["particles"]);
-    // One f64 3-vector a particle.
+    // One f32 3-vector a particle.
     let extra = on["bytes_per_particle"].as_f64().unwrap() - off["bytes_per_particle"].as_f64().unwrap();
-    assert!((24.0..24.5).contains(&extra), "the sums add {extra} bytes per particle");
+    assert!((12.0..12.5).contains(&extra), "the sums add {extra} bytes per particle");
     let out = emps(&["bench", "--steps", "3", "--spacing", "0.01", "--packing-correction=1.5"]);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);

@@ -34,7 +34,7 @@
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
-use glam::DVec3;
+use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::domain::Zones;
@@ -88,7 +88,7 @@ neighbour_pass! {
                     Kind::Wall => extrapolated || !grid.near_busy(i),
                 };
                 if let Some(sc) = sc.as_deref_mut() {
-                    sc[k] = DVec3::ZERO;
+                    sc[k] = Vec3::ZERO;
                 }
                 if skip || zones.is_halo(i) {
                     nc[k] = 0.0;
@@ -117,7 +117,7 @@ neighbour_pass! {
                             };
                         }
                     });
-                    sc[k] = if packing.length_squared() > limit * limit { DVec3::NAN } else { packing };
+                    sc[k] = if packing.length_squared() > limit * limit { Vec3::NAN } else { packing.as_vec3() };
                 } else {
                     grid.for_each_pair(i, pos, re2, |&Pair { r, inv_r, .. }| {
                         sum += weights(r, inv_r, re, inv_re).0;
@@ -133,9 +133,9 @@ neighbour_pass! {
 /// What the density pass needs to sum the packing correction's `S_i = sum_j r_ij / r^2
 /// w_grad(r_ij)` of each fluid particle (see [`crate::pressure_gradient`]).
 pub(crate) struct Packing<'a> {
-    /// Per particle: `S_i` for fluid (NaN where `|S_i|` is above `limit`: at the free surface),
-    /// zero for other kinds.
-    pub sums: &'a mut [DVec3],
+    /// Per particle: `S_i` for fluid, rounded to single precision (NaN where `|S_i|` is above
+    /// `limit`: at the free surface), zero for other kinds.
+    pub sums: &'a mut [Vec3],
     /// The cut-off on `|S_i|` (1 / m).
     pub limit: f64,
     pub id: &'a [u32],

@@ -47,13 +47,14 @@
 //!
 //! The last line leaves the free surface (where `|S| d l0 / n0_grad` reads 0.6 to 1, and the
 //! bulk under 0.05) and the particles next to it as they were. The density pass sums `S`
-//! beside the number density (marking the surface's with NaN) and the gradient pass takes the
-//! mean in its own neighbour loop, so the correction costs no extra pass; a split run's halo
-//! carries `S` with the pressures. Fluid pairs no longer exchange exactly opposite forces.
+//! beside the number density and keeps it in single precision (12 bytes a particle; NaN marks
+//! the surface's), and the gradient pass takes the mean in its own neighbour loop, so the
+//! correction costs no extra pass; a split run's halo carries `S` with the pressures. Fluid
+//! pairs no longer exchange exactly opposite forces.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
-use glam::{DMat3, DVec3};
+use glam::{DMat3, DVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::domain::Zones;
@@ -85,7 +86,7 @@ neighbour_pass! {
         status: &[AtomicU8],
         dt: f64,
         zones: Zones<'_>,
-        packing: Option<&[DVec3]>,
+        packing: Option<&[Vec3]>,
         out: &mut [DVec3],
     ) {
         let re2 = re * re;
@@ -130,14 +131,14 @@ neighbour_pass! {
                 if let Some(s) = packing {
                     // The w-weighted mean of S over the particle and its fluid neighbours; NaN
                     // (S's mark of the free surface) anywhere in it makes it NaN.
-                    let (mut s_sum, mut s_weight) = (s[i], 1.0);
+                    let (mut s_sum, mut s_weight) = (s[i].as_dvec3(), 1.0);
                     grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
                         if !skip(j, r2) {
                             let (t, w, w_n) = term(j, d, r, inv_r);
                             sum += t;
                             weight_sum += w;
                             if kind[j] == Kind::Fluid {
-                                s_sum += w_n * s[j];
+                                s_sum += w_n * s[j].as_dvec3();
                                 s_weight += w_n;
                             }
                         }
@@ -271,7 +272,7 @@ mod tests {
         let (rho0, g) = (1000.0, 9.81);
         // Half a metre of water above the block's top: the pressure, and so the term, is large.
         let pressure: Vec<f64> = pos.iter().map(|p| rho0 * g * (top + 0.5 - p.z)).collect();
-        let (mut nd, mut scratch, mut sums) = (vec![0.0; n], vec![0.0; n], vec![DVec3::ZERO; n]);
+        let (mut nd, mut scratch, mut sums) = (vec![0.0; n], vec![0.0; n], vec![Vec3::ZERO; n]);
         let limit = 0.08 * reference.n0_grad / (3.0 * l0);
         let packing = Packing { sums: &mut sums, limit, id: &id, slip: None };
         let status: Vec<AtomicU8> = Vec::new();
@@ -298,7 +299,7 @@ mod tests {
         };
         let picked: Vec<usize> = (0..n).filter(|&i| inside(pos[i])).collect();
         assert!(picked.len() > 100, "{} particles inside", picked.len());
-        let mean = |packing: Option<&[DVec3]>| {
+        let mean = |packing: Option<&[Vec3]>| {
             let mut out = vec![DVec3::ZERO; n];
             correct_velocity(
                 &grid,
