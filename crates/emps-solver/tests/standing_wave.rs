@@ -206,7 +206,7 @@ fn measure(w: &Wave, sim: &mut Simulation, prerun: f64, periods: f64, wave_tune:
 /// `WALL_LAYERS` (2), `LATTICE=1` (lattice start instead of hydrostatic), `PRERUN=S` (S seconds
 /// of still water first), `RESTITUTION`, `COLLISION` (x l0), `MACH_FACTOR` (c x f), `DT_FACTOR`,
 /// `NU`, `RE` (x l0), `AV` (artificial viscosity; `WAVE_AV` sets it anew when the wave starts),
-/// `DELTA` (density diffusion),
+/// `DELTA` (density diffusion), `PACKING` (the packing correction's cut-off),
 /// `GRADIENT=study|consistent`, `WALLP=density`, `SLIP=study` (default free slip). For example
 /// `L0=0.01 PERIODS=3 cargo test --release -p emps-solver --test standing_wave -- --ignored --nocapture`.
 /// Results in docs/waves.md.
@@ -244,6 +244,9 @@ fn standing_wave_energy() {
         }
         if let Some(dd) = env("DELTA") {
             p.density_diffusion = dd;
+        }
+        if let Some(c) = env("PACKING") {
+            p.packing_correction = c;
         }
         if let Some(a) = env("AV") {
             p.artificial_viscosity = a;
