@@ -493,7 +493,8 @@ fn a_held_sphere_in_still_water() {
 /// height 21 mm, so it floats upright) below the still level, run to `END` s (default 3) at `L0` (m, default 0.01; 0.005 is
 /// the 2 % row); `DENSITY` (default 500) perturbs the runs of an ensemble. Opt-in; it prints and
 /// asserts nothing:
-/// `L0=0.005 TANK=0.2 DEPTH=0.1 END=2 cargo test --release -p emps-solver --test rigid_body floating_box_draft -- --ignored --nocapture`.
+/// `L0=0.005 TANK=0.2 DEPTH=0.1 END=2 cargo test --release -p emps-solver --test rigid_body floating_box_draft -- --ignored --nocapture`
+/// (`DELTA` and `PACKING` set `density_diffusion` and `packing_correction`).
 /// The draft is read from `FROM` s (default 1) on as the still level less the box's bottom (its
 /// centre of mass less half its height, from the pose), with the level read two ways: by four
 /// gauges between the box and the tank's corners, and from the pressure at four probes 3 cm
@@ -516,6 +517,9 @@ fn floating_box_draft() {
     let lo = [cells((tank - side) / 2.0), cells((tank - side) / 2.0), cells(depth - 0.5 * height)];
     let box_spec = body("box", block(lo, [cells(side), cells(side), cells(height)]), density);
     let (mut sim, _) = pool_at(l0, interior, depth, vec![box_spec], WallPressure::Extrapolated, true);
+    // Density diffusion (its offsets then set by the first step) and the packing correction.
+    sim.params.density_diffusion = env("DELTA", 0.0);
+    sim.params.packing_correction = env("PACKING", 0.0);
     let (a, b) = (0.25 * (tank - side), tank - 0.25 * (tank - side));
     let corners = [(a, a), (b, a), (a, b), (b, b)];
     let (mut gauge, mut probe, mut bottom, mut tilt, mut n) = (0.0, 0.0, 0.0, 0.0f64, 0);
