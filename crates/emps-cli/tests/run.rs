@@ -214,6 +214,7 @@ fn case_errors_name_the_field_and_the_line() {
             "simulation.artificial_viscosity",
             "within 0 to 1",
         ),
+        (good.replace("end_time = 0.06", "end_time = 0.06\npacking_correction = 1.5"), "simulation.packing_correction", "within 0 to 1"),
         (good.replace("max = [0.06, 0.04, 0.08]", "max = [0.36, 0.04, 0.08]"), "fluid[0].max", "not inside the tank"),
         (good.replace("max = [0.2, 0.04, 0.1]", "max = [0.2055, 0.04, 0.1]"), "tank.max", "whole number"),
     ];
