@@ -148,6 +148,17 @@ fn a_dam_break_with_a_gate_and_a_block_gives_the_same_bits_on_two_and_three_rank
     }
 }
 
+/// The gated dam break with `method` (delta, packing) on 2 and 3 ranks gives `one`'s particles,
+/// bodies and rebuild count (one process's run of the same).
+fn same_on_two_and_three_ranks(steps: usize, method: (f64, f64), one: (&Particles, &[RigidBody], u64)) {
+    for ranks in [2, 3] {
+        let (p, b, s, _) = run(ranks, steps, WallSlip::Study, false, false, method);
+        same_bits(one.0, &p);
+        assert_eq!(one.1, &b[..], "bodies on {ranks} ranks");
+        assert_eq!(s, one.2);
+    }
+}
+
 /// Density diffusion reads its neighbours' densities with their offsets, across the slabs' seams,
 /// and the offsets travel with their particles between slabs.
 #[test]
@@ -161,12 +172,7 @@ fn density_diffusion_gives_the_same_bits_on_two_and_three_ranks() {
     assert!(neg && pos, "offsets {:?}", &p1.density_offset[..10]);
     let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.0, 0.0));
     assert_ne!(p0.pos, p1.pos, "the option changes the flow");
-    for ranks in [2, 3] {
-        let (p, b, s, _) = run(ranks, steps, WallSlip::Study, false, false, (0.1, 0.0));
-        same_bits(&p1, &p);
-        assert_eq!(b1, b, "bodies on {ranks} ranks");
-        assert_eq!(s, sorts);
-    }
+    same_on_two_and_three_ranks(steps, (0.1, 0.0), (&p1, &b1, sorts));
 }
 
 /// The packing correction's mean reads the fluid neighbours' sums across the slabs' seams, the
@@ -178,12 +184,7 @@ fn the_packing_correction_gives_the_same_bits_on_two_and_three_ranks() {
     assert!(sorts > 3, "sorts {sorts}");
     let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.0));
     assert_ne!(p0.pos, p1.pos, "the option changes the flow");
-    for ranks in [2, 3] {
-        let (p, b, s, _) = run(ranks, steps, WallSlip::Study, false, false, (0.1, 0.08));
-        same_bits(&p1, &p);
-        assert_eq!(b1, b, "bodies on {ranks} ranks");
-        assert_eq!(s, sorts);
-    }
+    same_on_two_and_three_ranks(steps, (0.1, 0.08), (&p1, &b1, sorts));
     // Free-slip walls' terms enter the sums projected on their normals.
     let (f1, _, _, _) = run(1, 300, WallSlip::Free, true, false, (0.1, 0.08));
     let (f2, _, _, _) = run(2, 300, WallSlip::Free, true, false, (0.1, 0.08));
