@@ -38,13 +38,13 @@ pub struct BenchArgs {
     /// does with the `mpi` build); reports each rank's exchange traffic and time.
     #[arg(long)]
     ranks: Option<usize>,
-    /// Density diffusion delta (the case file's `density_diffusion`, 0 to 1; default 0, none),
-    /// to time the option's cost on the benchmark.
-    #[arg(long, default_value_t = 0.0)]
+    /// Density diffusion delta (the case file's `density_diffusion`, 0 to 1; default 0.1, as
+    /// the case file's; 0 times the study's summed density).
+    #[arg(long, default_value_t = emps_solver::params::DEFAULT_DENSITY_DIFFUSION)]
     density_diffusion: f64,
     /// The packing correction's surface cut-off (the case file's `packing_correction`, 0 to 1;
-    /// default 0, none), to time the option's cost on the benchmark.
-    #[arg(long, default_value_t = 0.0)]
+    /// default 0.08, as the case file's; 0 times the gradient without it).
+    #[arg(long, default_value_t = emps_solver::params::DEFAULT_PACKING_CORRECTION)]
     packing_correction: f64,
 }
 

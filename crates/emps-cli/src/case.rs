@@ -347,10 +347,18 @@ pub struct SimulationSection {
     pub wall_slip: emps_solver::WallSlip,
     #[serde(default)]
     pub artificial_viscosity: f64,
-    #[serde(default)]
+    #[serde(default = "default_density_diffusion")]
     pub density_diffusion: f64,
-    #[serde(default)]
+    #[serde(default = "default_packing_correction")]
     pub packing_correction: f64,
+}
+
+fn default_density_diffusion() -> f64 {
+    emps_solver::params::DEFAULT_DENSITY_DIFFUSION
+}
+
+fn default_packing_correction() -> f64 {
+    emps_solver::params::DEFAULT_PACKING_CORRECTION
 }
 
 fn default_initial_state() -> InitialState {
@@ -974,6 +982,18 @@ impl Case {
         params.validate().map_err(|e| {
             // Parameters that are not keys of [simulation] (the domain, the skin) point at the section.
             let key = e.name();
+            let written = |k: &str| text.lines().any(|l| l.contains('=') && l.split('=').next().map(str::trim) == Some(k));
+            if matches!(e, emps_solver::ParameterError::DiffusionUnstable { .. }) && !written(key) {
+                // The default density diffusion is too strong for the dt the case sets.
+                return err(
+                    at("simulation", 0, "dt"),
+                    "simulation.dt",
+                    format!(
+                        "{e} (density_diffusion is {} by default; set density_diffusion = 0 for the study's summed density)",
+                        emps_solver::params::DEFAULT_DENSITY_DIFFUSION
+                    ),
+                );
+            }
             err(at("simulation", 0, key), &format!("simulation.{key}"), e.to_string())
         })?;
         if periodic_y {

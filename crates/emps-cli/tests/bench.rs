@@ -14,8 +14,9 @@ fn bench_json(extra: &[&str]) -> serde_json::Value {
 
 #[test]
 fn the_benchmark_times_density_diffusion_and_counts_its_offsets() {
-    let (off, on) = (bench_json(&[]), bench_json(&["--density-diffusion", "0.1"]));
+    let (off, on) = (bench_json(&["--density-diffusion", "0"]), bench_json(&[]));
     assert_eq!(off["density_diffusion"], 0.0);
+    // On by default, as in a case file.
     assert_eq!(on["density_diffusion"], 0.1);
     assert_eq!(off["particles"], on["particles"]);
     // One f64 offset a particle.
@@ -35,12 +36,16 @@ fn the_benchmark_times_density_diffusion_and_counts_its_offsets() {
 
 #[test]
 fn the_benchmark_times_the_packing_correction_and_counts_its_sums() {
-    let (off, on) = (bench_json(&[]), bench_json(&["--packing-correction", "0.08"]));
+    let (off, on) = (bench_json(&["--packing-correction", "0"]), bench_json(&[]));
+    assert_eq!(off["packing_correction"], 0.0);
+    // On by default, as in a case file.
     assert_eq!(on["packing_correction"], 0.08);
     assert_eq!(off["particles"], on["particles"]);
-    // One f32 3-vector a particle.
+    // One half-precision 3-vector a particle.
     let extra = on["bytes_per_particle"].as_f64().unwrap() - off["bytes_per_particle"].as_f64().unwrap();
-    assert!((12.0..12.5).contains(&extra), "the sums add {extra} bytes per particle");
+    assert!((6.0..6.3).contains(&extra), "the sums add {extra} bytes per particle");
+    // Both options together stay within issue 12's 133 bytes per particle.
+    assert!(on["bytes_per_particle"].as_f64().unwrap() <= 133.0, "{}", on["bytes_per_particle"]);
     let out = emps(&["bench", "--steps", "3", "--spacing", "0.01", "--packing-correction=1.5"]);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);

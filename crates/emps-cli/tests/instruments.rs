@@ -139,9 +139,15 @@ fn instruments_read_still_water() {
     assert!((wall[4] / wall[0] - level / 3.0).abs() < 0.1 * level / 3.0, "moment arm {}", wall[4] / wall[0]);
     // Sensors on tank faces read the load on the face around them per area; the probe, the
     // fluid particles' pressures carried to the point (see docs/validation.md for a profile).
+    // Still water's pressure at height z is the weight of the water above z per area:
+    // rho0 g (h - z) with h = 0.15 m, the fill depth (the water's mass per area over rho0),
+    // however much the column is compressed. (The water below z is compressed by under 2 %, so
+    // this is at most 0.6 % high at the side sensor.) The gauge's level is not the reference: it
+    // is short of h by the compression and by its own estimate of the top layer.
+    let depth = 0.15;
     for (name, z, tolerance) in [("floor", 0.0, 0.02), ("side", 0.04, 0.05), ("middle", 0.07, 0.08)] {
         let p = means(&ins.join(format!("{name}.csv")), 0.4)[0];
-        let hydro = rho_g * (level - z);
+        let hydro = rho_g * (depth - z);
         eprintln!("{name}: {p:.1} Pa against rho0 g h = {hydro:.1} Pa ({:.3})", p / hydro);
         assert!((p / hydro - 1.0).abs() < tolerance, "{name}: {p} against {hydro}");
     }

@@ -118,7 +118,7 @@ fn results_are_bitwise_the_same_with_one_and_two_threads() {
 /// threads, resumed from its checkpoint and on two ranks, and it changes the run.
 #[test]
 fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() {
-    same_resumed_on_threads_and_ranks("density_diffusion = 0.1", "");
+    same_resumed_on_threads_and_ranks("density_diffusion = 0.1\npacking_correction = 0", "density_diffusion = 0\npacking_correction = 0");
 }
 
 /// The packing correction (with density diffusion, as it is meant to run) reads its
@@ -126,7 +126,8 @@ fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() 
 /// threads, resumed, and on two and three ranks, and it changes the run.
 #[test]
 fn a_run_with_the_packing_correction_is_the_same_resumed_and_on_one_or_two_threads() {
-    same_resumed_on_threads_and_ranks("density_diffusion = 0.1\npacking_correction = 0.08", "density_diffusion = 0.1");
+    // The case file's defaults.
+    same_resumed_on_threads_and_ranks("", "packing_correction = 0");
 }
 
 /// A run of the small case with `extra` in [simulation] is the same on one and two threads,
@@ -187,7 +188,7 @@ fn a_resumed_run_equals_the_uninterrupted_one() {
 fn a_blow_up_stops_with_a_message_and_keeps_the_last_good_state() {
     let dir = tempfile::tempdir().unwrap();
     // Acoustic Courant number far beyond the stability limit.
-    let case = small_case(dir.path(), "dt = 0.004");
+    let case = small_case(dir.path(), "dt = 0.004\ndensity_diffusion = 0");
     let out_dir = dir.path().join("out");
     let out = emps(&["run", s(&case), "-o", s(&out_dir), "--quiet"]);
     let err = String::from_utf8_lossy(&out.stderr);
@@ -215,6 +216,8 @@ fn case_errors_name_the_field_and_the_line() {
             "within 0 to 1",
         ),
         (good.replace("end_time = 0.06", "end_time = 0.06\npacking_correction = 1.5"), "simulation.packing_correction", "within 0 to 1"),
+        // A dt too long for the default density diffusion names dt and says it is the default.
+        (good.replace("end_time = 0.06", "end_time = 0.06\ndt = 0.004"), "simulation.dt", "density_diffusion is 0.1 by default"),
         (good.replace("max = [0.06, 0.04, 0.08]", "max = [0.36, 0.04, 0.08]"), "fluid[0].max", "not inside the tank"),
         (good.replace("max = [0.2, 0.04, 0.1]", "max = [0.2055, 0.04, 0.1]"), "tank.max", "whole number"),
     ];

@@ -6,7 +6,7 @@
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 
-use glam::{DVec3, Vec3};
+use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::backend::{Backend, BodyTerm, Gathered, Setup, State};
@@ -38,7 +38,7 @@ pub struct Cpu {
     pub(crate) slip: Option<crate::slip::Slip>,
     /// The packing correction's sums S of each fluid particle (empty when the correction is
     /// off; see [`crate::pressure_gradient`]).
-    pub(crate) packing: Vec<Vec3>,
+    pub(crate) packing: Vec<crate::number_density::PackedSum>,
 }
 
 impl Cpu {
@@ -260,10 +260,10 @@ impl Cpu {
     pub(crate) fn summed_densities(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>) {
         let (params, p) = (setup.params, &mut st.particles);
         let packing = if params.packing_correction > 0.0 {
-            self.packing.resize(p.len(), Vec3::ZERO);
+            self.packing.resize(p.len(), Default::default());
             Some(crate::number_density::Packing {
                 sums: &mut self.packing,
-                limit: params.packing_correction * setup.reference.n0_grad / (3.0 * params.spacing),
+                limit: packing_limit(setup),
                 id: &p.id,
                 slip: self.slip.as_ref(),
             })
@@ -368,7 +368,7 @@ impl Cpu {
             &self.status,
             params.dt,
             zones,
-            (params.packing_correction > 0.0).then_some(&self.packing[..]),
+            (params.packing_correction > 0.0).then(|| (&self.packing[..], packing_limit(setup) / crate::number_density::PackedSum::STEPS)),
             &mut self.next_vel,
         );
     }
@@ -378,9 +378,14 @@ impl Cpu {
         let per = |cap: usize, size: usize| (cap * size) as f64;
         per(self.next_vel.capacity(), 24)
             + per(self.status.capacity(), 1)
-            + per(self.packing.capacity(), 12)
+            + per(self.packing.capacity(), 6)
             + self.grid.heap_bytes() as f64
     }
+}
+
+/// The packing correction's cut-off on `|S_i|` (1 / m): `packing_correction n0_grad / (d l0)`.
+fn packing_limit(setup: Setup<'_>) -> f64 {
+    setup.params.packing_correction * setup.reference.n0_grad / (3.0 * setup.params.spacing)
 }
 
 impl Backend for Cpu {

@@ -34,7 +34,7 @@
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
-use glam::{DVec3, Vec3};
+use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::domain::Zones;
@@ -88,7 +88,7 @@ neighbour_pass! {
                     Kind::Wall => extrapolated || !grid.near_busy(i),
                 };
                 if let Some(sc) = sc.as_deref_mut() {
-                    sc[k] = Vec3::ZERO;
+                    sc[k] = PackedSum::default();
                 }
                 if skip || zones.is_halo(i) {
                     nc[k] = 0.0;
@@ -117,7 +117,7 @@ neighbour_pass! {
                             };
                         }
                     });
-                    sc[k] = if packing.length_squared() > limit * limit { Vec3::NAN } else { packing.as_vec3() };
+                    sc[k] = if packing.length_squared() > limit * limit { PackedSum::SURFACE } else { PackedSum::new(packing, limit) };
                 } else {
                     grid.for_each_pair(i, pos, re2, |&Pair { r, inv_r, .. }| {
                         sum += weights(r, inv_r, re, inv_re).0;
@@ -133,15 +133,50 @@ neighbour_pass! {
 /// What the density pass needs to sum the packing correction's `S_i = sum_j r_ij / r^2
 /// w_grad(r_ij)` of each fluid particle (see [`crate::pressure_gradient`]).
 pub(crate) struct Packing<'a> {
-    /// Per particle: `S_i` for fluid, rounded to single precision (NaN where `|S_i|` is above
-    /// `limit`: at the free surface), zero for other kinds.
-    pub sums: &'a mut [Vec3],
+    /// Per particle: `S_i` for fluid ([`PackedSum::SURFACE`] where `|S_i|` is above `limit`:
+    /// at the free surface), zero for other kinds.
+    pub sums: &'a mut [PackedSum],
     /// The cut-off on `|S_i|` (1 / m).
     pub limit: f64,
     pub id: &'a [u32],
     /// Free-slip walls' normals: a wall or dummy particle's term keeps its part along its
     /// wall's normal, as the gradient takes it.
     pub slip: Option<&'a crate::slip::Slip>,
+}
+
+/// A fluid particle's packing sum as the packing correction keeps it: each component of `S_i`
+/// in units of `limit / 32767` (the cut-off on `|S_i|` over the largest 16-bit integer),
+/// rounded to the nearest, so 6 bytes a particle. A kept `S_i` is no longer than the cut-off, so
+/// each component fits; the rounding is under 2e-5 of the cut-off, far below the 6 to 8 % of the
+/// weight the correction is about, and the same on every CPU. The gradient reads the integers
+/// back exactly, so its mean costs one conversion a neighbour. `i16::MIN` marks the free surface.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PackedSum(pub [i16; 3]);
+
+impl PackedSum {
+    /// The mark of a particle at the free surface (`|S_i|` above the cut-off).
+    pub const SURFACE: PackedSum = PackedSum([i16::MIN; 3]);
+    /// The integer steps per cut-off.
+    pub const STEPS: f64 = 32767.0;
+
+    /// `s` (1 / m, no longer than `limit`) in steps of `limit / STEPS`.
+    #[inline]
+    pub fn new(s: DVec3, limit: f64) -> PackedSum {
+        let q = s * (PackedSum::STEPS / limit);
+        PackedSum([q.x, q.y, q.z].map(|c| c.round().clamp(-PackedSum::STEPS, PackedSum::STEPS) as i16))
+    }
+
+    /// Whether this is the free surface's mark.
+    #[inline(always)]
+    pub fn is_surface(self) -> bool {
+        self.0[0] == i16::MIN
+    }
+
+    /// The kept sum in steps (exact).
+    #[inline(always)]
+    pub fn steps(self) -> DVec3 {
+        DVec3::new(self.0[0] as f64, self.0[1] as f64, self.0[2] as f64)
+    }
 }
 
 /// `P = c^2 (rho - rho0)` for `rho = rho0 n / n0 > rho0`, else 0.

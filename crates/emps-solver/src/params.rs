@@ -106,6 +106,13 @@ pub struct Parameters {
     pub packing_correction: f64,
 }
 
+/// The case file's default density diffusion delta (`Parameters::new` keeps 0, the study's
+/// summed density). With [`DEFAULT_PACKING_CORRECTION`] it gives bodies resting on the floor, or
+/// at rest in water that a surge has laid down, their buoyancy within 1 % (docs/validation.md).
+pub const DEFAULT_DENSITY_DIFFUSION: f64 = 0.1;
+/// The case file's default packing-correction cut-off (`Parameters::new` keeps 0, none).
+pub const DEFAULT_PACKING_CORRECTION: f64 = 0.08;
+
 /// The study's Mach number for the sound speed.
 pub const MACH: f64 = 0.2;
 /// Recommended acoustic Courant number c dt / l0.

@@ -54,12 +54,13 @@
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
-use glam::{DMat3, DVec3, Vec3};
+use glam::{DMat3, DVec3};
 use rayon::prelude::*;
 
 use crate::domain::Zones;
 use crate::kernel::weights;
 use crate::neighbours::{neighbour_pass, CellGrid, Pair};
+use crate::number_density::PackedSum;
 use crate::params::{GradientForm, WallPressure};
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
@@ -86,7 +87,7 @@ neighbour_pass! {
         status: &[AtomicU8],
         dt: f64,
         zones: Zones<'_>,
-        packing: Option<&[Vec3]>,
+        packing: Option<(&[PackedSum], f64)>,
         out: &mut [DVec3],
     ) {
         let re2 = re * re;
@@ -128,24 +129,24 @@ neighbour_pass! {
                 let skip = |j: usize, r2: f64| r2 == 0.0 || (own != 0 && kind[j] == Kind::Rigid && group[j] == own);
                 let packing = packing.filter(|_| kind[i] == Kind::Fluid);
                 let mut mean = DVec3::ZERO;
-                if let Some(s) = packing {
-                    // The w-weighted mean of S over the particle and its fluid neighbours; NaN
-                    // (S's mark of the free surface) anywhere in it makes it NaN.
-                    let (mut s_sum, mut s_weight) = (s[i].as_dvec3(), 1.0);
+                if let Some((s, step)) = packing {
+                    // The w-weighted mean of S over the particle and its fluid neighbours, none
+                    // where any of them has the free surface's mark.
+                    let (mut s_sum, mut s_weight, mut surface) = (s[i].steps(), 1.0, s[i].is_surface());
                     grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
                         if !skip(j, r2) {
                             let (t, w, w_n) = term(j, d, r, inv_r);
                             sum += t;
                             weight_sum += w;
                             if kind[j] == Kind::Fluid {
-                                s_sum += w_n * s[j].as_dvec3();
+                                s_sum += w_n * s[j].steps();
                                 s_weight += w_n;
+                                surface |= s[j].is_surface();
                             }
                         }
                     });
-                    mean = s_sum / s_weight;
-                    if mean.is_nan() {
-                        mean = DVec3::ZERO;
+                    if !surface {
+                        mean = s_sum * (step / s_weight);
                     }
                 } else {
                     grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
@@ -272,7 +273,7 @@ mod tests {
         let (rho0, g) = (1000.0, 9.81);
         // Half a metre of water above the block's top: the pressure, and so the term, is large.
         let pressure: Vec<f64> = pos.iter().map(|p| rho0 * g * (top + 0.5 - p.z)).collect();
-        let (mut nd, mut scratch, mut sums) = (vec![0.0; n], vec![0.0; n], vec![Vec3::ZERO; n]);
+        let (mut nd, mut scratch, mut sums) = (vec![0.0; n], vec![0.0; n], vec![PackedSum::default(); n]);
         let limit = 0.08 * reference.n0_grad / (3.0 * l0);
         let packing = Packing { sums: &mut sums, limit, id: &id, slip: None };
         let status: Vec<AtomicU8> = Vec::new();
@@ -299,7 +300,7 @@ mod tests {
         };
         let picked: Vec<usize> = (0..n).filter(|&i| inside(pos[i])).collect();
         assert!(picked.len() > 100, "{} particles inside", picked.len());
-        let mean = |packing: Option<&[Vec3]>| {
+        let mean = |packing: Option<(&[PackedSum], f64)>| {
             let mut out = vec![DVec3::ZERO; n];
             correct_velocity(
                 &grid,
@@ -342,7 +343,7 @@ mod tests {
             })
             .sum::<f64>()
             / picked.len() as f64;
-        let ((plain, plain_out), (corrected, corrected_out)) = (mean(None), mean(Some(&sums)));
+        let ((plain, plain_out), (corrected, corrected_out)) = (mean(None), mean(Some((&sums, limit / PackedSum::STEPS))));
         let top_same = (0..n).filter(|&i| pos[i].z > top - 0.5 * l0).all(|i| plain_out[i] == corrected_out[i]);
         (plain, corrected, first_order, top_same)
     }

@@ -33,7 +33,7 @@ struct Parts<'a> {
     status: Option<&'a [AtomicU8]>,
     number_density: Option<&'a mut [f64]>,
     /// The packing correction's sums (see [`crate::pressure_gradient`]).
-    packing: Option<&'a mut [glam::Vec3]>,
+    packing: Option<&'a mut [crate::number_density::PackedSum]>,
 }
 
 impl<'a> Parts<'a> {
@@ -165,7 +165,7 @@ impl Dist {
 
     /// [`refresh`](Self::refresh), with the packing correction's sums in the same exchange
     /// where `packing` is given.
-    pub fn refresh_with(&mut self, p: &mut Particles, status: &[AtomicU8], fields: u8, packing: Option<&mut [glam::Vec3]>) {
+    pub fn refresh_with(&mut self, p: &mut Particles, status: &[AtomicU8], fields: u8, packing: Option<&mut [crate::number_density::PackedSum]>) {
         self.refresh_parts(Parts { packing, ..Parts::of(p, status, fields) });
     }
 
@@ -206,8 +206,8 @@ impl Dist {
                     w.f64(v[i]);
                 }
                 if let Some(v) = &f.packing {
-                    for c in v[i].to_array() {
-                        w.u32(c.to_bits());
+                    for c in v[i].0 {
+                        w.u16(c as u16);
                     }
                 }
             }
@@ -241,8 +241,7 @@ impl Dist {
                     v[i] = r.f64();
                 }
                 if let Some(v) = &mut f.packing {
-                    let (x, y, z) = (r.u32(), r.u32(), r.u32());
-                    v[i] = glam::Vec3::new(f32::from_bits(x), f32::from_bits(y), f32::from_bits(z));
+                    v[i] = crate::number_density::PackedSum([r.u16() as i16, r.u16() as i16, r.u16() as i16]);
                 }
             }
         }

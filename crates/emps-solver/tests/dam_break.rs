@@ -42,6 +42,7 @@ fn run_dam_break(
     t_end: f64,
     initial: initial::InitialState,
     slip: WallSlip,
+    defaults: bool,
 ) -> (Fronts, usize, usize) {
     let l0 = a / cells as f64;
     let width = thickness as f64 * l0;
@@ -60,6 +61,11 @@ fn run_dam_break(
     let margin = DVec3::splat(6.0 * l0);
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 2.0 * a));
     params.wall_slip = slip;
+    if defaults {
+        // The case file's defaults beyond the study's method.
+        params.density_diffusion = params::DEFAULT_DENSITY_DIFFUSION;
+        params.packing_correction = params::DEFAULT_PACKING_CORRECTION;
+    }
     if initial == initial::InitialState::Hydrostatic {
         initial::hydrostatic(&mut particles, spec.origin, &params).unwrap();
     }
@@ -116,11 +122,14 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
         return;
     };
     // From the lattice at zero pressure (the study's) and from the hydrostatic state, with the
-    // study's walls; and from the lattice with free-slip walls.
+    // study's walls; from the lattice with free-slip walls; and with the case file's defaults
+    // (density diffusion and the packing correction).
     use initial::InitialState::{Hydrostatic, Lattice};
-    for (initial, slip) in [(Lattice, WallSlip::Study), (Hydrostatic, WallSlip::Study), (Lattice, WallSlip::Free)] {
+    for (initial, slip, defaults) in
+        [(Lattice, WallSlip::Study, false), (Hydrostatic, WallSlip::Study, false), (Lattice, WallSlip::Free, false), (Lattice, WallSlip::Study, true)]
+    {
         // Martin and Moyce's column: a = 2.25 in; l0 = a / 20; a slab four particles thick.
-        let (fronts, fluid0, fluid1) = run_dam_break(0.05715, 20, 4, 3.2, initial, slip);
+        let (fronts, fluid0, fluid1) = run_dam_break(0.05715, 20, 4, 3.2, initial, slip, defaults);
         assert_eq!(fluid0, fluid1, "fluid particles were lost");
         // The gauge-based front probe follows the farthest particle while the surge is one body
         // (until the tip thins out into drops, late in the run).
@@ -142,7 +151,8 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
             };
             let (s_sim, s_exp) = (slope(front, 1.5, 3.0), slope(exp, 1.5, 3.0));
             eprintln!(
-                "{initial:?} start, {slip:?} walls, {name}: mean |Z error| {:.1}% unshifted, {:.1}% with simulation time shifted by {shift:+.2} in T; late front speed dZ/dT {s_sim:.3} against {s_exp:.3}",
+                "{initial:?} start, {slip:?} walls{}, {name}: mean |Z error| {:.1}% unshifted, {:.1}% with simulation time shifted by {shift:+.2} in T; late front speed dZ/dT {s_sim:.3} against {s_exp:.3}",
+                if defaults { ", the case file's defaults" } else { "" },
                 100.0 * unshifted,
                 100.0 * err
             );
@@ -201,16 +211,19 @@ fn same_bits(a: &Particles, b: &Particles) -> bool {
 /// elsewhere both runs use SSE2 and the test says so).
 #[test]
 fn wide_and_narrow_filters_give_the_same_bits() {
-    for (body, diffusion) in [(false, 0.0), (true, 0.0), (true, 0.1)] {
-        wide_and_narrow_agree(body, diffusion);
+    // The study's method, and the case file's defaults (density diffusion and the packing
+    // correction).
+    for (body, diffusion, packing) in [(false, 0.0, 0.0), (true, 0.0, 0.0), (true, 0.1, 0.0), (true, 0.1, 0.08)] {
+        wide_and_narrow_agree(body, diffusion, packing);
     }
 }
 
-fn wide_and_narrow_agree(body: bool, diffusion: f64) {
+fn wide_and_narrow_agree(body: bool, diffusion: f64, packing: f64) {
     // Each x86 filter forced in turn (those this CPU lacks fall back and are reported).
     let run = |filter: Filter| {
         let (mut params, particles, gates, bodies) = small_dam_break(body);
         params.density_diffusion = diffusion;
+        params.packing_correction = packing;
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
         let used = sim.set_filter(filter);
         for _ in 0..150 {
