@@ -14,8 +14,9 @@
 #
 # Defaults: 0.01 m, 6 runs, 4 s, from 1 s, 2 threads (about 2 min a run at 10 mm on 2 cores;
 # 0.005 m takes about ten times as long). DELTA and PACKING are the case's density_diffusion
-# and packing_correction (default 0 each, the shipped case's: none). Output in
-# out/resting_ensemble_SPACING_delta_DELTA/ (with _packing_PACKING where PACKING is not 0).
+# and packing_correction (default 0.1 and 0.08, the case file's defaults; 0 0 is the study's
+# method). Output in out/resting_ensemble_SPACING_delta_DELTA/ (with _packing_PACKING where
+# PACKING is not 0).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 spacing=${1:-0.01}
@@ -23,8 +24,8 @@ runs=${2:-6}
 end=${3:-4.0}
 from=${4:-1.0}
 threads=${5:-2}
-delta=${6:-0}
-packing=${7:-0}
+delta=${6:-0.1}
+packing=${7:-0.08}
 dir=out/resting_ensemble_${spacing}_delta_$delta
 if [ "$packing" != 0 ]; then dir=${dir}_packing_$packing; fi
 mkdir -p "$dir"

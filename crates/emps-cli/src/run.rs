@@ -572,11 +572,18 @@ pub fn check(a: CheckArgs) -> Result<()> {
     if let Some(r) = &report.settle {
         println!("  {}", settle_line(r));
     }
+    if p.density_diffusion > 0.0 {
+        println!("  density diffusion: delta {} (diffusion number {:.3}, at most 1)", p.density_diffusion, p.diffusion_number());
+    } else {
+        println!("  density diffusion: off (the study's summed density)");
+    }
     if p.packing_correction > 0.0 {
         println!(
             "  packing correction: on, surface cut-off {} (the mean of the gradient's zeroth-order term taken out of the fluid's pressure gradient)",
             p.packing_correction
         );
+    } else {
+        println!("  packing correction: off (the study's gradient)");
     }
     println!(
         "  walls: {}",

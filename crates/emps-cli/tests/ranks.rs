@@ -289,7 +289,8 @@ face = "x_max"
 #[test]
 fn a_split_run_blows_up_as_one_process_does() {
     let dir = tempfile::tempdir().unwrap();
-    let case = shipped_case(dir.path(), "dam_break.toml", |dam| dam.replace("[simulation]", "[simulation]\ndt = 0.004\ndensity_diffusion = 0"));
+    let case =
+        shipped_case(dir.path(), "dam_break.toml", |dam| dam.replace("[simulation]", "[simulation]\ndt = 0.004\ndensity_diffusion = 0"));
     let (one, two) = (dir.path().join("one"), dir.path().join("two"));
     let a = emps(&["run", s(&case), "-o", s(&one), "--quiet", "--end-time", "0.3"]);
     let b = emps(&["run", s(&case), "-o", s(&two), "--quiet", "--end-time", "0.3", "--ranks", "2"]);

@@ -250,6 +250,11 @@ fn check_prints_counts_and_time_step() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("192 fluid"), "{text}");
     assert!(text.contains("Courant numbers: acoustic c dt / l0 = 0.400"), "{text}");
+    // The defaults beyond the study's method are named, and so is their absence.
+    assert!(text.contains("density diffusion: delta 0.1 (") && text.contains("packing correction: on, surface cut-off 0.08"), "{text}");
+    let study = small_case(dir.path(), "density_diffusion = 0\npacking_correction = 0");
+    let text = String::from_utf8_lossy(&ok(emps(&["check", s(&study)])).stdout).to_string();
+    assert!(text.contains("density diffusion: off") && text.contains("packing correction: off"), "{text}");
 }
 
 /// Every shipped case is valid as shipped: `emps check` accepts it and builds particles. The

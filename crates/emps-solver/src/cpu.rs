@@ -376,10 +376,7 @@ impl Cpu {
     /// Bytes of the work arrays.
     pub(crate) fn work_bytes(&self) -> f64 {
         let per = |cap: usize, size: usize| (cap * size) as f64;
-        per(self.next_vel.capacity(), 24)
-            + per(self.status.capacity(), 1)
-            + per(self.packing.capacity(), 6)
-            + self.grid.heap_bytes() as f64
+        per(self.next_vel.capacity(), 24) + per(self.status.capacity(), 1) + per(self.packing.capacity(), 6) + self.grid.heap_bytes() as f64
     }
 }
 

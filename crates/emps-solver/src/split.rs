@@ -165,7 +165,13 @@ impl Dist {
 
     /// [`refresh`](Self::refresh), with the packing correction's sums in the same exchange
     /// where `packing` is given.
-    pub fn refresh_with(&mut self, p: &mut Particles, status: &[AtomicU8], fields: u8, packing: Option<&mut [crate::number_density::PackedSum]>) {
+    pub fn refresh_with(
+        &mut self,
+        p: &mut Particles,
+        status: &[AtomicU8],
+        fields: u8,
+        packing: Option<&mut [crate::number_density::PackedSum]>,
+    ) {
         self.refresh_parts(Parts { packing, ..Parts::of(p, status, fields) });
     }
 

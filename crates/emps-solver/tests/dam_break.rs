@@ -125,9 +125,12 @@ fn surge_front_follows_martin_moyce_and_koshizuka() {
     // study's walls; from the lattice with free-slip walls; and with the case file's defaults
     // (density diffusion and the packing correction).
     use initial::InitialState::{Hydrostatic, Lattice};
-    for (initial, slip, defaults) in
-        [(Lattice, WallSlip::Study, false), (Hydrostatic, WallSlip::Study, false), (Lattice, WallSlip::Free, false), (Lattice, WallSlip::Study, true)]
-    {
+    for (initial, slip, defaults) in [
+        (Lattice, WallSlip::Study, false),
+        (Hydrostatic, WallSlip::Study, false),
+        (Lattice, WallSlip::Free, false),
+        (Lattice, WallSlip::Study, true),
+    ] {
         // Martin and Moyce's column: a = 2.25 in; l0 = a / 20; a slab four particles thick.
         let (fronts, fluid0, fluid1) = run_dam_break(0.05715, 20, 4, 3.2, initial, slip, defaults);
         assert_eq!(fluid0, fluid1, "fluid particles were lost");
