@@ -7,7 +7,8 @@
 //!                                                          under WallPressure::Density; dummies P = 0)
 //! ```
 //!
-//! With density diffusion (`Parameters::density_diffusion` = delta > 0, default 0: the study's
+//! With density diffusion (`Parameters::density_diffusion` = delta > 0; 0.1 by default in a
+//! case file, 0 in `Parameters::new`: the study's
 //! summed density above), a fluid particle's density is its summed one plus an offset `o_i`
 //! that it carries with it, and the offsets diffuse the density's dynamic part (the
 //! difference from the hydrostatic one), as the delta-SPH family diffuses its density

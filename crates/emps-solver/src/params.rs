@@ -92,11 +92,13 @@ pub struct Parameters {
     /// [`crate::viscosity`]). Checkpoints written before this field existed read as 0.
     #[serde(default)]
     pub artificial_viscosity: f64,
-    /// Density diffusion delta (dimensionless, default 0: none, the study's summed density).
+    /// Density diffusion delta (dimensionless; `Parameters::new` sets 0: none, the study's summed
+    /// density; the case file's default is [`DEFAULT_DENSITY_DIFFUSION`]).
     /// See [`crate::number_density`].
     #[serde(default)]
     pub density_diffusion: f64,
-    /// The packing correction's surface cut-off (dimensionless, default 0: none, the symmetric
+    /// The packing correction's surface cut-off (dimensionless; `Parameters::new` sets 0, the case
+    /// file's default is [`DEFAULT_PACKING_CORRECTION`]; 0: none, the symmetric
     /// gradient as it is). Above 0, each fluid particle's pressure gradient loses the
     /// neighbourhood mean of its zeroth-order term `2 P_i (d / N_i) sum r_ij / r^2 w_grad`, except
     /// near the free surface: where the particle or a fluid neighbour has `|sum r_ij / r^2 w_grad|

@@ -28,7 +28,8 @@
 //! the symmetric form above is used. The fluid keeps the symmetric form, so fluid and body no
 //! longer exchange exactly opposite forces (the study's `Density` model does).
 //!
-//! The packing correction (`Parameters::packing_correction` = cut-off > 0; default 0, none).
+//! The packing correction (`Parameters::packing_correction` = cut-off > 0; 0 in
+//! `Parameters::new`, 0.08 by default in a case file).
 //! The symmetric sum splits into the pressure field's own gradient and a zeroth-order term,
 //! `2 P_i (d / N_i) S_i` with `S_i = sum_j r_ij / r^2 w_grad(r_ij)` (every neighbour, free-slip
 //! walls projected as above): the particle's concentration gradient times its pressure, zero on
@@ -47,8 +48,8 @@
 //!
 //! The last line leaves the free surface (where `|S| d l0 / n0_grad` reads 0.6 to 1, and the
 //! bulk under 0.05) and the particles next to it as they were. The density pass sums `S`
-//! beside the number density and keeps it in single precision (12 bytes a particle; NaN marks
-//! the surface's), and the gradient pass takes the mean in its own neighbour loop, so the
+//! beside the number density and keeps it as 16-bit integers in steps of the cut-off (6 bytes a
+//! particle, [`PackedSum`]; `i16::MIN` marks the surface's), and the gradient pass takes the mean in its own neighbour loop, so the
 //! correction costs no extra pass; a split run's halo carries `S` with the pressures. Fluid
 //! pairs no longer exchange exactly opposite forces.
 
