@@ -347,14 +347,11 @@ pub struct SimulationSection {
     pub wall_slip: emps_solver::WallSlip,
     #[serde(default)]
     pub artificial_viscosity: f64,
-    #[serde(default = "default_density_diffusion")]
-    pub density_diffusion: f64,
+    /// None: [`emps_solver::params::DEFAULT_DENSITY_DIFFUSION`] (kept apart so that a refusal can
+    /// say the value is the default).
+    pub density_diffusion: Option<f64>,
     #[serde(default = "default_packing_correction")]
     pub packing_correction: f64,
-}
-
-fn default_density_diffusion() -> f64 {
-    emps_solver::params::DEFAULT_DENSITY_DIFFUSION
 }
 
 fn default_packing_correction() -> f64 {
@@ -976,14 +973,13 @@ impl Case {
         params.wall_pressure = s.wall_pressure;
         params.wall_slip = s.wall_slip;
         params.artificial_viscosity = s.artificial_viscosity;
-        params.density_diffusion = s.density_diffusion;
+        params.density_diffusion = s.density_diffusion.unwrap_or(emps_solver::params::DEFAULT_DENSITY_DIFFUSION);
         params.packing_correction = s.packing_correction;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| {
             // Parameters that are not keys of [simulation] (the domain, the skin) point at the section.
             let key = e.name();
-            let written = |k: &str| text.lines().any(|l| l.contains('=') && l.split('=').next().map(str::trim) == Some(k));
-            if matches!(e, emps_solver::ParameterError::DiffusionUnstable { .. }) && !written(key) {
+            if matches!(e, emps_solver::ParameterError::DiffusionUnstable { .. }) && s.density_diffusion.is_none() {
                 // The default density diffusion is too strong for the dt the case sets.
                 return err(
                     at("simulation", 0, "dt"),

@@ -41,7 +41,7 @@ fn the_benchmark_times_the_packing_correction_and_counts_its_sums() {
     // On by default, as in a case file.
     assert_eq!(on["packing_correction"], 0.08);
     assert_eq!(off["particles"], on["particles"]);
-    // One half-precision 3-vector a particle.
+    // Three 16-bit integers a particle.
     let extra = on["bytes_per_particle"].as_f64().unwrap() - off["bytes_per_particle"].as_f64().unwrap();
     assert!((6.0..6.3).contains(&extra), "the sums add {extra} bytes per particle");
     // Both options together stay within issue 12's 133 bytes per particle.
