@@ -311,3 +311,182 @@ fn a_standing_wave_starts_as_linear_theory_and_loses_no_more_than_this_version()
     assert!((decay.surface[0] - 1.0).abs() < 0.2, "first crest {:.3} a", decay.surface[0]);
     assert!(kept > 0.62, "the wave keeps {kept:.4} of its amplitude per period");
 }
+
+/// A horizontal vortex array that needs no free-surface motion: in a tank L long (free-slip end
+/// walls at x = 0 and L) and W wide (periodic in y), water `DEPTH` deep moving as the stream
+/// function `psi = (U / ky) sin(pi x / L) sin(ky y)`, ky = 2 pi / W, uniform in depth. It is an
+/// exact solution of the Navier-Stokes equations with these walls, decaying as
+/// `exp(-nu (kx^2 + ky^2) t)`; its pressure is `rho U^2`-small. The particles must move across
+/// the lattice's planes (the strain turns at every angle), unlike the shear layers along them,
+/// so its decay measures the bulk method's own dissipation of such a flow, away from the free
+/// surface's dynamics. Opt-in: `L0` (0.01), `U` (0.05 m/s), `DEPTH` (0.05), `LENGTH` (0.4),
+/// `TIME` (2 s), `NU`, `DELTA`, `PACKING`, `RE`.
+#[test]
+#[ignore]
+fn vortex_array_decay() {
+    let l0 = env("L0").unwrap_or(0.01);
+    let u0 = env("U").unwrap_or(0.05);
+    let depth = env("DEPTH").unwrap_or(0.05);
+    let length = env("LENGTH").unwrap_or(0.4);
+    let width = length;
+    let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(length, width, depth + 0.03) };
+    let spec = SceneSpec {
+        spacing: l0,
+        origin: DVec3::ZERO,
+        tank: Some(TankSpec { interior, wall_layers: 2, dummy_layers: 2, periodic_y: true }),
+        fluids: vec![Box3 { min: DVec3::ZERO, max: DVec3::new(length, width, depth) }],
+        gates: vec![],
+        solids: vec![],
+        bodies: vec![],
+    };
+    let (mut particles, gates, bodies, _) = build_scene(&spec).unwrap();
+    let margin = DVec3::new(0.05, 0.0, 0.05);
+    let mut params = Parameters::new(l0, (2.0 * 9.81 * depth).sqrt().max(10.0 * u0), interior.min - margin, interior.max + margin);
+    params.periodic_y = true;
+    params.wall_slip = WallSlip::Free;
+    params.dt = params.auto_dt();
+    if let Some(nu) = env("NU") {
+        params.viscosity = nu;
+    }
+    if let Some(d) = env("DELTA") {
+        params.density_diffusion = d;
+    }
+    if let Some(c) = env("PACKING") {
+        params.packing_correction = c;
+    }
+    if let Some(re) = env("RE") {
+        params.effective_radius = re;
+    }
+    if let Some(e) = env("RESTITUTION") {
+        params.restitution = e;
+    }
+    if let Some(d) = env("COLLISION") {
+        params.collision_distance = d;
+    }
+    if let Some(f) = env("MACH_FACTOR") {
+        params.sound_speed *= f;
+        params.dt = params.auto_dt();
+    }
+    if let Some(f) = env("DT_FACTOR") {
+        params.dt *= f;
+    }
+    match std::env::var("GRADIENT").as_deref() {
+        Ok("study") => params.gradient = GradientForm::Study,
+        Ok("consistent") => params.gradient = GradientForm::Consistent,
+        _ => {}
+    }
+    if std::env::var("WALLP").as_deref() == Ok("density") {
+        params.wall_pressure = WallPressure::Density;
+    }
+    if std::env::var("SLIP").as_deref() == Ok("study") {
+        params.wall_slip = WallSlip::Study;
+    }
+    if let Some(a) = env("AV") {
+        params.artificial_viscosity = a;
+    }
+    if std::env::var("NOGRAV").is_ok() {
+        params.gravity = DVec3::ZERO;
+    }
+    if std::env::var("LATTICE").is_err() {
+        initial::hydrostatic(&mut particles, DVec3::ZERO, &params).unwrap();
+    }
+    let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
+    // QUENCH=S: S seconds of relaxation first, every fluid velocity zeroed after each step
+    // (QUENCH_FREE=1: not zeroed, S seconds of still water as it moves on its own).
+    let quench = env("QUENCH").unwrap_or(0.0);
+    let damp_free = std::env::var("QUENCH_FREE").is_ok();
+    while sim.time() < quench {
+        sim.advance().unwrap();
+        let p = &mut sim.state.particles;
+        // The velocity one step gave from rest: dt times the residual acceleration.
+        let (mut s2, mut cnt, mut mx) = (0.0, 0.0, 0.0f64);
+        for i in 0..p.len() {
+            if p.kind[i] == Kind::Fluid {
+                s2 += p.vel[i].length_squared();
+                cnt += 1.0;
+                mx = mx.max(p.vel[i].length());
+            }
+        }
+        for i in 0..p.len() {
+            if p.kind[i] == Kind::Fluid && !damp_free {
+                p.vel[i] = DVec3::ZERO;
+            }
+        }
+        if sim.state.step.is_multiple_of(250) {
+            eprintln!("quench t {:.3}: rms dt a {:.3e} m/s, largest {:.3e}", sim.time(), (s2 / cnt).sqrt(), mx);
+        }
+    }
+    let t_start = sim.time();
+    let (kx, ky) = (std::f64::consts::PI / length, 2.0 * std::f64::consts::PI / width);
+    let field = |x: DVec3| DVec3::new(u0 * (kx * x.x).sin() * (ky * x.y).cos(), -u0 * kx / ky * (kx * x.x).cos() * (ky * x.y).sin(), 0.0);
+    {
+        let p = &mut sim.state.particles;
+        for i in 0..p.len() {
+            if p.kind[i] == Kind::Fluid {
+                p.vel[i] = field(p.pos[i]);
+            }
+        }
+    }
+    let mode = |sim: &Simulation| {
+        let p = &sim.state.particles;
+        let (mut num, mut den, mut ke, mut count) = (0.0, 0.0, 0.0, 0.0);
+        for i in 0..p.len() {
+            if p.kind[i] == Kind::Fluid {
+                let f = field(p.pos[i]);
+                num += p.vel[i].dot(f);
+                den += f.dot(f);
+                ke += p.vel[i].length_squared();
+                count += 1.0;
+            }
+        }
+        (num / den, (ke / count).sqrt())
+    };
+    let nu = sim.params.viscosity;
+    let rate = nu * (kx * kx + ky * ky);
+    let time = env("TIME").unwrap_or(2.0);
+    eprintln!("l0 {l0} U {u0} c {:.3} dt {:.3e}; theory decays as exp(-{rate:.3e} t)", sim.params.sound_speed, sim.params.dt);
+    let mut next = 0.0;
+    while sim.time() - t_start < time {
+        if sim.time() - t_start >= next {
+            let (a, ke) = mode(&sim);
+            let t = sim.time() - t_start;
+            if std::env::var("COARSE").is_ok() {
+                let p = &sim.state.particles;
+                for cell in [0.02, 0.04, 0.08] {
+                    let nx = (length / cell).ceil() as usize;
+                    let nz = (depth / cell).ceil().max(1.0) as usize;
+                    let mut sums = vec![(DVec3::ZERO, 0.0f64); nx * nx * nz];
+                    for i in 0..p.len() {
+                        if p.kind[i] == Kind::Fluid {
+                            let x = p.pos[i];
+                            let c = |v: f64, n: usize| ((v / cell).floor().max(0.0) as usize).min(n - 1);
+                            let k = c(x.x, nx) + nx * (c(x.y.rem_euclid(width), nx) + nx * c(x.z, nz));
+                            sums[k].0 += p.vel[i];
+                            sums[k].1 += 1.0;
+                        }
+                    }
+                    let (mut e, mut n) = (0.0, 0.0);
+                    for i in 0..p.len() {
+                        if p.kind[i] == Kind::Fluid {
+                            let x = p.pos[i];
+                            let c = |v: f64, n: usize| ((v / cell).floor().max(0.0) as usize).min(n - 1);
+                            let k = c(x.x, nx) + nx * (c(x.y.rem_euclid(width), nx) + nx * c(x.z, nz));
+                            e += (sums[k].0 / sums[k].1).length_squared();
+                            n += 1.0;
+                        }
+                    }
+                    eprintln!("   rms of the mean velocity over cells of {cell} m: {:.4} m/s", (e / n).sqrt());
+                }
+            }
+            let dg = sim.diagnostics();
+            eprintln!("   fluid kinetic energy {:.4e} J, potential {:.6e} J", dg.kinetic_energy, dg.potential_energy);
+            let nu_eff = if t > 0.0 { -a.ln() / ((kx * kx + ky * ky) * t) } else { f64::NAN };
+            eprintln!(
+                "t {t:.3}: mode amplitude {a:.4} (theory {:.4}), rms speed {ke:.4} m/s, effective nu {nu_eff:.3e}",
+                (-rate * t).exp()
+            );
+            next += 0.1;
+        }
+        sim.advance().unwrap();
+    }
+}
