@@ -46,6 +46,10 @@ pub struct BenchArgs {
     /// default 0.08, as the case file's; 0 times the gradient without it).
     #[arg(long, default_value_t = emps_solver::params::DEFAULT_PACKING_CORRECTION)]
     packing_correction: f64,
+    /// Density diffusion's step in the pressure gradient's pass (the case file's
+    /// `fused_diffusion = true`).
+    #[arg(long)]
+    fused_diffusion: bool,
 }
 
 /// `count` point instruments spread over the benchmark's water and `loads` loads (see
@@ -119,6 +123,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         _ => {}
     }
     let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction)?;
+    sim.params.fused_diffusion = a.fused_diffusion;
     set_filter(&mut sim, &a)?;
     for _ in 0..20 {
         sim.advance()?;
@@ -164,6 +169,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "instruments_ms_per_step": observing,
             "density_diffusion": a.density_diffusion,
             "packing_correction": a.packing_correction,
+            "fused_diffusion": a.fused_diffusion,
         });
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
@@ -177,6 +183,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             sim.filter().name(),
             if a.density_diffusion > 0.0 { format!(", density diffusion {}", a.density_diffusion) } else { String::new() }
                 + &if a.packing_correction > 0.0 { format!(", packing correction {}", a.packing_correction) } else { String::new() }
+                + if a.fused_diffusion && a.density_diffusion > 0.0 { " (its step in the gradient's pass)" } else { "" }
         );
         println!(
             "{} steps in {wall:.3} s: {:.3} million particle-steps/s ({:.3} million fluid particle-steps/s), {:.1} bytes per particle",
@@ -223,6 +230,7 @@ fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<(
         anyhow::bail!("--instruments and --loads time the instruments on one rank; leave them out of a split benchmark");
     }
     let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction)?;
+    sim.params.fused_diffusion = a.fused_diffusion;
     set_filter(&mut sim, a)?;
     let n = sim.state.particles.len();
     Simulation::check_ranks(&sim.params, comm.size())?;

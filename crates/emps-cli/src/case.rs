@@ -352,6 +352,9 @@ pub struct SimulationSection {
     pub density_diffusion: Option<f64>,
     #[serde(default = "default_packing_correction")]
     pub packing_correction: f64,
+    /// Density diffusion's step in the pressure gradient's pass (`Parameters::fused_diffusion`).
+    #[serde(default)]
+    pub fused_diffusion: bool,
 }
 
 fn default_packing_correction() -> f64 {
@@ -975,6 +978,7 @@ impl Case {
         params.artificial_viscosity = s.artificial_viscosity;
         params.density_diffusion = s.density_diffusion.unwrap_or(emps_solver::params::DEFAULT_DENSITY_DIFFUSION);
         params.packing_correction = s.packing_correction;
+        params.fused_diffusion = s.fused_diffusion;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| {
             // Parameters that are not keys of [simulation] (the domain, the skin) point at the section.

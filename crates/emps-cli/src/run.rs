@@ -573,7 +573,12 @@ pub fn check(a: CheckArgs) -> Result<()> {
         println!("  {}", settle_line(r));
     }
     if p.density_diffusion > 0.0 {
-        println!("  density diffusion: delta {} (diffusion number {:.3}, at most 1)", p.density_diffusion, p.diffusion_number());
+        println!(
+            "  density diffusion: delta {} (diffusion number {:.3}, at most 1){}",
+            p.density_diffusion,
+            p.diffusion_number(),
+            if p.fused_diffusion { ", its step in the pressure gradient's pass" } else { "" }
+        );
     } else {
         println!("  density diffusion: off (the study's summed density)");
     }

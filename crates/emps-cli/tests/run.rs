@@ -130,6 +130,14 @@ fn a_run_with_the_packing_correction_is_the_same_resumed_and_on_one_or_two_threa
     same_resumed_on_threads_and_ranks("", "packing_correction = 0");
 }
 
+/// Density diffusion's step taken in the gradient's pass (`fused_diffusion`) reads the halo's
+/// densities sent with the pressures; a run with it is the same on one and two threads,
+/// resumed, and on two and three ranks, and it differs from the defaults' run.
+#[test]
+fn a_run_with_fused_diffusion_is_the_same_resumed_and_on_one_or_two_threads() {
+    same_resumed_on_threads_and_ranks("fused_diffusion = true", "");
+}
+
 /// A run of the small case with `extra` in [simulation] is the same on one and two threads,
 /// resumed, and on two ranks resumed on three; and it differs from the run with `other`.
 fn same_resumed_on_threads_and_ranks(extra: &str, other: &str) {

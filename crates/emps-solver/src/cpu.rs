@@ -247,12 +247,17 @@ impl Cpu {
     }
 
     /// Number densities and pressures of `zones`; `step`: density diffusion takes its step
-    /// (not at the start of a run, so that a resumed one continues as the uninterrupted one).
+    /// (not at the start of a run, so that a resumed one continues as the uninterrupted one;
+    /// with `fused_diffusion` the gradient's pass takes it).
     fn densities(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>, step: bool) {
         self.summed_densities(st, setup, zones);
         if setup.params.density_diffusion > 0.0 {
             self.add_density_offsets(st, setup, zones);
-            self.diffusion_step(st, setup, zones, step);
+            if setup.params.fused_diffusion {
+                self.offset_pressures(st, setup, zones);
+            } else {
+                self.diffusion_step(st, setup, zones, step);
+            }
         }
     }
 
@@ -321,6 +326,21 @@ impl Cpu {
         );
     }
 
+    /// The pressures of the fluid of `zones` from their densities with offsets (with
+    /// `fused_diffusion`).
+    pub(crate) fn offset_pressures(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>) {
+        let (params, p) = (setup.params, &mut st.particles);
+        crate::number_density::offset_pressures(
+            &p.kind,
+            setup.reference.n0,
+            params.density,
+            params.sound_speed,
+            zones,
+            &p.number_density,
+            &mut p.pressure,
+        );
+    }
+
     /// The walls', dummies' and bodies' extrapolated pressures (under `Extrapolated`); how many
     /// were left unreached over the ranks.
     pub(crate) fn extrapolate(&mut self, st: &mut State, setup: Setup<'_>, ranks: &mut (impl Ranks + Sync)) -> usize {
@@ -344,10 +364,17 @@ impl Cpu {
     }
 
     /// The corrected velocities into `next_vel`, for `zones`.
-    pub(crate) fn gradient_pass(&mut self, st: &State, setup: Setup<'_>, zones: Zones<'_>) {
+    /// The pressure gradient and the corrector's velocities of `zones` into `next_vel`; with
+    /// `fused_diffusion`, density diffusion's step of the fluid's offsets too (from this step's
+    /// densities).
+    pub(crate) fn gradient_pass(&mut self, st: &mut State, setup: Setup<'_>, zones: Zones<'_>) {
         let params = setup.params;
         let cell = params.spacing.powi(3);
-        let p = &st.particles;
+        let p = &mut st.particles;
+        if params.density_diffusion > 0.0 && params.fused_diffusion {
+            p.density_offset.resize(p.len(), 0.0);
+        }
+        let diffusion = crate::number_density::Diffusion::of(params, setup.reference, &p.number_density);
         let mass = setup.mass(&p.kind, &p.group);
         let density = |i: usize| mass(i) / cell;
         correct_velocity(
@@ -369,6 +396,8 @@ impl Cpu {
             params.dt,
             zones,
             (params.packing_correction > 0.0).then(|| (&self.packing[..], packing_limit(setup) / crate::number_density::PackedSum::STEPS)),
+            diffusion,
+            &mut p.density_offset,
             &mut self.next_vel,
         );
     }

@@ -21,6 +21,12 @@
 //! P_i = P(n_i)               (the equation of state above)
 //! ```
 //!
+//! Each step's pressures are those of its densities after the step's diffusion: the step has
+//! a neighbour pass of its own after the sums. With `Parameters::fused_diffusion` the pressure
+//! gradient's pass takes the step instead, since it reads the same neighbours at the same
+//! places: the step's pressures are then those of its densities before the step's diffusion,
+//! which the offsets carry into the next step's densities (one pass fewer).
+//!
 //! The packing's disorder then no longer shows in the pressure as noise, while any compression
 //! still does (the sum S_i changes as particles close in, as the continuity equation would
 //! have it). When the run starts the offsets lift particles whose neighbourhood is not full (a
@@ -278,5 +284,41 @@ neighbour_pass! {
                 }
             },
         );
+    }
+}
+
+/// The pressures of the fluid particles that `zones` runs (not halo copies) from their
+/// densities with offsets ([`add_density_offsets`]), for `Parameters::fused_diffusion`: the
+/// offsets' diffusion step is then taken in the pressure gradient's pass
+/// ([`crate::pressure_gradient`]), which reads these densities.
+pub(crate) fn offset_pressures(kind: &[Kind], n0: f64, rho0: f64, sound_speed: f64, zones: Zones<'_>, n: &[f64], pressure: &mut [f64]) {
+    let c2 = sound_speed * sound_speed;
+    n.par_iter().zip(pressure.par_iter_mut()).enumerate().for_each(|(i, (n, p))| {
+        if kind[i] == Kind::Fluid && zones.runs(i) && !zones.is_halo(i) {
+            *p = equation_of_state(*n, n0, rho0, c2);
+        }
+    });
+}
+
+/// Density diffusion's step as the pressure gradient's pass takes it, for each fluid particle
+/// it computes (see the module's documentation): the densities with offsets of this step, and
+/// the step's coefficient `dt delta re c 2 d / (lambda0 n0)` and the hydrostatic difference's
+/// factor `n0 / c^2` times gravity.
+pub(crate) struct Diffusion<'a> {
+    pub n: &'a [f64],
+    pub coeff: f64,
+    pub hydrostatic: DVec3,
+}
+
+impl Diffusion<'_> {
+    pub(crate) fn of<'a>(params: &crate::Parameters, reference: &crate::kernel::ReferenceValues, n: &'a [f64]) -> Option<Diffusion<'a>> {
+        (params.density_diffusion > 0.0 && params.fused_diffusion).then(|| {
+            let c = params.sound_speed;
+            Diffusion {
+                n,
+                coeff: params.dt * params.density_diffusion * params.re() * c * 6.0 / (reference.lambda0 * reference.n0),
+                hydrostatic: params.gravity * (reference.n0 / (c * c)),
+            }
+        })
     }
 }

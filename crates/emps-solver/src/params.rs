@@ -97,6 +97,14 @@ pub struct Parameters {
     /// See [`crate::number_density`].
     #[serde(default)]
     pub density_diffusion: f64,
+    /// Density diffusion's step taken in the pressure gradient's neighbour pass instead of a
+    /// pass of its own (default false). About a sixth faster with the case file's defaults; the
+    /// step's pressures are then those of its densities before the step's diffusion (which the
+    /// offsets carry into the next step), so the pressures are somewhat noisier
+    /// (docs/validation.md). See [`crate::number_density`]. Checkpoints written before this field
+    /// existed read as false.
+    #[serde(default)]
+    pub fused_diffusion: bool,
     /// The packing correction's surface cut-off (dimensionless; `Parameters::new` sets 0, the case
     /// file's default is [`DEFAULT_PACKING_CORRECTION`]; 0: none, the symmetric
     /// gradient as it is). Above 0, each fluid particle's pressure gradient loses the
@@ -149,6 +157,7 @@ impl Parameters {
             wall_slip: crate::slip::WallSlip::Study,
             artificial_viscosity: 0.0,
             density_diffusion: 0.0,
+            fused_diffusion: false,
             packing_correction: 0.0,
         };
         p.dt = p.auto_dt();

@@ -61,7 +61,7 @@ use rayon::prelude::*;
 use crate::domain::Zones;
 use crate::kernel::weights;
 use crate::neighbours::{neighbour_pass, CellGrid, Pair};
-use crate::number_density::PackedSum;
+use crate::number_density::{Diffusion, PackedSum};
 use crate::params::{GradientForm, WallPressure};
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
@@ -89,12 +89,19 @@ neighbour_pass! {
         dt: f64,
         zones: Zones<'_>,
         packing: Option<(&[PackedSum], f64)>,
+        diffusion: Option<Diffusion<'_>>,
+        offset: &mut [f64],
         out: &mut [DVec3],
     ) {
         let re2 = re * re;
         let inv_re = 1.0 / re;
         const D: f64 = 3.0;
-        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+        // The offsets' chunks beside the velocities' (None for each chunk without diffusion).
+        let mut offsets: Vec<Option<&mut [f64]>> = match diffusion {
+            Some(_) => offset.chunks_mut(CHUNK).map(Some).collect(),
+            None => (0..out.len().div_ceil(CHUNK)).map(|_| None).collect(),
+        };
+        out.par_chunks_mut(CHUNK).zip(offsets.par_iter_mut()).enumerate().for_each(|(c, (chunk, offset))| {
             for (k, o) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
                 if !zones.runs(i) {
@@ -129,6 +136,10 @@ neighbour_pass! {
                 };
                 let skip = |j: usize, r2: f64| r2 == 0.0 || (own != 0 && kind[j] == Kind::Rigid && group[j] == own);
                 let packing = packing.filter(|_| kind[i] == Kind::Fluid);
+                // Density diffusion's sum over the fluid neighbours (fluid particles only).
+                let diffusion = diffusion.as_ref().filter(|_| kind[i] == Kind::Fluid);
+                let (n_i, hydrostatic) = diffusion.map_or((0.0, DVec3::ZERO), |f| (f.n[i], f.hydrostatic));
+                let mut diffused = 0.0;
                 let mut mean = DVec3::ZERO;
                 if let Some((s, step)) = packing {
                     // The w-weighted mean of S over the particle and its fluid neighbours, none
@@ -143,6 +154,9 @@ neighbour_pass! {
                                 s_sum += w_n * s[j].steps();
                                 s_weight += w_n;
                                 surface |= s[j].is_surface();
+                                if let Some(f) = diffusion {
+                                    diffused += ((f.n[j] - n_i) - hydrostatic.dot(d)) * w_n;
+                                }
                             }
                         }
                     });
@@ -152,11 +166,17 @@ neighbour_pass! {
                 } else {
                     grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
                         if !skip(j, r2) {
-                            let (t, w, _) = term(j, d, r, inv_r);
+                            let (t, w, w_n) = term(j, d, r, inv_r);
                             sum += t;
                             weight_sum += w;
+                            if let Some(f) = diffusion.filter(|_| kind[j] == Kind::Fluid) {
+                                diffused += ((f.n[j] - n_i) - hydrostatic.dot(d)) * w_n;
+                            }
                         }
                     });
+                }
+                if let (Some(f), Some(offset)) = (diffusion, offset.as_deref_mut()) {
+                    offset[k] += f.coeff * diffused;
                 }
                 let norm = match form {
                     GradientForm::Study | GradientForm::Consistent => n0_grad,
@@ -322,6 +342,8 @@ mod tests {
                 1.0,
                 Zones::ALL,
                 packing,
+                None,
+                &mut [],
                 &mut out,
             );
             // u = -grad P / rho0 dt with dt = 1: -grad_z P / (rho0 g) = u_z / g.

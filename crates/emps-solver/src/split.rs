@@ -158,13 +158,8 @@ impl Dist {
     }
 
     /// Sends `fields` of the owned particles in the other ranks' halos and overwrites the halo
-    /// copies here with their owners' values.
-    pub fn refresh(&mut self, p: &mut Particles, status: &[AtomicU8], fields: u8) {
-        self.refresh_parts(Parts::of(p, status, fields));
-    }
-
-    /// [`refresh`](Self::refresh), with the packing correction's sums in the same exchange
-    /// where `packing` is given.
+    /// copies here with their owners' values, with the packing correction's sums in the same
+    /// exchange where `packing` is given.
     pub fn refresh_with(
         &mut self,
         p: &mut Particles,
@@ -674,11 +669,16 @@ impl Backend for Split {
         } else {
             // Density diffusion reads its fluid neighbours' densities with their offsets: the
             // owned particles' sums and offsets first, then the halo gets its owners' densities,
-            // then the owned fluid takes its diffusion step.
+            // then the owned fluid takes its diffusion step. Fused with the gradient's pass, the
+            // step reads the halo's densities sent with the pressures below.
             self.refresh_during(st, if fresh { 0 } else { POS }, |cpu, st, zones| cpu.summed_densities(st, setup, zones));
             self.cpu.add_density_offsets(st, setup, self.dist.owned());
-            self.dist.refresh(&mut st.particles, &self.cpu.status, NUMBER_DENSITY);
-            self.cpu.diffusion_step(st, setup, self.dist.owned(), true);
+            if setup.params.fused_diffusion {
+                self.cpu.offset_pressures(st, setup, self.dist.owned());
+            } else {
+                self.dist.refresh_with(&mut st.particles, &self.cpu.status, NUMBER_DENSITY, None);
+                self.cpu.diffusion_step(st, setup, self.dist.owned(), true);
+            }
         }
         // Marks made here on other ranks' walls go home; then the halo gets the owners' values.
         if mode == WallPressure::Extrapolated {
@@ -686,7 +686,8 @@ impl Backend for Split {
         }
         // The packing correction's mean reads its fluid neighbours' sums.
         let packing = (setup.params.packing_correction > 0.0).then_some(&mut self.cpu.packing[..]);
-        self.dist.refresh_with(&mut st.particles, &self.cpu.status, PRESSURE | STATUS, packing);
+        let densities = if setup.params.density_diffusion > 0.0 && setup.params.fused_diffusion { NUMBER_DENSITY } else { 0 };
+        self.dist.refresh_with(&mut st.particles, &self.cpu.status, PRESSURE | STATUS | densities, packing);
         self.cpu.extrapolate(st, setup, &mut self.dist)
     }
 

@@ -215,18 +215,21 @@ fn same_bits(a: &Particles, b: &Particles) -> bool {
 #[test]
 fn wide_and_narrow_filters_give_the_same_bits() {
     // The study's method, and the case file's defaults (density diffusion and the packing
-    // correction).
-    for (body, diffusion, packing) in [(false, 0.0, 0.0), (true, 0.0, 0.0), (true, 0.1, 0.0), (true, 0.1, 0.08)] {
-        wide_and_narrow_agree(body, diffusion, packing);
+    // correction), and the defaults with density diffusion's step in the gradient's pass.
+    for (body, diffusion, packing, fused) in
+        [(false, 0.0, 0.0, false), (true, 0.0, 0.0, false), (true, 0.1, 0.0, false), (true, 0.1, 0.08, false), (true, 0.1, 0.08, true)]
+    {
+        wide_and_narrow_agree(body, diffusion, packing, fused);
     }
 }
 
-fn wide_and_narrow_agree(body: bool, diffusion: f64, packing: f64) {
+fn wide_and_narrow_agree(body: bool, diffusion: f64, packing: f64, fused: bool) {
     // Each x86 filter forced in turn (those this CPU lacks fall back and are reported).
     let run = |filter: Filter| {
         let (mut params, particles, gates, bodies) = small_dam_break(body);
         params.density_diffusion = diffusion;
         params.packing_correction = packing;
+        params.fused_diffusion = fused;
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
         let used = sim.set_filter(filter);
         for _ in 0..150 {
