@@ -83,8 +83,8 @@ fn bench_instruments(count: usize, loads: usize, l0: f64) -> Vec<emps_io::instru
 
 /// The benchmark case: a water column 0.1 m long (x), 0.3 m across (y), 0.2 m high, at one end of
 /// a tank five columns long (0.5 x 0.3 x 0.22 m inside), 2 wall + 2 dummy layers, released at t = 0;
-/// `density_diffusion` and `packing_correction` as in the case file (0: none).
-pub fn dam_break(l0: f64, density_diffusion: f64, packing_correction: f64) -> Result<Simulation> {
+/// `density_diffusion`, `packing_correction` and `fused_diffusion` as in the case file (0: none).
+pub fn dam_break(l0: f64, density_diffusion: f64, packing_correction: f64, fused_diffusion: bool) -> Result<Simulation> {
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.5, 0.3, 0.22) };
     let spec = SceneSpec {
         spacing: l0,
@@ -101,6 +101,7 @@ pub fn dam_break(l0: f64, density_diffusion: f64, packing_correction: f64) -> Re
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
     params.density_diffusion = density_diffusion;
     params.packing_correction = packing_correction;
+    params.fused_diffusion = fused_diffusion;
     // The case file's own checks (range, explicit stability), which `Simulation::new` makes:
     // of the bench's parameters only these flags can fail them.
     Simulation::new(params, particles, gates, bodies).map_err(|e| match e {
@@ -122,8 +123,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         Some(n) if n > 1 => return crate::ranks::run_threads(n, |c| split(&a, c)),
         _ => {}
     }
-    let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction)?;
-    sim.params.fused_diffusion = a.fused_diffusion;
+    let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction, a.fused_diffusion)?;
     set_filter(&mut sim, &a)?;
     for _ in 0..20 {
         sim.advance()?;
@@ -229,8 +229,7 @@ fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<(
     if a.instruments + a.loads > 0 {
         anyhow::bail!("--instruments and --loads time the instruments on one rank; leave them out of a split benchmark");
     }
-    let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction)?;
-    sim.params.fused_diffusion = a.fused_diffusion;
+    let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction, a.fused_diffusion)?;
     set_filter(&mut sim, a)?;
     let n = sim.state.particles.len();
     Simulation::check_ranks(&sim.params, comm.size())?;

@@ -371,9 +371,7 @@ impl Cpu {
         let params = setup.params;
         let cell = params.spacing.powi(3);
         let p = &mut st.particles;
-        if params.density_diffusion > 0.0 && params.fused_diffusion {
-            p.density_offset.resize(p.len(), 0.0);
-        }
+        // The density pass sized the offsets (`add_density_offsets`).
         let diffusion = crate::number_density::Diffusion::of(params, setup.reference, &p.number_density);
         let mass = setup.mass(&p.kind, &p.group);
         let density = |i: usize| mass(i) / cell;

@@ -248,11 +248,7 @@ neighbour_pass! {
         let hydrostatic = n0 / c2;
         if !step {
             // No step (the start of a run): the densities and pressures with the offsets as they are.
-            n.par_iter().zip(pressure.par_iter_mut()).enumerate().for_each(|(i, (n, p))| {
-                if mine(i) {
-                    *p = equation_of_state(*n, n0, rho0, c2);
-                }
-            });
+            offset_pressures(kind, n0, rho0, sound_speed, zones, n, pressure);
             return;
         }
         // Each fluid particle's change of density, held in its pressure until the densities
@@ -302,12 +298,14 @@ pub(crate) fn offset_pressures(kind: &[Kind], n0: f64, rho0: f64, sound_speed: f
 
 /// Density diffusion's step as the pressure gradient's pass takes it, for each fluid particle
 /// it computes (see the module's documentation): the densities with offsets of this step, and
-/// the step's coefficient `dt delta re c 2 d / (lambda0 n0)` and the hydrostatic difference's
-/// factor `n0 / c^2` times gravity.
+/// the step's coefficient `dt delta re c 2 d / (lambda0 n0)`, the hydrostatic difference's
+/// factor `n0 / c^2` and gravity: the same terms in the same order as [`diffusion_step`]'s, so
+/// the offsets' increments are bitwise the same from the same densities (tested).
 pub(crate) struct Diffusion<'a> {
     pub n: &'a [f64],
     pub coeff: f64,
-    pub hydrostatic: DVec3,
+    pub hydrostatic: f64,
+    pub gravity: DVec3,
 }
 
 impl Diffusion<'_> {
@@ -317,7 +315,8 @@ impl Diffusion<'_> {
             Diffusion {
                 n,
                 coeff: params.dt * params.density_diffusion * params.re() * c * 6.0 / (reference.lambda0 * reference.n0),
-                hydrostatic: params.gravity * (reference.n0 / (c * c)),
+                hydrostatic: reference.n0 / (c * c),
+                gravity: params.gravity,
             }
         })
     }

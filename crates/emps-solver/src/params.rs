@@ -98,8 +98,8 @@ pub struct Parameters {
     #[serde(default)]
     pub density_diffusion: f64,
     /// Density diffusion's step taken in the pressure gradient's neighbour pass instead of a
-    /// pass of its own (default false). About a sixth faster with the case file's defaults; the
-    /// step's pressures are then those of its densities before the step's diffusion (which the
+    /// pass of its own (default false). The benchmark then runs 1.26 to 1.35 times as fast with
+    /// the case file's defaults (docs/validation.md); the step's pressures are then those of its densities before the step's diffusion (which the
     /// offsets carry into the next step), so the pressures are somewhat noisier
     /// (docs/validation.md). See [`crate::number_density`]. Checkpoints written before this field
     /// existed read as false.

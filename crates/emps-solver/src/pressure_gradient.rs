@@ -97,6 +97,9 @@ neighbour_pass! {
         let inv_re = 1.0 / re;
         const D: f64 = 3.0;
         // The offsets' chunks beside the velocities' (None for each chunk without diffusion).
+        if diffusion.is_some() {
+            assert_eq!(offset.len(), out.len(), "one offset a particle");
+        }
         let mut offsets: Vec<Option<&mut [f64]>> = match diffusion {
             Some(_) => offset.chunks_mut(CHUNK).map(Some).collect(),
             None => (0..out.len().div_ceil(CHUNK)).map(|_| None).collect(),
@@ -138,7 +141,7 @@ neighbour_pass! {
                 let packing = packing.filter(|_| kind[i] == Kind::Fluid);
                 // Density diffusion's sum over the fluid neighbours (fluid particles only).
                 let diffusion = diffusion.as_ref().filter(|_| kind[i] == Kind::Fluid);
-                let (n_i, hydrostatic) = diffusion.map_or((0.0, DVec3::ZERO), |f| (f.n[i], f.hydrostatic));
+                let n_i = diffusion.map_or(0.0, |f| f.n[i]);
                 let mut diffused = 0.0;
                 let mut mean = DVec3::ZERO;
                 if let Some((s, step)) = packing {
@@ -155,7 +158,7 @@ neighbour_pass! {
                                 s_weight += w_n;
                                 surface |= s[j].is_surface();
                                 if let Some(f) = diffusion {
-                                    diffused += ((f.n[j] - n_i) - hydrostatic.dot(d)) * w_n;
+                                    diffused += ((f.n[j] - n_i) - f.hydrostatic * f.gravity.dot(d)) * w_n;
                                 }
                             }
                         }
@@ -170,7 +173,7 @@ neighbour_pass! {
                             sum += t;
                             weight_sum += w;
                             if let Some(f) = diffusion.filter(|_| kind[j] == Kind::Fluid) {
-                                diffused += ((f.n[j] - n_i) - hydrostatic.dot(d)) * w_n;
+                                diffused += ((f.n[j] - n_i) - f.hydrostatic * f.gravity.dot(d)) * w_n;
                             }
                         }
                     });
@@ -387,5 +390,122 @@ mod tests {
         assert!((plain - first).abs() > 0.1, "plain {plain}, first-order part {first}");
         assert!((corrected - first).abs() < 0.005, "corrected {corrected}, first-order part {first}");
         assert!(gradients_and_surface(0.002).3, "the top layer, the free surface, is left as it is");
+    }
+
+    /// Density diffusion's step taken in the gradient's pass (`fused_diffusion`) gives each
+    /// fluid particle bitwise the offset increment of the step's own pass, `diffusion_step`,
+    /// from the same densities at the same places: with and without the packing correction's
+    /// loop (the pass sums the diffusion in either), and over the 1-thread and 2-thread pools.
+    #[test]
+    fn the_fused_diffusion_step_adds_what_its_own_pass_adds() {
+        use crate::number_density::{diffusion_step, Diffusion};
+        let l0 = 0.01;
+        let (min, max) = (DVec3::splat(-0.05), DVec3::splat(0.2));
+        let mut params = crate::Parameters::new(l0, 2.0, min, max);
+        params.density_diffusion = 0.1;
+        params.fused_diffusion = true;
+        let re = params.re();
+        // A lattice 10 spacings a side, each point moved by up to 0.2 l0 (a fixed hash), so
+        // that every neighbourhood differs.
+        let jitter = |k: u64| (((k.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 11) as f64) / (1u64 << 53) as f64 - 0.5) * 0.4 * l0;
+        let mut pts = Vec::new();
+        for k in 0..10u64 {
+            for j in 0..10u64 {
+                for i in 0..10u64 {
+                    let m = 3 * (i + 10 * (j + 10 * k));
+                    pts.push(DVec3::new(i as f64, j as f64, k as f64) * l0 + DVec3::new(jitter(m), jitter(m + 1), jitter(m + 2)));
+                }
+            }
+        }
+        let mut grid = CellGrid::new(min, max, re + 0.002, 0.001, [3, 1, 1]);
+        let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
+        let ids: Vec<u32> = (0..pts.len() as u32).collect();
+        let mut perm = Vec::new();
+        grid.sort(&cells, &ids, &mut perm);
+        let pos: Vec<DVec3> = perm.iter().map(|&o| pts[o as usize]).collect();
+        let id: Vec<u32> = perm.iter().map(|&o| ids[o as usize]).collect();
+        grid.mark_blocks(|_| true);
+        grid.refresh_positions(&pos);
+        let n = pos.len();
+        let kind = vec![Kind::Fluid; n];
+        let group = vec![0u16; n];
+        let reference = ReferenceValues::cubic_lattice(l0, re);
+        let status: Vec<AtomicU8> = Vec::new();
+        let (mut nd, mut pressure, mut sums) = (vec![0.0; n], vec![0.0; n], vec![PackedSum::default(); n]);
+        let limit = 0.08 * reference.n0_grad / (3.0 * l0);
+        let c = params.sound_speed;
+        number_density_and_pressure(
+            &grid,
+            &pos,
+            &kind,
+            &group,
+            re,
+            reference.n0,
+            params.density,
+            c,
+            WallPressure::Extrapolated,
+            &status,
+            Zones::ALL,
+            Some(Packing { sums: &mut sums, limit, id: &id, slip: None }),
+            &mut nd,
+            &mut pressure,
+        );
+        // The step's own pass: its offsets from zero are its increments.
+        let (mut own_n, mut own, mut own_p) = (nd.clone(), vec![0.0; n], pressure.clone());
+        diffusion_step(
+            &grid,
+            &pos,
+            &kind,
+            re,
+            reference.n0,
+            reference.lambda0,
+            params.density,
+            c,
+            params.gravity,
+            params.density_diffusion,
+            params.dt,
+            true,
+            Zones::ALL,
+            &mut own_n,
+            &mut own,
+            &mut own_p,
+        );
+        assert!(own.iter().filter(|o| o.abs() > 0.0).count() > n / 2, "the jittered packing diffuses");
+        let vel = vec![DVec3::ZERO; n];
+        for packing in [None, Some((&sums[..], limit / PackedSum::STEPS))] {
+            for threads in [1, 2] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let mut fused = vec![0.0; n];
+                let mut out = vec![DVec3::ZERO; n];
+                pool.install(|| {
+                    correct_velocity(
+                        &grid,
+                        &pos,
+                        &vel,
+                        &kind,
+                        &group,
+                        &id,
+                        None,
+                        &pressure,
+                        &|_| params.density,
+                        re,
+                        reference.n0_grad,
+                        params.density * c * c,
+                        GradientForm::Corrected,
+                        WallPressure::Extrapolated,
+                        &status,
+                        params.dt,
+                        Zones::ALL,
+                        packing,
+                        Diffusion::of(&params, &reference, &nd),
+                        &mut fused,
+                        &mut out,
+                    )
+                });
+                for i in 0..n {
+                    assert_eq!(fused[i].to_bits(), own[i].to_bits(), "particle {i}: {} against {}", fused[i], own[i]);
+                }
+            }
+        }
     }
 }

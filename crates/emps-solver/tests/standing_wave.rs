@@ -200,6 +200,49 @@ fn measure(w: &Wave, sim: &mut Simulation, prerun: f64, periods: f64, wave_tune:
     Decay { peaks: peaks.iter().map(|q| q / q0).collect(), surface: eta_peaks, start_energy: e0 / w.energy(width) }
 }
 
+/// The opt-in benches' knobs from the environment (see [`standing_wave_energy`]).
+fn tune_from_env(p: &mut Parameters) {
+    if let Some(e) = env("RESTITUTION") {
+        p.restitution = e;
+    }
+    if let Some(d) = env("COLLISION") {
+        p.collision_distance = d;
+    }
+    if let Some(f) = env("MACH_FACTOR") {
+        p.sound_speed *= f;
+        p.dt = p.auto_dt();
+    }
+    if let Some(f) = env("DT_FACTOR") {
+        p.dt *= f;
+    }
+    if let Some(nu) = env("NU") {
+        p.viscosity = nu;
+    }
+    if let Some(re) = env("RE") {
+        p.effective_radius = re;
+    }
+    if let Some(dd) = env("DELTA") {
+        p.density_diffusion = dd;
+    }
+    if let Some(c) = env("PACKING") {
+        p.packing_correction = c;
+    }
+    if let Some(a) = env("AV") {
+        p.artificial_viscosity = a;
+    }
+    match std::env::var("GRADIENT").as_deref() {
+        Ok("study") => p.gradient = GradientForm::Study,
+        Ok("consistent") => p.gradient = GradientForm::Consistent,
+        _ => {}
+    }
+    if std::env::var("WALLP").as_deref() == Ok("density") {
+        p.wall_pressure = WallPressure::Density;
+    }
+    if std::env::var("SLIP").as_deref() == Ok("study") {
+        p.wall_slip = WallSlip::Study;
+    }
+}
+
 /// The method's loss, measured over a few periods: opt-in, every knob from the environment:
 /// `L0` (m, default 0.005), `AMP` (m, 0.01), `DEPTH` (0.1), `LENGTH` (0.4), `PERIODS` (4),
 /// `ALONG_Y=1` (the wave along the periodic axis: no end walls), `WIDTH` (spacings, 8),
@@ -222,47 +265,7 @@ fn standing_wave_energy() {
         width_cells: env("WIDTH").unwrap_or(8.0),
         wall_layers: env("WALL_LAYERS").unwrap_or(2.0) as usize,
     };
-    let mut sim = standing_wave(&w, std::env::var("LATTICE").is_err(), |p| {
-        if let Some(e) = env("RESTITUTION") {
-            p.restitution = e;
-        }
-        if let Some(d) = env("COLLISION") {
-            p.collision_distance = d;
-        }
-        if let Some(f) = env("MACH_FACTOR") {
-            p.sound_speed *= f;
-            p.dt = p.auto_dt();
-        }
-        if let Some(f) = env("DT_FACTOR") {
-            p.dt *= f;
-        }
-        if let Some(nu) = env("NU") {
-            p.viscosity = nu;
-        }
-        if let Some(re) = env("RE") {
-            p.effective_radius = re;
-        }
-        if let Some(dd) = env("DELTA") {
-            p.density_diffusion = dd;
-        }
-        if let Some(c) = env("PACKING") {
-            p.packing_correction = c;
-        }
-        if let Some(a) = env("AV") {
-            p.artificial_viscosity = a;
-        }
-        match std::env::var("GRADIENT").as_deref() {
-            Ok("study") => p.gradient = GradientForm::Study,
-            Ok("consistent") => p.gradient = GradientForm::Consistent,
-            _ => {}
-        }
-        if std::env::var("WALLP").as_deref() == Ok("density") {
-            p.wall_pressure = WallPressure::Density;
-        }
-        if std::env::var("SLIP").as_deref() == Ok("study") {
-            p.wall_slip = WallSlip::Study;
-        }
-    });
+    let mut sim = standing_wave(&w, std::env::var("LATTICE").is_err(), tune_from_env);
     let wave_av = env("WAVE_AV");
     let decay = measure(
         &w,
@@ -345,48 +348,7 @@ fn vortex_array_decay() {
     params.periodic_y = true;
     params.wall_slip = WallSlip::Free;
     params.dt = params.auto_dt();
-    if let Some(nu) = env("NU") {
-        params.viscosity = nu;
-    }
-    if let Some(d) = env("DELTA") {
-        params.density_diffusion = d;
-    }
-    if let Some(c) = env("PACKING") {
-        params.packing_correction = c;
-    }
-    if let Some(re) = env("RE") {
-        params.effective_radius = re;
-    }
-    if let Some(e) = env("RESTITUTION") {
-        params.restitution = e;
-    }
-    if let Some(d) = env("COLLISION") {
-        params.collision_distance = d;
-    }
-    if let Some(f) = env("MACH_FACTOR") {
-        params.sound_speed *= f;
-        params.dt = params.auto_dt();
-    }
-    if let Some(f) = env("DT_FACTOR") {
-        params.dt *= f;
-    }
-    match std::env::var("GRADIENT").as_deref() {
-        Ok("study") => params.gradient = GradientForm::Study,
-        Ok("consistent") => params.gradient = GradientForm::Consistent,
-        _ => {}
-    }
-    if std::env::var("WALLP").as_deref() == Ok("density") {
-        params.wall_pressure = WallPressure::Density;
-    }
-    if std::env::var("SLIP").as_deref() == Ok("study") {
-        params.wall_slip = WallSlip::Study;
-    }
-    if let Some(a) = env("AV") {
-        params.artificial_viscosity = a;
-    }
-    if std::env::var("NOGRAV").is_ok() {
-        params.gravity = DVec3::ZERO;
-    }
+    tune_from_env(&mut params);
     if std::env::var("LATTICE").is_err() {
         initial::hydrostatic(&mut particles, DVec3::ZERO, &params).unwrap();
     }
@@ -405,11 +367,9 @@ fn vortex_array_decay() {
                 s2 += p.vel[i].length_squared();
                 cnt += 1.0;
                 mx = mx.max(p.vel[i].length());
-            }
-        }
-        for i in 0..p.len() {
-            if p.kind[i] == Kind::Fluid && !damp_free {
-                p.vel[i] = DVec3::ZERO;
+                if !damp_free {
+                    p.vel[i] = DVec3::ZERO;
+                }
             }
         }
         if sim.state.step.is_multiple_of(250) {
@@ -455,26 +415,25 @@ fn vortex_array_decay() {
                 for cell in [0.02, 0.04, 0.08] {
                     let nx = (length / cell).ceil() as usize;
                     let nz = (depth / cell).ceil().max(1.0) as usize;
+                    let cell_of = |x: DVec3| {
+                        let c = |v: f64, n: usize| ((v / cell).floor().max(0.0) as usize).min(n - 1);
+                        c(x.x, nx) + nx * (c(x.y.rem_euclid(width), nx) + nx * c(x.z, nz))
+                    };
+                    let fluid: Vec<usize> = (0..p.len()).filter(|&i| p.kind[i] == Kind::Fluid).collect();
                     let mut sums = vec![(DVec3::ZERO, 0.0f64); nx * nx * nz];
-                    for i in 0..p.len() {
-                        if p.kind[i] == Kind::Fluid {
-                            let x = p.pos[i];
-                            let c = |v: f64, n: usize| ((v / cell).floor().max(0.0) as usize).min(n - 1);
-                            let k = c(x.x, nx) + nx * (c(x.y.rem_euclid(width), nx) + nx * c(x.z, nz));
-                            sums[k].0 += p.vel[i];
-                            sums[k].1 += 1.0;
-                        }
+                    for &i in &fluid {
+                        let k = cell_of(p.pos[i]);
+                        sums[k].0 += p.vel[i];
+                        sums[k].1 += 1.0;
                     }
-                    let (mut e, mut n) = (0.0, 0.0);
-                    for i in 0..p.len() {
-                        if p.kind[i] == Kind::Fluid {
-                            let x = p.pos[i];
-                            let c = |v: f64, n: usize| ((v / cell).floor().max(0.0) as usize).min(n - 1);
-                            let k = c(x.x, nx) + nx * (c(x.y.rem_euclid(width), nx) + nx * c(x.z, nz));
-                            e += (sums[k].0 / sums[k].1).length_squared();
-                            n += 1.0;
-                        }
-                    }
+                    let e: f64 = fluid
+                        .iter()
+                        .map(|&i| {
+                            let (v, m) = sums[cell_of(p.pos[i])];
+                            (v / m).length_squared()
+                        })
+                        .sum();
+                    let n = fluid.len() as f64;
                     eprintln!("   rms of the mean velocity over cells of {cell} m: {:.4} m/s", (e / n).sqrt());
                 }
             }
