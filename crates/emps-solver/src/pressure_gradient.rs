@@ -254,6 +254,21 @@ mod tests {
     use crate::kernel::{weight_gradient, ReferenceValues};
     use crate::number_density::{number_density_and_pressure, Packing};
 
+    /// A grid over `pts` (all freely moving), sorted by cell: the grid, the points in its order
+    /// and their ids (their places in `pts`).
+    fn sorted_grid(pts: &[DVec3], min: DVec3, max: DVec3, re: f64) -> (CellGrid, Vec<DVec3>, Vec<u32>) {
+        let mut grid = CellGrid::new(min, max, re + 0.002, 0.001, [3, 1, 1]);
+        let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
+        let ids: Vec<u32> = (0..pts.len() as u32).collect();
+        let mut perm = Vec::new();
+        grid.sort(&cells, &ids, &mut perm);
+        let pos: Vec<DVec3> = perm.iter().map(|&o| pts[o as usize]).collect();
+        let id: Vec<u32> = perm.iter().map(|&o| ids[o as usize]).collect();
+        grid.mark_blocks(|_| true);
+        grid.refresh_positions(&pos);
+        (grid, pos, id)
+    }
+
     /// The gradient of a linear pressure field `rho0 g (h - z)` over fluid on a lattice whose
     /// layers spread apart upwards (spacing l0 (1 + a k) at layer k), the symmetric form's
     /// zeroth-order term `2 P grad C` at its plainest. Returns, as the mean of `-grad_z P / (rho0
@@ -281,15 +296,7 @@ mod tests {
         }
         let top = layer(nz - 1);
         let (min, max) = (DVec3::splat(-0.05), DVec3::new(0.2, 0.2, top + 0.05));
-        let mut grid = CellGrid::new(min, max, re + 0.002, 0.001, [3, 1, 1]);
-        let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
-        let ids: Vec<u32> = (0..pts.len() as u32).collect();
-        let mut perm = Vec::new();
-        grid.sort(&cells, &ids, &mut perm);
-        let pos: Vec<DVec3> = perm.iter().map(|&o| pts[o as usize]).collect();
-        let id: Vec<u32> = perm.iter().map(|&o| ids[o as usize]).collect();
-        grid.mark_blocks(|_| true);
-        grid.refresh_positions(&pos);
+        let (grid, pos, id) = sorted_grid(&pts, min, max, re);
         let n = pos.len();
         let kind = vec![Kind::Fluid; n];
         let group = vec![0u16; n];
@@ -417,15 +424,7 @@ mod tests {
                 }
             }
         }
-        let mut grid = CellGrid::new(min, max, re + 0.002, 0.001, [3, 1, 1]);
-        let cells: Vec<u32> = pts.iter().map(|p| grid.cell_of(*p)).collect();
-        let ids: Vec<u32> = (0..pts.len() as u32).collect();
-        let mut perm = Vec::new();
-        grid.sort(&cells, &ids, &mut perm);
-        let pos: Vec<DVec3> = perm.iter().map(|&o| pts[o as usize]).collect();
-        let id: Vec<u32> = perm.iter().map(|&o| ids[o as usize]).collect();
-        grid.mark_blocks(|_| true);
-        grid.refresh_positions(&pos);
+        let (grid, pos, id) = sorted_grid(&pts, min, max, re);
         let n = pos.len();
         let kind = vec![Kind::Fluid; n];
         let group = vec![0u16; n];
