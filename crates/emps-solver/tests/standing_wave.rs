@@ -241,6 +241,9 @@ fn tune_from_env(p: &mut Parameters) {
     if std::env::var("SLIP").as_deref() == Ok("study") {
         p.wall_slip = WallSlip::Study;
     }
+    if let Some(f) = env("G_FACTOR") {
+        p.gravity *= f;
+    }
 }
 
 /// The method's loss, measured over a few periods: opt-in, every knob from the environment:
@@ -248,7 +251,7 @@ fn tune_from_env(p: &mut Parameters) {
 /// `ALONG_Y=1` (the wave along the periodic axis: no end walls), `WIDTH` (spacings, 8),
 /// `WALL_LAYERS` (2), `LATTICE=1` (lattice start instead of hydrostatic), `PRERUN=S` (S seconds
 /// of still water first), `RESTITUTION`, `COLLISION` (x l0), `MACH_FACTOR` (c x f), `DT_FACTOR`,
-/// `NU`, `RE` (x l0), `AV` (artificial viscosity; `WAVE_AV` sets it anew when the wave starts),
+/// `NU`, `RE` (x l0), `G_FACTOR` (gravity x f), `AV` (artificial viscosity; `WAVE_AV` sets it anew when the wave starts),
 /// `DELTA` (density diffusion), `PACKING` (the packing correction's cut-off),
 /// `GRADIENT=study|consistent`, `WALLP=density`, `SLIP=study` (default free slip). For example
 /// `L0=0.01 PERIODS=3 cargo test --release -p emps-solver --test standing_wave -- --ignored --nocapture`.
