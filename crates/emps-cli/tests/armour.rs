@@ -156,22 +156,45 @@ fn the_shipped_armour_case_runs_short() {
     assert!(std::fs::read_to_string(out.join("instruments/g_toe.csv")).unwrap().lines().count() > 2);
 }
 
-/// Opt-in (`cargo test --release -p emps-cli --test armour -- --ignored --nocapture`, about 8
+/// Opt-in (`cargo test --release -p emps-cli --test armour -- --ignored --nocapture`, about 10
 /// minutes on 2 cores): four tetrapods dropped onto a 1:1.5 slope and the floor, settled, then
-/// 10 s in 0.15 m of still water (docs/armour.md). No block displaced; no creeping (the largest
-/// displacement changes by less than l0 / 10 from t = 1 s to the end); prints how fast the
-/// fastest point of any block moves.
+/// 10 s in 0.15 m of still water (docs/armour.md), with the case file's defaults. No block
+/// displaced; no creeping (the largest displacement changes by less than l0 / 10 from t = 1 s to
+/// the end); prints how fast the fastest point of any block moves. With the defaults it is not
+/// below 1 mm/s (the packing correction keeps the still water jostling: docs/armour.md).
 #[test]
 #[ignore = "long run (minutes); see the doc comment"]
 fn a_still_armour_layer_stays_at_rest_for_ten_seconds() {
+    still_layer("");
+}
+
+/// Opt-in, as the test above (about 10 minutes): the same layer with `packing_correction = 0`
+/// (the buoyancy of a block at rest then 1.3 % short, docs/validation.md) does not jitter either:
+/// from 5 s on, the fastest point of any block (its centre's speed plus its spin times 64 mm, the
+/// tetrapod's reach) is below 1 mm/s at every output.
+#[test]
+#[ignore = "long run (minutes); see the doc comment"]
+fn without_the_packing_correction_a_still_armour_layer_does_not_jitter() {
+    let late = still_layer("packing_correction = 0\n");
+    let largest = late.iter().cloned().fold(0.0, f64::max);
+    assert!(late.len() >= 90, "{} outputs from 5 s", late.len());
+    assert!(largest < 1e-3, "a block's fastest point reached {largest} m/s after 5 s");
+}
+
+/// Runs the still layer with `extra` in `[simulation]`, asserts that no block is displaced and
+/// none creeps, prints the jitter and gives the fastest point of any block at each output from
+/// 5 s on (m/s).
+fn still_layer(extra: &str) -> Vec<f64> {
     let dir = tempfile::tempdir().unwrap();
     let case = dir.path().join("armour.toml");
     std::fs::write(
         &case,
-        "[simulation]\nspacing = 0.01\nend_time = 10.0\n\n[output]\ninterval = 0.05\nsnapshots = false\n\n\
-         [tank]\nmin = [0.0, 0.0, 0.0]\nmax = [0.6, 0.3, 0.4]\n\n[[fluid]]\nmin = [0.0, 0.0, 0.0]\nmax = [0.6, 0.3, 0.15]\n\n\
-         [[slope]]\ntoe = 0.2\ngradient = 0.6667\ncrest = 0.25\n\n\
-         [[armour]]\nshape = \"tetrapod\"\ndensity = 2300.0\ncount = 4\nmin = [0.3, 0.0, 0.28]\nmax = [0.6, 0.3, 0.45]\nseed = 5\n",
+        format!(
+            "[simulation]\nspacing = 0.01\nend_time = 10.0\n{extra}\n[output]\ninterval = 0.05\nsnapshots = false\n\n\
+             [tank]\nmin = [0.0, 0.0, 0.0]\nmax = [0.6, 0.3, 0.4]\n\n[[fluid]]\nmin = [0.0, 0.0, 0.0]\nmax = [0.6, 0.3, 0.15]\n\n\
+             [[slope]]\ntoe = 0.2\ngradient = 0.6667\ncrest = 0.25\n\n\
+             [[armour]]\nshape = \"tetrapod\"\ndensity = 2300.0\ncount = 4\nmin = [0.3, 0.0, 0.28]\nmax = [0.6, 0.3, 0.45]\nseed = 5\n"
+        ),
     )
     .unwrap();
     let out = dir.path().join("out");
@@ -198,4 +221,5 @@ fn a_still_armour_layer_stays_at_rest_for_ten_seconds() {
         late.iter().cloned().fold(0.0, f64::max),
         100.0 * late.iter().filter(|v| **v < 1e-3).count() as f64 / late.len() as f64
     );
+    late
 }
