@@ -269,6 +269,51 @@ mod tests {
         (grid, pos, id)
     }
 
+    /// The pass over fluid particles at rest on a sorted grid (no walls, no slip, the corrected
+    /// normalisation): each particle's `-grad P / rho0 dt` as a velocity, with the density
+    /// diffusion's offsets written into `offset` where `diffusion` is given.
+    #[allow(clippy::too_many_arguments)]
+    fn fluid_gradient(
+        (grid, pos, id): (&CellGrid, &[DVec3], &[u32]),
+        pressure: &[f64],
+        rho0: f64,
+        re: f64,
+        n0_grad: f64,
+        stiffness: f64,
+        dt: f64,
+        packing: Option<(&[PackedSum], f64)>,
+        diffusion: Option<crate::number_density::Diffusion<'_>>,
+        offset: &mut [f64],
+    ) -> Vec<DVec3> {
+        let n = pos.len();
+        let mut out = vec![DVec3::ZERO; n];
+        let status: Vec<AtomicU8> = Vec::new();
+        correct_velocity(
+            grid,
+            pos,
+            &vec![DVec3::ZERO; n],
+            &vec![Kind::Fluid; n],
+            &vec![0u16; n],
+            id,
+            None,
+            pressure,
+            &|_| rho0,
+            re,
+            n0_grad,
+            stiffness,
+            GradientForm::Corrected,
+            WallPressure::Extrapolated,
+            &status,
+            dt,
+            Zones::ALL,
+            packing,
+            diffusion,
+            offset,
+            &mut out,
+        );
+        out
+    }
+
     /// The gradient of a linear pressure field `rho0 g (h - z)` over fluid on a lattice whose
     /// layers spread apart upwards (spacing l0 (1 + a k) at layer k), the symmetric form's
     /// zeroth-order term `2 P grad C` at its plainest. Returns, as the mean of `-grad_z P / (rho0
@@ -324,7 +369,6 @@ mod tests {
             &mut nd,
             &mut scratch,
         );
-        let vel = vec![DVec3::ZERO; n];
         let inside = |p: DVec3| {
             let m = 3.0 * l0;
             p.x > m && p.y > m && p.z > m && p.x < (nx - 1) as f64 * l0 - m && p.y < (nx - 1) as f64 * l0 - m && p.z < top - m
@@ -332,30 +376,7 @@ mod tests {
         let picked: Vec<usize> = (0..n).filter(|&i| inside(pos[i])).collect();
         assert!(picked.len() > 100, "{} particles inside", picked.len());
         let mean = |packing: Option<(&[PackedSum], f64)>| {
-            let mut out = vec![DVec3::ZERO; n];
-            correct_velocity(
-                &grid,
-                &pos,
-                &vel,
-                &kind,
-                &group,
-                &id,
-                None,
-                &pressure,
-                &|_| rho0,
-                re,
-                reference.n0_grad,
-                rho0 * 400.0,
-                GradientForm::Corrected,
-                WallPressure::Extrapolated,
-                &status,
-                1.0,
-                Zones::ALL,
-                packing,
-                None,
-                &mut [],
-                &mut out,
-            );
+            let out = fluid_gradient((&grid, &pos, &id), &pressure, rho0, re, reference.n0_grad, rho0 * 400.0, 1.0, packing, None, &mut []);
             // u = -grad P / rho0 dt with dt = 1: -grad_z P / (rho0 g) = u_z / g.
             (picked.iter().map(|&i| out[i].z / g).sum::<f64>() / picked.len() as f64, out)
         };
@@ -470,35 +491,24 @@ mod tests {
             &mut own_p,
         );
         assert!(own.iter().filter(|o| o.abs() > 0.0).count() > n / 2, "the jittered packing diffuses");
-        let vel = vec![DVec3::ZERO; n];
         for packing in [None, Some((&sums[..], limit / PackedSum::STEPS))] {
             for threads in [1, 2] {
                 let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
                 let mut fused = vec![0.0; n];
-                let mut out = vec![DVec3::ZERO; n];
+                let (rho0, stiffness) = (params.density, params.density * c * c);
+                let diffusion = Diffusion::of(&params, &reference, &nd);
                 pool.install(|| {
-                    correct_velocity(
-                        &grid,
-                        &pos,
-                        &vel,
-                        &kind,
-                        &group,
-                        &id,
-                        None,
+                    fluid_gradient(
+                        (&grid, &pos, &id),
                         &pressure,
-                        &|_| params.density,
+                        rho0,
                         re,
                         reference.n0_grad,
-                        params.density * c * c,
-                        GradientForm::Corrected,
-                        WallPressure::Extrapolated,
-                        &status,
+                        stiffness,
                         params.dt,
-                        Zones::ALL,
                         packing,
-                        Diffusion::of(&params, &reference, &nd),
+                        diffusion,
                         &mut fused,
-                        &mut out,
                     )
                 });
                 for i in 0..n {

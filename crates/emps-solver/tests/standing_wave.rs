@@ -326,7 +326,8 @@ fn a_standing_wave_starts_as_linear_theory_and_loses_no_more_than_this_version()
 /// the lattice's planes (the strain turns at every angle), unlike the shear layers along them,
 /// so its decay measures the bulk method's own dissipation of such a flow, away from the free
 /// surface's dynamics. Opt-in: `L0` (0.01), `U` (0.05 m/s), `DEPTH` (0.05), `LENGTH` (0.4),
-/// `TIME` (2 s), `NU`, `DELTA`, `PACKING`, `RE`.
+/// `TIME` (2 s), and the method's knobs of [`standing_wave_energy`] (`NU`, `DELTA`, `PACKING`,
+/// `RE`, `G_FACTOR`, ...).
 #[test]
 #[ignore]
 fn vortex_array_decay() {
