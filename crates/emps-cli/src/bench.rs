@@ -46,6 +46,10 @@ pub struct BenchArgs {
     /// default 0.08, as the case file's; 0 times the gradient without it).
     #[arg(long, default_value_t = emps_solver::params::DEFAULT_PACKING_CORRECTION)]
     packing_correction: f64,
+    /// The time constant of the packing correction's running average, in seconds (the case
+    /// file's `packing_time`; default 3, as the case file's; 0 takes out the step's own mean).
+    #[arg(long, default_value_t = emps_solver::params::DEFAULT_PACKING_TIME)]
+    packing_time: f64,
     /// Density diffusion's step in the pressure gradient's pass (the case file's
     /// `fused_diffusion = true`).
     #[arg(long)]
@@ -83,8 +87,10 @@ fn bench_instruments(count: usize, loads: usize, l0: f64) -> Vec<emps_io::instru
 
 /// The benchmark case: a water column 0.1 m long (x), 0.3 m across (y), 0.2 m high, at one end of
 /// a tank five columns long (0.5 x 0.3 x 0.22 m inside), 2 wall + 2 dummy layers, released at t = 0;
-/// `density_diffusion`, `packing_correction` and `fused_diffusion` as in the case file (0: none).
-pub fn dam_break(l0: f64, density_diffusion: f64, packing_correction: f64, fused_diffusion: bool) -> Result<Simulation> {
+/// `density_diffusion`, `packing_correction`, `packing_time` and `fused_diffusion` as `a` has them
+/// (as in the case file; 0: none).
+fn dam_break(a: &BenchArgs) -> Result<Simulation> {
+    let l0 = a.spacing;
     let interior = Box3 { min: DVec3::ZERO, max: DVec3::new(0.5, 0.3, 0.22) };
     let spec = SceneSpec {
         spacing: l0,
@@ -99,9 +105,10 @@ pub fn dam_break(l0: f64, density_diffusion: f64, packing_correction: f64, fused
     let u_max = (2.0 * 9.81 * 0.2f64).sqrt();
     let margin = DVec3::splat(6.0 * l0);
     let mut params = Parameters::new(l0, u_max, interior.min - margin, interior.max + margin + DVec3::new(0.0, 0.0, 0.2));
-    params.density_diffusion = density_diffusion;
-    params.packing_correction = packing_correction;
-    params.fused_diffusion = fused_diffusion;
+    params.density_diffusion = a.density_diffusion;
+    params.packing_correction = a.packing_correction;
+    params.packing_time = a.packing_time;
+    params.fused_diffusion = a.fused_diffusion;
     // The case file's own checks (range, explicit stability), which `Simulation::new` makes:
     // of the bench's parameters only these flags can fail them.
     Simulation::new(params, particles, gates, bodies).map_err(|e| match e {
@@ -123,7 +130,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         Some(n) if n > 1 => return crate::ranks::run_threads(n, |c| split(&a, c)),
         _ => {}
     }
-    let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction, a.fused_diffusion)?;
+    let mut sim = dam_break(&a)?;
     set_filter(&mut sim, &a)?;
     for _ in 0..20 {
         sim.advance()?;
@@ -169,6 +176,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "instruments_ms_per_step": observing,
             "density_diffusion": a.density_diffusion,
             "packing_correction": a.packing_correction,
+            "packing_time": a.packing_time,
             "fused_diffusion": a.fused_diffusion,
         });
         println!("{}", serde_json::to_string_pretty(&j)?);
@@ -182,7 +190,12 @@ pub fn run(a: BenchArgs) -> Result<()> {
             rayon::current_num_threads(),
             sim.filter().name(),
             if a.density_diffusion > 0.0 { format!(", density diffusion {}", a.density_diffusion) } else { String::new() }
-                + &if a.packing_correction > 0.0 { format!(", packing correction {}", a.packing_correction) } else { String::new() }
+                + &if a.packing_correction > 0.0 {
+                    format!(", packing correction {}", a.packing_correction)
+                        + &if a.packing_time > 0.0 { format!(" (averaged over {} s)", a.packing_time) } else { String::new() }
+                } else {
+                    String::new()
+                }
                 + if a.fused_diffusion && a.density_diffusion > 0.0 { " (its step in the gradient's pass)" } else { "" }
         );
         println!(
@@ -229,7 +242,7 @@ fn split(a: &BenchArgs, comm: std::sync::Arc<dyn emps_solver::Comm>) -> Result<(
     if a.instruments + a.loads > 0 {
         anyhow::bail!("--instruments and --loads time the instruments on one rank; leave them out of a split benchmark");
     }
-    let mut sim = dam_break(a.spacing, a.density_diffusion, a.packing_correction, a.fused_diffusion)?;
+    let mut sim = dam_break(a)?;
     set_filter(&mut sim, a)?;
     let n = sim.state.particles.len();
     Simulation::check_ranks(&sim.params, comm.size())?;

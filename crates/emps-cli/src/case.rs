@@ -352,6 +352,9 @@ pub struct SimulationSection {
     pub density_diffusion: Option<f64>,
     #[serde(default = "default_packing_correction")]
     pub packing_correction: f64,
+    /// The packing correction's running average's time constant (s; `Parameters::packing_time`).
+    #[serde(default = "default_packing_time")]
+    pub packing_time: f64,
     /// Density diffusion's step in the pressure gradient's pass (`Parameters::fused_diffusion`).
     #[serde(default)]
     pub fused_diffusion: bool,
@@ -359,6 +362,10 @@ pub struct SimulationSection {
 
 fn default_packing_correction() -> f64 {
     emps_solver::params::DEFAULT_PACKING_CORRECTION
+}
+
+fn default_packing_time() -> f64 {
+    emps_solver::params::DEFAULT_PACKING_TIME
 }
 
 fn default_initial_state() -> InitialState {
@@ -978,6 +985,7 @@ impl Case {
         params.artificial_viscosity = s.artificial_viscosity;
         params.density_diffusion = s.density_diffusion.unwrap_or(emps_solver::params::DEFAULT_DENSITY_DIFFUSION);
         params.packing_correction = s.packing_correction;
+        params.packing_time = s.packing_time;
         params.fused_diffusion = s.fused_diffusion;
         params.dt = s.dt.unwrap_or_else(|| params.auto_dt());
         params.validate().map_err(|e| {

@@ -528,6 +528,20 @@ impl LastGood {
     }
 }
 
+/// The parameters that differ between a checkpoint's and a case's, as `name: CHECKPOINT against
+/// CASE`.
+fn differing_parameters(checkpoint: &emps_solver::Parameters, case: &emps_solver::Parameters) -> String {
+    let (a, b) = (serde_json::to_value(checkpoint).unwrap_or_default(), serde_json::to_value(case).unwrap_or_default());
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        return String::new();
+    };
+    a.iter()
+        .filter(|(k, v)| b.get(*k) != Some(v))
+        .map(|(k, v)| format!("{k}: {v} against {}", b.get(k).map_or("none".to_string(), |w| w.to_string())))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 fn header(sim: &Simulation, outputs: &Outputs) -> Header {
     Header {
         step: sim.state.step,
@@ -539,6 +553,7 @@ fn header(sim: &Simulation, outputs: &Outputs) -> Header {
         extra: outputs.state(),
         grid_drift: None,
         density_offset: false,
+        packing_average: false,
     }
 }
 
@@ -584,8 +599,9 @@ pub fn check(a: CheckArgs) -> Result<()> {
     }
     if p.packing_correction > 0.0 {
         println!(
-            "  packing correction: on, surface cut-off {} (the mean of the gradient's zeroth-order term taken out of the fluid's pressure gradient)",
-            p.packing_correction
+            "  packing correction: on, surface cut-off {} (the mean of the gradient's zeroth-order term taken out of the fluid's pressure gradient{})",
+            p.packing_correction,
+            if p.packing_time > 0.0 { format!(", as each particle's running average over {} s", p.packing_time) } else { String::new() }
         );
     } else {
         println!("  packing correction: off (the study's gradient)");
@@ -730,9 +746,15 @@ pub fn run_rank(a: &RunArgs, comm: Option<Arc<dyn Comm>>) -> Result<()> {
         let (h, particles, grid) = read_checkpoint(&path).with_context(|| "cannot resume".to_string())?;
         if h.params != case.params {
             bail!(
-                "{}: the case's parameters differ from the checkpoint's in {}; resume with the case file the run started from",
+                "{}: the case's parameters differ from the checkpoint's in {} ({}); resume with the case file the run started from{}",
                 a.case.display(),
-                path.display()
+                path.display(),
+                differing_parameters(&h.params, &case.params),
+                if h.params.packing_time != case.params.packing_time && h.params.packing_time == 0.0 {
+                    " (a checkpoint written before emps had packing_time resumes with packing_time = 0 in [simulation])"
+                } else {
+                    ""
+                }
             );
         }
         if h.gates != built.1 {

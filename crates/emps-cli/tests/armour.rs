@@ -158,27 +158,21 @@ fn the_shipped_armour_case_runs_short() {
 
 /// Opt-in (`cargo test --release -p emps-cli --test armour -- --ignored --nocapture`, about 10
 /// minutes on 2 cores): four tetrapods dropped onto a 1:1.5 slope and the floor, settled, then
-/// 10 s in 0.15 m of still water (docs/armour.md), with the case file's defaults. No block
-/// displaced; no creeping (the largest displacement changes by less than l0 / 10 from t = 1 s to
-/// the end); prints how fast the fastest point of any block moves. With the defaults it is not
-/// below 1 mm/s (the packing correction keeps the still water jostling: docs/armour.md).
+/// 10 s in 0.15 m of still water (docs/armour.md), with the case file's defaults (the packing
+/// correction's running average over 3 s among them). No block displaced; no creeping (the
+/// largest displacement changes by less than l0 / 10 from t = 1 s to the end); from 5 s on the
+/// fastest point of any block (its centre's speed plus its spin times 64 mm, the tetrapod's
+/// reach) is below 1 mm/s at 95 % of the outputs at least, and below 2 mm/s at all of them (a
+/// block rocks on its contacts now and then, by microns: docs/armour.md has the figures).
 #[test]
 #[ignore = "long run (minutes); see the doc comment"]
 fn a_still_armour_layer_stays_at_rest_for_ten_seconds() {
-    still_layer("");
-}
-
-/// Opt-in, as the test above (about 10 minutes): the same layer with `packing_correction = 0`
-/// (the buoyancy of a block at rest then 1.3 % short, docs/validation.md) does not jitter either:
-/// from 5 s on, the fastest point of any block (its centre's speed plus its spin times 64 mm, the
-/// tetrapod's reach) is below 1 mm/s at every output.
-#[test]
-#[ignore = "long run (minutes); see the doc comment"]
-fn without_the_packing_correction_a_still_armour_layer_does_not_jitter() {
-    let late = still_layer("packing_correction = 0\n");
-    let largest = late.iter().cloned().fold(0.0, f64::max);
+    let late = still_layer("");
     assert!(late.len() >= 90, "{} outputs from 5 s", late.len());
-    assert!(largest < 1e-3, "a block's fastest point reached {largest} m/s after 5 s");
+    let below = late.iter().filter(|v| **v < 1e-3).count() as f64 / late.len() as f64;
+    assert!(below >= 0.95, "{:.0} % of the outputs from 5 s below 1 mm/s", 100.0 * below);
+    let largest = late.iter().cloned().fold(0.0, f64::max);
+    assert!(largest < 2e-3, "a block's fastest point reached {largest} m/s after 5 s");
 }
 
 /// Runs the still layer with `extra` in `[simulation]`, asserts that no block is displaced and

@@ -76,10 +76,15 @@ fn means(path: &Path, from: f64) -> Vec<f64> {
     (1..rows[0].len()).map(|k| rows.iter().map(|r| r[k]).sum::<f64>() / rows.len() as f64).collect()
 }
 
+/// The still water is read from this time (s) to the end, 3 s: the packing correction's running
+/// average (3 s) builds up from the run's start, and before it has, the water reads as with
+/// density diffusion alone (over 0.4-0.8 s the side wall's load is 3.4 % short: docs/validation.md).
+const FROM: f64 = 2.0;
+
 #[test]
 fn instruments_read_still_water() {
     let dir = tempfile::tempdir().unwrap();
-    let case = still_case(dir.path(), 0.8, INSTRUMENTS);
+    let case = still_case(dir.path(), 3.0, INSTRUMENTS);
     let out = dir.path().join("out");
     ok(emps(&["run", s(&case), "-o", s(&out), "--quiet"]));
     let ins = out.join("instruments");
@@ -110,7 +115,7 @@ fn instruments_read_still_water() {
         let mean = twin[from..=step].iter().map(|t| t[1]).sum::<f64>() / (step + 1 - from) as f64;
         assert!((row[5] - mean).abs() <= 1e-9 * mean.abs().max(1.0), "row {r}: {} against {mean}", row[5]);
     }
-    let late: Vec<&Vec<f64>> = side.iter().filter(|row| row[0] >= 0.4).collect();
+    let late: Vec<&Vec<f64>> = side.iter().filter(|row| row[0] >= FROM).collect();
     let sd = |k: usize| {
         let m = late.iter().map(|r| r[k]).sum::<f64>() / late.len() as f64;
         (late.iter().map(|r| (r[k] - m).powi(2)).sum::<f64>() / late.len() as f64).sqrt()
@@ -118,16 +123,16 @@ fn instruments_read_still_water() {
     eprintln!("side sensor in still water: standard deviation {:.1} Pa raw, {:.1} Pa as a 5 ms mean", sd(1), sd(5));
 
     let (rho_g, width) = (1000.0 * 9.81, 0.1);
-    let level = means(&ins.join("level.csv"), 0.4)[0];
+    let level = means(&ins.join("level.csv"), FROM)[0];
     // The column compresses under its weight (about 1 %) and its top layer is not full.
     eprintln!("gauge level {level:.4} m (filled to 0.15)");
     assert!((level - 0.15).abs() < 0.01, "level {level}");
     // The floor carries the water's weight; the side wall rho g h^2 / 2 per width, at h / 3.
-    let floor = means(&ins.join("floor_load.csv"), 0.4);
+    let floor = means(&ins.join("floor_load.csv"), FROM);
     let weight = rho_g * 0.1 * 0.1 * 0.15;
     eprintln!("floor load {:.3} N against the weight {weight:.3} N", -floor[2]);
     assert!((-floor[2] / weight - 1.0).abs() < 0.03, "floor {floor:?}");
-    let wall = means(&ins.join("wall_load.csv"), 0.4);
+    let wall = means(&ins.join("wall_load.csv"), FROM);
     let thrust = 0.5 * rho_g * level * level * width;
     eprintln!(
         "side wall load {:.3} N against rho g h^2 b / 2 = {thrust:.3} N; arm {:.4} m against h / 3 = {:.4}",
@@ -146,16 +151,17 @@ fn instruments_read_still_water() {
     // is short of h by the compression and by its own estimate of the top layer.
     let depth = 0.15;
     for (name, z, tolerance) in [("floor", 0.0, 0.02), ("side", 0.04, 0.05), ("middle", 0.07, 0.08)] {
-        let p = means(&ins.join(format!("{name}.csv")), 0.4)[0];
+        let p = means(&ins.join(format!("{name}.csv")), FROM)[0];
         let hydro = rho_g * (depth - z);
         eprintln!("{name}: {p:.1} Pa against rho0 g h = {hydro:.1} Pa ({:.3})", p / hydro);
         assert!((p / hydro - 1.0).abs() < tolerance, "{name}: {p} against {hydro}");
     }
-    let probe = means(&ins.join("middle.csv"), 0.4);
+    let probe = means(&ins.join("middle.csv"), FROM);
     eprintln!("probe: mean velocity {:?} m/s", &probe[1..4]);
-    // The column started on the lattice still settles at t = 0.4-0.8 s: mean u_z -0.0087 m/s
-    // with the particles of a cell in their earlier order, -0.0113 m/s sorted by id (rounding
-    // alone moves it), about 1 % of sqrt(g h).
+    // The column started on the lattice still settled at t = 0.4-0.8 s, when this test read
+    // from then: mean u_z -0.0087 m/s with the particles of a cell in their earlier order,
+    // -0.0113 m/s sorted by id (rounding alone moves it), about 1 % of sqrt(g h); from 2 s
+    // with the running average, under 2e-4 m/s.
     assert!(probe[1..4].iter().all(|v| v.abs() < 0.02) && probe[4] == 1.0, "{probe:?}");
 }
 

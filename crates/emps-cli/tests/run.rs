@@ -126,8 +126,16 @@ fn a_run_with_density_diffusion_is_the_same_resumed_and_on_one_or_two_threads() 
 /// threads, resumed, and on two and three ranks, and it changes the run.
 #[test]
 fn a_run_with_the_packing_correction_is_the_same_resumed_and_on_one_or_two_threads() {
-    // The case file's defaults.
-    same_resumed_on_threads_and_ranks("", "packing_correction = 0");
+    // The step's own mean.
+    same_resumed_on_threads_and_ranks("packing_time = 0", "packing_correction = 0");
+}
+
+/// The case file's defaults: the packing correction's running averages are kept in the
+/// checkpoint and travel between slabs; a run is the same on one and two threads, resumed, on
+/// two and three ranks, and it differs from the run that takes out the step's own mean.
+#[test]
+fn a_run_with_the_packing_corrections_running_average_is_the_same_resumed_and_on_one_or_two_threads() {
+    same_resumed_on_threads_and_ranks("", "packing_time = 0");
 }
 
 /// Density diffusion's step taken in the gradient's pass (`fused_diffusion`) reads the halo's
@@ -149,6 +157,9 @@ fn same_resumed_on_threads_and_ranks(extra: &str, other: &str) {
     ok(emps(&["run", s(&case), "-o", s(&part), "--end-time", "0.03", "--quiet"]));
     let (h, p, _) = emps_io::checkpoint::read_checkpoint(&part.join("checkpoint.bin")).unwrap();
     assert!(h.density_offset && p.density_offset.iter().any(|&o| o != 0.0), "the checkpoint keeps the offsets");
+    let averaged = h.params.packing_correction > 0.0 && h.params.packing_time > 0.0;
+    assert_eq!(h.packing_average, averaged, "the checkpoint keeps the running averages where the case has them");
+    assert!(!averaged || p.packing_average.iter().flatten().any(|&c| c != 0.0), "the averages have grown");
     ok(emps(&["run", s(&case), "--resume", s(&part), "--quiet"]));
     for f in ["checkpoint.bin", "log.csv", "snapshots/particles_00006.vtu"] {
         let a = std::fs::read(t1.join(f)).unwrap();
@@ -224,6 +235,7 @@ fn case_errors_name_the_field_and_the_line() {
             "within 0 to 1",
         ),
         (good.replace("end_time = 0.06", "end_time = 0.06\npacking_correction = 1.5"), "simulation.packing_correction", "within 0 to 1"),
+        (good.replace("end_time = 0.06", "end_time = 0.06\npacking_time = -3"), "simulation.packing_time", "within 0 to infinity seconds"),
         // A dt too long for the default density diffusion names dt and says it is the default.
         (good.replace("end_time = 0.06", "end_time = 0.06\ndt = 0.004"), "simulation.dt", "density_diffusion is 0.1 by default"),
         (good.replace("max = [0.06, 0.04, 0.08]", "max = [0.36, 0.04, 0.08]"), "fluid[0].max", "not inside the tank"),
@@ -639,4 +651,23 @@ fn a_resumed_run_with_a_body_equals_the_uninterrupted_one() {
     assert_eq!(files.len(), 11);
     assert!(files[5..].iter().all(|f| *f == files[4]), "{files:?}");
     assert!(!out.join("snapshots/body0_00008.vtp").exists());
+}
+
+/// Resuming with a case whose parameters differ from the checkpoint's is refused, naming each
+/// parameter with both values; nothing of the run is touched.
+#[test]
+fn a_resume_with_other_parameters_names_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = small_case(dir.path(), "");
+    let out = dir.path().join("out");
+    ok(emps(&["run", s(&case), "-o", s(&out), "--end-time", "0.02", "--quiet"]));
+    let before = std::fs::read(out.join("checkpoint.bin")).unwrap();
+    let other = dir.path().join("other");
+    std::fs::create_dir(&other).unwrap();
+    let changed = small_case(&other, "packing_time = 2.0\nrestitution = 0.5");
+    let r = emps(&["run", s(&changed), "--resume", s(&out), "--quiet"]);
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("packing_time: 3.0 against 2.0") && err.contains("restitution: 0.2 against 0.5"), "{err}");
+    assert!(std::fs::read(out.join("checkpoint.bin")).unwrap() == before);
 }

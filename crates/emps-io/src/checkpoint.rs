@@ -5,7 +5,9 @@
 //! ([`Header`]), then the particle arrays in order, little-endian: positions and velocities
 //! (3 x f64 each), kinds (u8), groups (u16), ids (u32), where the header has a
 //! `grid_drift` the neighbour-grid cell of each particle (u32), and where its
-//! `density_offset` is true each particle's density-diffusion offset (f64).
+//! `density_offset` is true each particle's density-diffusion offset (f64), and where its
+//! `packing_average` is true each particle's running average of the packing correction's mean
+//! (3 x f32).
 
 use std::io::Write;
 use std::path::Path;
@@ -38,6 +40,10 @@ pub struct Header {
     /// `density_diffusion`, after its first step; older checkpoints have none).
     #[serde(default)]
     pub density_offset: bool,
+    /// Whether the particles' running averages of the packing correction's mean follow (a case
+    /// with `packing_time`, after its first step; older checkpoints have none).
+    #[serde(default)]
+    pub packing_average: bool,
 }
 
 #[non_exhaustive]
@@ -59,6 +65,7 @@ pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles, grid: Optio
     let mut header = header.clone();
     header.grid_drift = grid.map(|g| g.drift);
     header.density_offset = !p.density_offset.is_empty();
+    header.packing_average = !p.packing_average.is_empty();
     let json =
         serde_json::to_vec(&header).map_err(|e| CheckpointError::Damaged { path: path.display().to_string(), what: e.to_string() })?;
     write_atomic(path, |w| {
@@ -85,6 +92,9 @@ pub fn write_checkpoint(path: &Path, header: &Header, p: &Particles, grid: Optio
         for o in &p.density_offset {
             w.write_all(&o.to_le_bytes())?;
         }
+        for c in p.packing_average.iter().flatten() {
+            w.write_all(&c.to_le_bytes())?;
+        }
         Ok(())
     })?;
     Ok(())
@@ -106,7 +116,14 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles, Option<GridSta
         .map_err(|e| damaged(&format!("its header does not read as this version's (written by another version of emps?): {e}")))?;
     let n = header.particles;
     let body = &bytes[16 + hlen..];
-    let per = 24 + 24 + 1 + 2 + 4 + if header.grid_drift.is_some() { 4 } else { 0 } + if header.density_offset { 8 } else { 0 };
+    let per = 24
+        + 24
+        + 1
+        + 2
+        + 4
+        + if header.grid_drift.is_some() { 4 } else { 0 }
+        + if header.density_offset { 8 } else { 0 }
+        + if header.packing_average { 12 } else { 0 };
     if (body.len() as u128) != (n as u128) * per {
         return Err(damaged(&format!("{} bytes of particle data for {n} particles", body.len())));
     }
@@ -132,7 +149,11 @@ pub fn read_checkpoint(path: &Path) -> Result<(Header, Particles, Option<GridSta
     let c0 = i0 + 4 * n;
     let o0 = c0 + if header.grid_drift.is_some() { 4 * n } else { 0 };
     let density_offset = if header.density_offset { (0..n).map(|i| f(o0 + 8 * i)).collect() } else { Vec::new() };
-    let p = Particles { pos, vel, kind, group, id, pressure: vec![0.0; n], number_density: vec![0.0; n], density_offset };
+    let a0 = o0 + if header.density_offset { 8 * n } else { 0 };
+    let single = |o: usize| f32::from_le_bytes(body[o..o + 4].try_into().unwrap());
+    let packing_average =
+        if header.packing_average { (0..n).map(|i| [0, 1, 2].map(|c| single(a0 + 12 * i + 4 * c))).collect() } else { Vec::new() };
+    let p = Particles { pos, vel, kind, group, id, pressure: vec![0.0; n], number_density: vec![0.0; n], density_offset, packing_average };
     let grid = header.grid_drift.map(|drift| GridState {
         cells: (0..n).map(|i| u32::from_le_bytes(body[c0 + 4 * i..c0 + 4 * i + 4].try_into().unwrap())).collect(),
         drift,
@@ -161,23 +182,37 @@ mod tests {
             extra: serde_json::json!({ "a": 1 }),
             grid_drift: None,
             density_offset: false,
+            packing_average: false,
         };
         (header, p)
     }
 
     #[test]
-    fn a_checkpoint_reads_back_what_was_written_with_or_without_the_grid_and_offsets() {
+    fn a_checkpoint_reads_back_what_was_written_with_or_without_the_grid_offsets_and_averages() {
         let dir = tempfile::tempdir().unwrap();
         let (header, plain) = sample();
         let grid = GridState { cells: vec![3, 3, 9, 12], drift: 1.25e-4 };
         let mut offsets = plain.clone();
         offsets.density_offset = vec![0.25, -1.0 / 3.0, 0.0, f64::MIN_POSITIVE];
-        for (g, p) in [(None, &plain), (Some(&grid), &plain), (None, &offsets), (Some(&grid), &offsets)] {
+        let mut averages = offsets.clone();
+        averages.packing_average = vec![[1.5e3, -0.1, f32::MIN_POSITIVE], [0.0; 3], [-7.25, 1.0 / 3.0, 2.0], [f32::MAX, -0.0, 1e-30]];
+        let mut averages_alone = plain.clone();
+        averages_alone.packing_average = averages.packing_average.clone();
+        for (g, p) in [
+            (None, &plain),
+            (Some(&grid), &plain),
+            (None, &offsets),
+            (Some(&grid), &offsets),
+            (Some(&grid), &averages),
+            (None, &averages_alone),
+        ] {
             let path = dir.path().join("c.bin");
             write_checkpoint(&path, &header, p, g).unwrap();
             let (h, q, back) = read_checkpoint(&path).unwrap();
             assert_eq!(back.as_ref(), g);
             assert_eq!(q.density_offset, p.density_offset);
+            let bits = |p: &Particles| p.packing_average.iter().flatten().map(|c| c.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&q), bits(p));
             assert_eq!(h.grid_drift, g.map(|g| g.drift));
             assert_eq!((h.step, h.removed, h.particles, h.extra), (42, [1, 2, 3, 4], 4, header.extra.clone()));
             assert_eq!(

@@ -124,6 +124,9 @@ impl Cpu {
         if !p.density_offset.is_empty() {
             take_in_order(&mut p.density_offset, &perm);
         }
+        if !p.packing_average.is_empty() {
+            take_in_order(&mut p.packing_average, &perm);
+        }
         p.pressure.resize(kept, 0.0);
         p.number_density.resize(kept, 0.0);
         self.next_vel.resize(kept, DVec3::ZERO);
@@ -375,6 +378,13 @@ impl Cpu {
         let diffusion = crate::number_density::Diffusion::of(params, setup.reference, &p.number_density);
         let mass = setup.mass(&p.kind, &p.group);
         let density = |i: usize| mass(i) / cell;
+        // The packing correction's running averages start at 0 (a resumed run has its own).
+        let average = if params.packing_correction > 0.0 && params.packing_time > 0.0 {
+            p.packing_average.resize(p.len(), [0.0; 3]);
+            Some(crate::pressure_gradient::RunningAverage::new(&mut p.packing_average, params.dt, params.packing_time))
+        } else {
+            None
+        };
         correct_velocity(
             &self.grid,
             &p.pos,
@@ -394,6 +404,7 @@ impl Cpu {
             params.dt,
             zones,
             (params.packing_correction > 0.0).then(|| (&self.packing[..], packing_limit(setup) / crate::number_density::PackedSum::STEPS)),
+            average,
             diffusion,
             &mut p.density_offset,
             &mut self.next_vel,

@@ -114,6 +114,16 @@ pub struct Parameters {
     /// [`crate::pressure_gradient`]. Checkpoints written before this field existed read as 0.
     #[serde(default)]
     pub packing_correction: f64,
+    /// The time constant (s) of each fluid particle's running average of the packing
+    /// correction's mean (`Parameters::new` sets 0, the case file's default is
+    /// [`DEFAULT_PACKING_TIME`]; 0: the mean of the step itself). Above 0, the correction takes
+    /// out the mean's running average `A += (S_mean - A) dt / packing_time` (reset to 0 while the
+    /// particle or a fluid neighbour is at the free surface) in place of the step's mean, so
+    /// that it removes the weight that a packing carries but leaves the particle-scale jostle
+    /// its restoring force (docs/armour.md). Checkpoints written before this field existed read
+    /// as 0.
+    #[serde(default)]
+    pub packing_time: f64,
 }
 
 /// The case file's default density diffusion delta (`Parameters::new` keeps 0, the study's
@@ -122,6 +132,11 @@ pub struct Parameters {
 pub const DEFAULT_DENSITY_DIFFUSION: f64 = 0.1;
 /// The case file's default packing-correction cut-off (`Parameters::new` keeps 0, none).
 pub const DEFAULT_PACKING_CORRECTION: f64 = 0.08;
+/// The case file's default time constant of the packing correction's running average (s).
+/// Measured on the still armour layer and the resting tetrapod at l0 = 10 mm
+/// (docs/armour.md): 2.8 s keeps both the blocks' rest below 1 mm/s and their buoyancy; 0.9 s
+/// does not calm the blocks.
+pub const DEFAULT_PACKING_TIME: f64 = 3.0;
 
 /// The study's Mach number for the sound speed.
 pub const MACH: f64 = 0.2;
@@ -159,6 +174,7 @@ impl Parameters {
             density_diffusion: 0.0,
             fused_diffusion: false,
             packing_correction: 0.0,
+            packing_time: 0.0,
         };
         p.dt = p.auto_dt();
         p
@@ -255,6 +271,13 @@ impl Parameters {
         }
         if !(0.0..=1.0).contains(&self.packing_correction) {
             return Err(ParameterError::OutOfRange { name: "packing_correction", value: self.packing_correction, range: "0 to 1" });
+        }
+        if !(self.packing_time.is_finite() && self.packing_time >= 0.0) {
+            return Err(ParameterError::OutOfRange {
+                name: "packing_time",
+                value: self.packing_time,
+                range: "0 to infinity seconds (0: the step's own mean)",
+            });
         }
         if self.density_diffusion > 0.0 && self.diffusion_number() > 1.0 {
             return Err(ParameterError::DiffusionUnstable { value: self.diffusion_number(), delta: self.density_diffusion });

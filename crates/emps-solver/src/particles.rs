@@ -64,6 +64,11 @@ pub struct Particles {
     /// particles only). Empty when the case has none, and until the run starts; a checkpoint
     /// keeps it.
     pub density_offset: Vec<f64>,
+    /// Each particle's running average of the packing correction's mean (1 / m, the sum `S`'s
+    /// units; `Parameters::packing_time`, see [`crate::pressure_gradient`]; non-zero for fluid
+    /// particles only). Empty when the case has none, and until the run starts; a checkpoint
+    /// keeps it.
+    pub packing_average: Vec<[f32; 3]>,
 }
 
 impl Particles {
@@ -92,6 +97,9 @@ impl Particles {
         if !self.density_offset.is_empty() {
             self.density_offset.push(0.0);
         }
+        if !self.packing_average.is_empty() {
+            self.packing_average.push([0.0; 3]);
+        }
     }
 
     /// Keeps the particles that `order` lists (indices into the present arrays), in that
@@ -106,6 +114,9 @@ impl Particles {
         take_in_order(&mut self.number_density, order);
         if !self.density_offset.is_empty() {
             take_in_order(&mut self.density_offset, order);
+        }
+        if !self.packing_average.is_empty() {
+            take_in_order(&mut self.packing_average, order);
         }
     }
 

@@ -52,6 +52,20 @@
 //! particle, [`PackedSum`]; `i16::MIN` marks the surface's), and the gradient pass takes the mean in its own neighbour loop, so the
 //! correction costs no extra pass; a split run's halo carries `S` with the pressures. Fluid
 //! pairs no longer exchange exactly opposite forces.
+//!
+//! With `Parameters::packing_time` = tau > 0 (3 s in a case file) each fluid particle takes out
+//! its own running average of `S_mean` in place of the step's:
+//!
+//! ```text
+//! A_i <- A_i + (S_mean,i - A_i) dt / tau,     A_i <- 0 where S_mean,i is 0 for the surface's mark
+//! <grad P>_i = d / N_i * (sum_j (P_j + P_i) r_ij / r^2 w_grad - 2 P_i A_i)
+//! ```
+//!
+//! Taking out the whole mean of every step also takes away the restoring force on disorder at
+//! the neighbourhood's scale, and still water then keeps jostling (docs/armour.md); the average
+//! follows the packing's standing unevenness, which carries the weight, and not the jostle.
+//! `A` is per-particle state (`Particles::packing_average`, f32), sorted with the particles and
+//! kept in checkpoints and split runs' records.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -66,6 +80,22 @@ use crate::params::{GradientForm, WallPressure};
 use crate::particles::Kind;
 use crate::viscosity::CHUNK;
 use crate::wall_pressure::SET;
+
+/// The packing correction's running averages (`Parameters::packing_time`), one a particle,
+/// as the gradient pass reads and updates them.
+pub(crate) struct RunningAverage<'a> {
+    /// The averages (1 / m), updated in place.
+    pub values: &'a mut [[f32; 3]],
+    /// A step's weight in them, `dt / packing_time` (at most 1).
+    pub alpha: f64,
+}
+
+impl<'a> RunningAverage<'a> {
+    /// The averages `values` with time constant `tau` (s) at time step `dt`.
+    pub fn new(values: &'a mut [[f32; 3]], dt: f64, tau: f64) -> RunningAverage<'a> {
+        RunningAverage { values, alpha: (dt / tau).min(1.0) }
+    }
+}
 
 neighbour_pass! {
     /// Writes the corrected velocity of freely moving particles into `out` (others, and halo
@@ -89,6 +119,7 @@ neighbour_pass! {
         dt: f64,
         zones: Zones<'_>,
         packing: Option<(&[PackedSum], f64)>,
+        average: Option<RunningAverage<'_>>,
         diffusion: Option<Diffusion<'_>>,
         offset: &mut [f64],
         out: &mut [DVec3],
@@ -104,7 +135,16 @@ neighbour_pass! {
             Some(_) => offset.chunks_mut(CHUNK).map(Some).collect(),
             None => (0..out.len().div_ceil(CHUNK)).map(|_| None).collect(),
         };
-        out.par_chunks_mut(CHUNK).zip(offsets.par_iter_mut()).enumerate().for_each(|(c, (chunk, offset))| {
+        // The running averages' chunks likewise.
+        let alpha = average.as_ref().map_or(0.0, |a| a.alpha);
+        let mut averages: Vec<Option<&mut [[f32; 3]]>> = match average {
+            Some(a) => {
+                assert_eq!(a.values.len(), out.len(), "one running average a particle");
+                a.values.chunks_mut(CHUNK).map(Some).collect()
+            }
+            None => (0..out.len().div_ceil(CHUNK)).map(|_| None).collect(),
+        };
+        out.par_chunks_mut(CHUNK).zip(offsets.par_iter_mut().zip(averages.par_iter_mut())).enumerate().for_each(|(c, (chunk, (offset, average)))| {
             for (k, o) in chunk.iter_mut().enumerate() {
                 let i = c * CHUNK + k;
                 if !zones.runs(i) {
@@ -165,6 +205,13 @@ neighbour_pass! {
                     });
                     if !surface {
                         mean = s_sum * (step / s_weight);
+                    }
+                    if let Some(average) = average.as_deref_mut() {
+                        // The running average in place of the step's mean: none at the surface.
+                        let a = &mut average[k];
+                        let old = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64);
+                        mean = if surface { DVec3::ZERO } else { old + (mean - old) * alpha };
+                        *a = [mean.x as f32, mean.y as f32, mean.z as f32];
                     }
                 } else {
                     grid.for_each_pair(i, pos, re2, |&Pair { j, d, r2, r, inv_r }| {
@@ -282,6 +329,7 @@ mod tests {
         stiffness: f64,
         dt: f64,
         packing: Option<(&[PackedSum], f64)>,
+        average: Option<RunningAverage<'_>>,
         diffusion: Option<crate::number_density::Diffusion<'_>>,
         offset: &mut [f64],
     ) -> Vec<DVec3> {
@@ -307,6 +355,7 @@ mod tests {
             dt,
             Zones::ALL,
             packing,
+            average,
             diffusion,
             offset,
             &mut out,
@@ -325,9 +374,27 @@ mod tests {
         (plain, corrected, first)
     }
 
-    /// [`gradients`], and whether the particles in the top layer read the same with the
-    /// correction as without (the surface's mark turns it off there).
-    fn gradients_and_surface(a: f64) -> (f64, f64, f64, bool) {
+    /// A block of fluid on a lattice whose layers spread apart upwards (spacing l0 (1 + a k) at
+    /// layer k) under half a metre of water, its densities and packing sums computed: the
+    /// fixture of [`gradients`] and of the running average's test.
+    struct SpreadBlock {
+        grid: CellGrid,
+        pos: Vec<DVec3>,
+        id: Vec<u32>,
+        pressure: Vec<f64>,
+        sums: Vec<PackedSum>,
+        /// The packing's step (the cut-off over `PackedSum::STEPS`).
+        step: f64,
+        n0_grad: f64,
+        top: f64,
+        /// The particles at least `3 l0` inside the block.
+        picked: Vec<usize>,
+    }
+
+    const RHO0: f64 = 1000.0;
+    const G: f64 = 9.81;
+
+    fn spread_block(a: f64) -> SpreadBlock {
         let (l0, re) = (0.01, 0.021);
         let (nx, nz) = (14usize, 20usize);
         let layer = |k: usize| l0 * (k as f64 + 0.5 * a * (k * k) as f64);
@@ -346,9 +413,8 @@ mod tests {
         let kind = vec![Kind::Fluid; n];
         let group = vec![0u16; n];
         let reference = ReferenceValues::cubic_lattice(l0, re);
-        let (rho0, g) = (1000.0, 9.81);
         // Half a metre of water above the block's top: the pressure, and so the term, is large.
-        let pressure: Vec<f64> = pos.iter().map(|p| rho0 * g * (top + 0.5 - p.z)).collect();
+        let pressure: Vec<f64> = pos.iter().map(|p| RHO0 * G * (top + 0.5 - p.z)).collect();
         let (mut nd, mut scratch, mut sums) = (vec![0.0; n], vec![0.0; n], vec![PackedSum::default(); n]);
         let limit = 0.08 * reference.n0_grad / (3.0 * l0);
         let packing = Packing { sums: &mut sums, limit, id: &id, slip: None };
@@ -360,7 +426,7 @@ mod tests {
             &group,
             re,
             reference.n0,
-            rho0,
+            RHO0,
             20.0,
             WallPressure::Extrapolated,
             &status,
@@ -375,12 +441,48 @@ mod tests {
         };
         let picked: Vec<usize> = (0..n).filter(|&i| inside(pos[i])).collect();
         assert!(picked.len() > 100, "{} particles inside", picked.len());
-        let mean = |packing: Option<(&[PackedSum], f64)>| {
-            let out = fluid_gradient((&grid, &pos, &id), &pressure, rho0, re, reference.n0_grad, rho0 * 400.0, 1.0, packing, None, &mut []);
-            // u = -grad P / rho0 dt with dt = 1: -grad_z P / (rho0 g) = u_z / g.
-            (picked.iter().map(|&i| out[i].z / g).sum::<f64>() / picked.len() as f64, out)
-        };
-        let first_order = picked
+        SpreadBlock { grid, pos, id, pressure, sums, step: limit / PackedSum::STEPS, n0_grad: reference.n0_grad, top, picked }
+    }
+
+    impl SpreadBlock {
+        /// Each particle's `-grad P / rho0` (dt = 1), with the packing correction where
+        /// `packing`, and its running averages where `average` is given.
+        fn gradient(&self, packing: bool, average: Option<RunningAverage<'_>>) -> Vec<DVec3> {
+            let packing = packing.then_some((&self.sums[..], self.step));
+            let stiffness = RHO0 * 400.0;
+            fluid_gradient(
+                (&self.grid, &self.pos, &self.id),
+                &self.pressure,
+                RHO0,
+                0.021,
+                self.n0_grad,
+                stiffness,
+                1.0,
+                packing,
+                average,
+                None,
+                &mut [],
+            )
+        }
+
+        /// The mean of `-grad_z P / (rho0 g)` over the picked particles.
+        fn picked_mean(&self, out: &[DVec3]) -> f64 {
+            self.picked.iter().map(|&i| out[i].z / G).sum::<f64>() / self.picked.len() as f64
+        }
+
+        /// The particles in the top layer (the free surface).
+        fn top_layer(&self) -> Vec<usize> {
+            (0..self.pos.len()).filter(|&i| self.pos[i].z > self.top - 0.005).collect()
+        }
+    }
+
+    /// [`gradients`], and whether the particles in the top layer read the same with the
+    /// correction as without (the surface's mark turns it off there).
+    fn gradients_and_surface(a: f64) -> (f64, f64, f64, bool) {
+        let b = spread_block(a);
+        let (n, re, pos, pressure) = (b.pos.len(), 0.021, &b.pos, &b.pressure);
+        let first_order = b
+            .picked
             .iter()
             .map(|&i| {
                 let (mut sum, mut weights) = (0.0, 0.0);
@@ -393,13 +495,47 @@ mod tests {
                         weights += w;
                     }
                 }
-                -3.0 / f64::max(weights, reference.n0_grad) * sum / (rho0 * g)
+                -3.0 / f64::max(weights, b.n0_grad) * sum / (RHO0 * G)
             })
             .sum::<f64>()
-            / picked.len() as f64;
-        let ((plain, plain_out), (corrected, corrected_out)) = (mean(None), mean(Some((&sums, limit / PackedSum::STEPS))));
-        let top_same = (0..n).filter(|&i| pos[i].z > top - 0.5 * l0).all(|i| plain_out[i] == corrected_out[i]);
-        (plain, corrected, first_order, top_same)
+            / b.picked.len() as f64;
+        let (plain_out, corrected_out) = (b.gradient(false, None), b.gradient(true, None));
+        let top_same = b.top_layer().into_iter().all(|i| plain_out[i] == corrected_out[i]);
+        (b.picked_mean(&plain_out), b.picked_mean(&corrected_out), first_order, top_same)
+    }
+
+    /// The running average (`packing_time`): from zero with a step's weight of 1 it is the
+    /// step's mean (the same bits as without an average); with weight alpha, after k steps over
+    /// the same packing, the correction takes out `1 - (1 - alpha)^k` of that mean, for every
+    /// particle (the term is linear in the mean); at the free surface the average stays zero.
+    #[test]
+    fn the_packing_corrections_running_average_takes_out_its_share_of_the_mean() {
+        let b = spread_block(0.002);
+        let n = b.pos.len();
+        let (plain, step) = (b.gradient(false, None), b.gradient(true, None));
+        let mut average = vec![[0.0f32; 3]; n];
+        assert_eq!(b.gradient(true, Some(RunningAverage::new(&mut average, 1.0, 1.0))), step, "weight 1 from zero: the step's own mean");
+        assert!(b.picked.iter().all(|&i| average[i][2] != 0.0), "the bulk's averages are set");
+        let (dt, tau) = (1.0, 4.0);
+        let mut average = vec![[0.0f32; 3]; n];
+        for k in 1..=4 {
+            let out = b.gradient(true, Some(RunningAverage::new(&mut average, dt, tau)));
+            let share = 1.0 - (1.0 - dt / tau).powi(k);
+            let worst = (0..n)
+                .map(|i| (out[i] - (plain[i] + share * (step[i] - plain[i]))).length() / (step[i] - plain[i]).length().max(1e-9))
+                .fold(0.0, f64::max);
+            eprintln!("step {k}: share {share:.4}, the largest error {worst:.2e} of the correction");
+            assert!(worst < 1e-5, "step {k}: {worst}");
+            let (p, o, s) = (b.picked_mean(&plain), b.picked_mean(&out), b.picked_mean(&step));
+            assert!((o - p - share * (s - p)).abs() < 1e-6 * (s - p).abs(), "step {k}: {p} {o} {s}");
+        }
+        for i in b.top_layer() {
+            assert_eq!(average[i], [0.0; 3], "the surface's average stays zero");
+            let kept = RunningAverage { values: &mut average.clone(), alpha: 0.0 };
+            assert_eq!(b.gradient(true, Some(kept))[i], plain[i]);
+        }
+        // A time constant shorter than the step weighs the step whole.
+        assert_eq!(RunningAverage::new(&mut average, 1.0, 0.5).alpha, 1.0);
     }
 
     #[test]
@@ -507,6 +643,7 @@ mod tests {
                         stiffness,
                         params.dt,
                         packing,
+                        None,
                         diffusion,
                         &mut fused,
                     )

@@ -180,6 +180,7 @@ impl Simulation {
         .iter()
         .any(|&l| l != n)
             || !(particles.density_offset.is_empty() || particles.density_offset.len() == n)
+            || !(particles.packing_average.is_empty() || particles.packing_average.len() == n)
         {
             return Err(SetupError::Inconsistent);
         }
@@ -338,6 +339,7 @@ impl Simulation {
             + per(p.pressure.capacity(), 8)
             + per(p.number_density.capacity(), 8)
             + per(p.density_offset.capacity(), 8)
+            + per(p.packing_average.capacity(), 12)
             + self.backend.work_bytes();
         arrays / n
     }

@@ -332,8 +332,8 @@ impl crate::wall_pressure::Ranks for Dist {
 }
 
 /// A particle's whole record, for migration, halos and the gather. Its density-diffusion
-/// offset follows a flag (every rank has its offsets or none: they are set by the first
-/// densities of a run, on every rank).
+/// offset and its packing average each follow a flag (every rank has them or none: the first
+/// densities and the first gradient of a run set them, on every rank).
 fn put_record(w: &mut Writer, p: &Particles, i: usize, cell: u32) {
     w.u32(cell);
     w.vec3(p.pos[i]);
@@ -347,6 +347,15 @@ fn put_record(w: &mut Writer, p: &Particles, i: usize, cell: u32) {
         Some(&o) => {
             w.u8(1);
             w.f64(o);
+        }
+        None => w.u8(0),
+    }
+    match p.packing_average.get(i) {
+        Some(a) => {
+            w.u8(1);
+            for c in a {
+                w.u32(c.to_bits());
+            }
         }
         None => w.u8(0),
     }
@@ -369,7 +378,11 @@ fn get_record(r: &mut Reader, p: &mut Particles, cells: &mut Vec<u32>) {
     if r.u8() == 1 {
         p.density_offset.push(r.f64());
     }
+    if r.u8() == 1 {
+        p.packing_average.push([0; 3].map(|_| f32::from_bits(r.u32())));
+    }
     debug_assert!(p.density_offset.is_empty() || p.density_offset.len() == p.len(), "a record without a density offset among ones with");
+    debug_assert!(p.packing_average.is_empty() || p.packing_average.len() == p.len(), "a record without a packing average among ones with");
 }
 
 /// One rank of a split simulation: the CPU backend over this rank's slab and halo, and the
@@ -615,6 +628,9 @@ impl Split {
         take_in_order(&mut p.id, perm);
         if !p.density_offset.is_empty() {
             take_in_order(&mut p.density_offset, perm);
+        }
+        if !p.packing_average.is_empty() {
+            take_in_order(&mut p.packing_average, perm);
         }
         take_in_order(&mut zone, perm);
         d.zone = zone;

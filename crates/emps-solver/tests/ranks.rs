@@ -13,7 +13,7 @@ fn dam_break(
     slip: WallSlip,
     periodic: bool,
     along_y: bool,
-    (delta, packing): (f64, f64),
+    (delta, packing, packing_time): (f64, f64, f64),
 ) -> (Parameters, Particles, Vec<Motion>, Vec<RigidBody>, Box3) {
     let l0 = 0.01;
     // With `along_y` the same tank with x and y swapped (so the slabs are cut along y).
@@ -56,6 +56,7 @@ fn dam_break(
     params.wall_slip = slip;
     params.density_diffusion = delta;
     params.packing_correction = packing;
+    params.packing_time = packing_time;
     (params, particles, gates, bodies, interior)
 }
 
@@ -66,7 +67,7 @@ fn run(
     slip: WallSlip,
     periodic: bool,
     along_y: bool,
-    method: (f64, f64),
+    method: (f64, f64, f64),
 ) -> (Particles, Vec<RigidBody>, u64, Vec<CommStats>) {
     let make = || {
         let (params, particles, gates, bodies, interior) = dam_break(slip, periodic, along_y, method);
@@ -129,16 +130,18 @@ fn same_bits(a: &Particles, b: &Particles) {
     }
     let offsets = |p: &Particles| p.density_offset.iter().map(|o| o.to_bits()).collect::<Vec<_>>();
     assert_eq!(offsets(a), offsets(b), "density offsets");
+    let averages = |p: &Particles| p.packing_average.iter().flatten().map(|c| c.to_bits()).collect::<Vec<_>>();
+    assert_eq!(averages(a), averages(b), "packing averages");
 }
 
 #[test]
 fn a_dam_break_with_a_gate_and_a_block_gives_the_same_bits_on_two_and_three_ranks() {
     let steps = 500;
-    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.0, 0.0));
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.0, 0.0, 0.0));
     // The surge has reached the block and the grid was rebuilt along the way.
     assert!(b1[0].fluid_force.length() > 0.0 && sorts > 3, "sorts {sorts}");
     for ranks in [2, 3] {
-        let (p, b, s, stats) = run(ranks, steps, WallSlip::Study, false, false, (0.0, 0.0));
+        let (p, b, s, stats) = run(ranks, steps, WallSlip::Study, false, false, (0.0, 0.0, 0.0));
         same_bits(&p1, &p);
         assert_eq!(b1, b, "bodies on {ranks} ranks");
         assert_eq!(s, sorts);
@@ -148,9 +151,9 @@ fn a_dam_break_with_a_gate_and_a_block_gives_the_same_bits_on_two_and_three_rank
     }
 }
 
-/// The gated dam break with `method` (delta, packing) on 2 and 3 ranks gives `one`'s particles,
+/// The gated dam break with `method` (delta, packing, packing time) on 2 and 3 ranks gives `one`'s particles,
 /// bodies and rebuild count (one process's run of the same).
-fn same_on_two_and_three_ranks(steps: usize, method: (f64, f64), one: (&Particles, &[RigidBody], u64)) {
+fn same_on_two_and_three_ranks(steps: usize, method: (f64, f64, f64), one: (&Particles, &[RigidBody], u64)) {
     for ranks in [2, 3] {
         let (p, b, s, _) = run(ranks, steps, WallSlip::Study, false, false, method);
         same_bits(one.0, &p);
@@ -164,15 +167,15 @@ fn same_on_two_and_three_ranks(steps: usize, method: (f64, f64), one: (&Particle
 #[test]
 fn density_diffusion_gives_the_same_bits_on_two_and_three_ranks() {
     let steps = 400;
-    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.0));
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.0, 0.0));
     assert!(sorts > 3, "sorts {sorts}");
     // The offsets have grown from the start's (which only lift the surface to n0) and differ in
     // sign: the diffusion took steps.
     let (neg, pos) = (p1.density_offset.iter().any(|&o| o < -1e-6), p1.density_offset.iter().any(|&o| o > 1e-6));
     assert!(neg && pos, "offsets {:?}", &p1.density_offset[..10]);
-    let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.0, 0.0));
+    let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.0, 0.0, 0.0));
     assert_ne!(p0.pos, p1.pos, "the option changes the flow");
-    same_on_two_and_three_ranks(steps, (0.1, 0.0), (&p1, &b1, sorts));
+    same_on_two_and_three_ranks(steps, (0.1, 0.0, 0.0), (&p1, &b1, sorts));
 }
 
 /// The packing correction's mean reads the fluid neighbours' sums across the slabs' seams, the
@@ -180,30 +183,49 @@ fn density_diffusion_gives_the_same_bits_on_two_and_three_ranks() {
 #[test]
 fn the_packing_correction_gives_the_same_bits_on_two_and_three_ranks() {
     let steps = 400;
-    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.08));
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.08, 0.0));
     assert!(sorts > 3, "sorts {sorts}");
-    let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.0));
+    let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.0, 0.0));
     assert_ne!(p0.pos, p1.pos, "the option changes the flow");
-    same_on_two_and_three_ranks(steps, (0.1, 0.08), (&p1, &b1, sorts));
+    same_on_two_and_three_ranks(steps, (0.1, 0.08, 0.0), (&p1, &b1, sorts));
     // Free-slip walls' terms enter the sums projected on their normals.
-    let (f1, _, _, _) = run(1, 300, WallSlip::Free, true, false, (0.1, 0.08));
-    let (f2, _, _, _) = run(2, 300, WallSlip::Free, true, false, (0.1, 0.08));
+    let (f1, _, _, _) = run(1, 300, WallSlip::Free, true, false, (0.1, 0.08, 0.0));
+    let (f2, _, _, _) = run(2, 300, WallSlip::Free, true, false, (0.1, 0.08, 0.0));
     same_bits(&f1, &f2);
+}
+
+/// The packing correction's running averages (`packing_time`) travel with their particles
+/// between slabs and come back in the gather: the same bits on 2 and 3 ranks.
+#[test]
+fn the_packing_corrections_running_average_gives_the_same_bits_on_two_and_three_ranks() {
+    // By 400 steps the surge has spread thin: every fluid particle is then near the surface
+    // (where the average is reset to zero).
+    let steps = 250;
+    let method = (0.1, 0.08, 0.05);
+    let (p1, b1, sorts, _) = run(1, steps, WallSlip::Study, false, false, method);
+    assert!(sorts > 3, "sorts {sorts}");
+    assert_eq!(p1.packing_average.len(), p1.len());
+    let set = p1.packing_average.iter().filter(|a| a.iter().any(|c| *c != 0.0)).count();
+    eprintln!("{set} particles with an average, {sorts} rebuilds");
+    assert!(set > 100, "{set} particles with an average");
+    let (p0, _, _, _) = run(1, steps, WallSlip::Study, false, false, (0.1, 0.08, 0.0));
+    assert_ne!(p0.pos, p1.pos, "the average changes the flow");
+    same_on_two_and_three_ranks(steps, method, (&p1, &b1, sorts));
 }
 
 #[test]
 fn free_slip_in_a_periodic_tank_gives_the_same_bits_on_two_ranks() {
     let steps = 300;
-    let (p1, _, _, _) = run(1, steps, WallSlip::Free, true, false, (0.0, 0.0));
-    let (p2, _, _, _) = run(2, steps, WallSlip::Free, true, false, (0.0, 0.0));
+    let (p1, _, _, _) = run(1, steps, WallSlip::Free, true, false, (0.0, 0.0, 0.0));
+    let (p2, _, _, _) = run(2, steps, WallSlip::Free, true, false, (0.0, 0.0, 0.0));
     same_bits(&p1, &p2);
 }
 
 #[test]
 fn a_tank_longer_in_y_is_cut_along_y_with_the_same_bits() {
     let steps = 300;
-    let (p1, b1, _, _) = run(1, steps, WallSlip::Study, false, true, (0.0, 0.0));
-    let (p2, b2, _, stats) = run(2, steps, WallSlip::Study, false, true, (0.0, 0.0));
+    let (p1, b1, _, _) = run(1, steps, WallSlip::Study, false, true, (0.0, 0.0, 0.0));
+    let (p2, b2, _, stats) = run(2, steps, WallSlip::Study, false, true, (0.0, 0.0, 0.0));
     assert!(stats.iter().all(|s| s.slab_axis == 1 && s.halo > 0), "{stats:?}");
     same_bits(&p1, &p2);
     assert_eq!(b1, b2);
@@ -211,7 +233,7 @@ fn a_tank_longer_in_y_is_cut_along_y_with_the_same_bits() {
 
 #[test]
 fn more_ranks_than_cells_along_x_is_refused() {
-    let (params, particles, gates, bodies, _) = dam_break(WallSlip::Study, false, false, (0.0, 0.0));
+    let (params, particles, gates, bodies, _) = dam_break(WallSlip::Study, false, false, (0.0, 0.0, 0.0));
     let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
     let comm = LocalComm::ranks(1000).into_iter().next().unwrap();
     // A lone rank of a thousand: the refusal comes before any exchange.

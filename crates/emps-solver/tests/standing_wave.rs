@@ -227,6 +227,9 @@ fn tune_from_env(p: &mut Parameters) {
     if let Some(c) = env("PACKING") {
         p.packing_correction = c;
     }
+    if let Some(t) = env("PACKING_TIME") {
+        p.packing_time = t;
+    }
     if let Some(a) = env("AV") {
         p.artificial_viscosity = a;
     }
@@ -252,7 +255,8 @@ fn tune_from_env(p: &mut Parameters) {
 /// `WALL_LAYERS` (2), `LATTICE=1` (lattice start instead of hydrostatic), `PRERUN=S` (S seconds
 /// of still water first), `RESTITUTION`, `COLLISION` (x l0), `MACH_FACTOR` (c x f), `DT_FACTOR`,
 /// `NU`, `RE` (x l0), `G_FACTOR` (gravity x f), `AV` (artificial viscosity; `WAVE_AV` sets it anew when the wave starts),
-/// `DELTA` (density diffusion), `PACKING` (the packing correction's cut-off),
+/// `DELTA` (density diffusion), `PACKING` (the packing correction's cut-off), `PACKING_TIME` (its
+/// running average's time constant, s),
 /// `GRADIENT=study|consistent`, `WALLP=density`, `SLIP=study` (default free slip). For example
 /// `L0=0.01 PERIODS=3 cargo test --release -p emps-solver --test standing_wave -- --ignored --nocapture`.
 /// Results in docs/waves.md.
