@@ -133,9 +133,10 @@ pub const DEFAULT_DENSITY_DIFFUSION: f64 = 0.1;
 /// The case file's default packing-correction cut-off (`Parameters::new` keeps 0, none).
 pub const DEFAULT_PACKING_CORRECTION: f64 = 0.08;
 /// The case file's default time constant of the packing correction's running average (s).
-/// Measured on the still armour layer and the resting tetrapod at l0 = 10 mm
-/// (docs/armour.md): 2.8 s keeps both the blocks' rest below 1 mm/s and their buoyancy; 0.9 s
-/// does not calm the blocks.
+/// Measured at l0 = 10 mm (docs/armour.md, docs/validation.md): with 3 s a still armour layer's
+/// blocks stay below 1 mm/s at 98 % of the outputs and a resting tetrapod feels its buoyancy
+/// within 0.5 % from 3 s on (0.9 s does not calm the blocks); the price is the lag, about this
+/// long, wherever a packing is new (a run's start, after a surge).
 pub const DEFAULT_PACKING_TIME: f64 = 3.0;
 
 /// The study's Mach number for the sound speed.
