@@ -214,22 +214,29 @@ fn same_bits(a: &Particles, b: &Particles) -> bool {
 /// elsewhere both runs use SSE2 and the test says so).
 #[test]
 fn wide_and_narrow_filters_give_the_same_bits() {
-    // The study's method, and the case file's defaults (density diffusion and the packing
-    // correction), and the defaults with density diffusion's step in the gradient's pass.
-    for (body, diffusion, packing, fused) in
-        [(false, 0.0, 0.0, false), (true, 0.0, 0.0, false), (true, 0.1, 0.0, false), (true, 0.1, 0.08, false), (true, 0.1, 0.08, true)]
-    {
-        wide_and_narrow_agree(body, diffusion, packing, fused);
+    // The study's method; density diffusion and the packing correction of the step's own mean;
+    // the same with density diffusion's step in the gradient's pass; and the case file's
+    // defaults (the correction's running average over 3 s).
+    for (body, diffusion, packing, fused, packing_time) in [
+        (false, 0.0, 0.0, false, 0.0),
+        (true, 0.0, 0.0, false, 0.0),
+        (true, 0.1, 0.0, false, 0.0),
+        (true, 0.1, 0.08, false, 0.0),
+        (true, 0.1, 0.08, true, 0.0),
+        (true, 0.1, 0.08, false, 3.0),
+    ] {
+        wide_and_narrow_agree(body, diffusion, packing, fused, packing_time);
     }
 }
 
-fn wide_and_narrow_agree(body: bool, diffusion: f64, packing: f64, fused: bool) {
+fn wide_and_narrow_agree(body: bool, diffusion: f64, packing: f64, fused: bool, packing_time: f64) {
     // Each x86 filter forced in turn (those this CPU lacks fall back and are reported).
     let run = |filter: Filter| {
         let (mut params, particles, gates, bodies) = small_dam_break(body);
         params.density_diffusion = diffusion;
         params.packing_correction = packing;
         params.fused_diffusion = fused;
+        params.packing_time = packing_time;
         let mut sim = Simulation::new(params, particles, gates, bodies).unwrap();
         let used = sim.set_filter(filter);
         for _ in 0..150 {
@@ -246,6 +253,9 @@ fn wide_and_narrow_agree(body: bool, diffusion: f64, packing: f64, fused: bool) 
         }
         assert!(same_bits(&narrow, &wide), "{} against SSE2", used.name());
         assert!(narrow.pressure.iter().zip(&wide.pressure).all(|(a, b)| a.to_bits() == b.to_bits()));
+        let averages = |p: &Particles| p.packing_average.iter().flatten().map(|c| c.to_bits()).collect::<Vec<_>>();
+        assert_eq!(averages(&narrow), averages(&wide), "{} against SSE2: the packing averages", used.name());
+        assert_eq!(narrow.packing_average.is_empty(), packing_time == 0.0);
         // The water has moved: the comparison is not between two states at rest.
         assert!(wide.vel.iter().any(|v| v.length() > 0.1));
     }
